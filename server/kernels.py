@@ -3,9 +3,9 @@
 The math is that of :mod:`cocarry.server.spatial`, :mod:`cocarry.server.robot`
 and :mod:`cocarry.server.physics` — which stay the readable reference and are
 what the tests compare these kernels against. Pinocchio still computes the
-robot's dynamics (RNEA and its derivatives, Jacobians, ABA) between kernels;
-only the glue arithmetic, which costs more than Pinocchio itself when written
-as small numpy operations, is compiled here.
+robot's dynamics (RNEA and its derivatives, Jacobians, ABA) in the general step;
+the common session's step (:func:`session_ticks`) runs whole in compiled code, with
+the robots' dynamics from :mod:`cocarry.server.chain` (held equal to Pinocchio).
 
 Conventions as everywhere: twists ``[v, ω]``, wrenches ``[f, τ]``; stacks
 have the trainee as their leading axis.
@@ -17,6 +17,8 @@ import math
 
 import numpy as np
 from numba import njit
+
+from cocarry.server import chain
 
 # ---- SE(3) ------------------------------------------------------------------------
 
@@ -458,23 +460,6 @@ def stage_references(
 
 
 @njit(cache=True)
-def stage_motors(
-    tau_dyn, dtau_dq, dtau_dv, M, J, Jdot, q, qd, qdd, refs, F_tip,
-    kp, kd, ka, est_damping, est_La, est_Ra, est_k_t, est_back_emf,
-    current, decay, back_emf, Ra, k_t, damping, current_out, torque_out,
-) -> None:
-    """Inverse-system voltages (estimated parameters), then the true armature currents and joint
-    torques, written into ``current_out`` and ``torque_out``."""
-    U = inverse_system(
-        tau_dyn, dtau_dq, dtau_dv, M, J, Jdot, q, qd, qdd, refs[0], refs[1], refs[2], refs[3], F_tip, refs[4],
-        kp, kd, ka, est_damping, est_La, est_Ra, est_k_t, est_back_emf,
-    )
-    c, t = plant_torques(U, qd, current, J, F_tip, decay, back_emf, Ra, k_t, damping)
-    current_out[:] = c
-    torque_out[:] = t
-
-
-@njit(cache=True)
 def integrate_joints(q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, dt: float, q_out: np.ndarray, qd_out: np.ndarray) -> None:
     """Semi-implicit Euler: q̇ ← q̇ + q̈ dt, then q ← q + q̇ dt."""
     for k in range(q.shape[0]):
@@ -502,3 +487,159 @@ def stage_outputs(
     for k in range(T_lcp.shape[0]):
         proxy[k] = matmul4(T_new, T_lcp[k])
     return ee, wrench, over, T_new, V_new, proxy
+
+
+# ---- the whole step of the common session, robots included (no Pinocchio call) -------------------
+
+
+@njit(cache=True)
+def exp3(w: np.ndarray) -> np.ndarray:
+    """Rodrigues: exp([ω]) for a rotation vector ω (Taylor series below θ = 1e-4)."""
+    t2 = w[0] * w[0] + w[1] * w[1] + w[2] * w[2]
+    theta = math.sqrt(t2)
+    if theta < 1e-4:
+        A, B = 1.0 - t2 / 6.0, 0.5 - t2 / 24.0
+    else:
+        A, B = math.sin(theta) / theta, (1.0 - math.cos(theta)) / t2
+    R = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            R[i, j] = B * w[i] * w[j]
+        R[i, i] += 1.0 - B * t2
+    R[0, 1] -= A * w[2]
+    R[1, 0] += A * w[2]
+    R[0, 2] += A * w[1]
+    R[2, 0] -= A * w[1]
+    R[1, 2] -= A * w[0]
+    R[2, 1] += A * w[0]
+    return R
+
+
+@njit(cache=True)
+def handle_commands(
+    tick: int, dt: float, proxy_T: np.ndarray, active: np.ndarray, anchor: np.ndarray, raw_T: np.ndarray,
+    velocity: np.ndarray, omega: np.ndarray, since_tick: np.ndarray, max_h: float, out: np.ndarray,
+) -> None:
+    """Each trainee's handle command at ``tick`` into ``out``: ``anchor · raw`` with the raw pose
+    extrapolated ``h = min(age, max_h)`` along its velocity (position ``p + v h``, orientation
+    ``R exp([ω] h)``); an inactive trainee's handle is its own proxy (it holds nothing)."""
+    for k in range(active.shape[0]):
+        if not active[k]:
+            out[k] = proxy_T[k]
+            continue
+        h = min((tick - since_tick[k]) * dt, max_h)
+        T = raw_T[k]
+        moving = False
+        for i in range(3):
+            moving = moving or velocity[k, i] != 0.0 or omega[k, i] != 0.0
+        if h > 0.0 and moving:
+            E = exp3(omega[k] * h)
+            T = T.copy()
+            for i in range(3):
+                T[i, 3] += velocity[k, i] * h
+                for j in range(3):
+                    T[i, j] = raw_T[k, i, 0] * E[0, j] + raw_T[k, i, 1] * E[1, j] + raw_T[k, i, 2] * E[2, j]
+        out[k] = matmul4(anchor[k], T)
+
+
+@njit(cache=True, nogil=True)  # nogil: the server's Zenoh callbacks run while the physics computes
+def session_ticks(
+    n_ticks, tick0, dt,
+    kind, axis, placement, mass, com, inertia, armature, ee_offset, gravity,  # chains, [0] estimated, [1] true
+    motor, gains, T_sb, T_bs, min_cos,
+    G_p, limits, dt1, dt2, t4, alpha, scale, wrench_to_lc, T_lcp, payload,
+    active, anchor, raw_T, velocity, omega, since_tick, max_h, kick, kick_until,
+    payload_T, payload_V, wrench, wrench_prev, proxy_T, q, qd, qdd, current, q_ref_hist, ik_singular,
+):  # noqa: ANN001, ANN201
+    """``n_ticks`` steps of :meth:`cocarry.server.physics.SessionModel.step` for the common session
+    (every trainee virtual, spherical wrists, inertial frame), the robots' dynamics by
+    :mod:`cocarry.server.chain` — one compiled call, no allocation per robot pass.
+
+    ``motor[s]`` rows (s = 0 estimated, 1 true): damping, La, Ra, i·Cm, Ce·i, current decay;
+    ``gains`` rows kp, kd, ka; ``payload`` = (mass, Ix, Iy, Iz). The state arrays are read,
+    never written; returns the state after the last tick (payload T, V, wrench, previous wrench,
+    saturation, proxies, end effectors, handles, q, q̇, q̈, currents, reference history,
+    singular-IK counts).
+    """
+    n = q.shape[0]
+    nj = q.shape[1]
+    fws = chain.Workspace(nj, np.float64)
+    cws = chain.Workspace(nj, np.complex128)
+    Jc = np.empty((6, nj), np.complex128)
+    M = np.zeros((nj, nj))
+    L = np.zeros((nj, nj))
+    J = np.empty((n, 6, nj))
+    Jd = np.empty((6, nj))
+    J_new = np.empty((n, 6, nj))
+    tau = np.empty(nj)
+    rate = np.empty(nj)
+    jerk = np.empty(nj)
+    acc = np.empty(nj)
+    refs = np.empty((5, n, 6))
+    handle = np.empty((n, 4, 4))
+    singular = np.zeros(n, dtype=np.bool_)
+    q_c, qd_c, qdd_c, cur_c = q.copy(), qd.copy(), qdd.copy(), current.copy()
+    hist = q_ref_hist.copy()
+    new_hist = np.empty_like(hist)
+    w_c, w_prev = wrench.copy(), wrench_prev.copy()
+    T_c, V_c, prox = payload_T.copy(), payload_V.copy(), proxy_T.copy()
+    ik = ik_singular.copy()
+    sat = np.zeros((n, 6), dtype=np.bool_)
+    ee = proxy_T.copy()
+    q_n, qd_n, qdd_n, cur_n = np.empty_like(q), np.empty_like(q), np.empty_like(q), np.empty_like(q)
+    zero_kick = np.zeros(6)
+    est_d, est_La, est_Ra, est_kt, est_emf = motor[0, 0], motor[0, 1], motor[0, 2], motor[0, 3], motor[0, 4]
+    tr_d, tr_Ra, tr_kt, tr_emf, decay = motor[1, 0], motor[1, 2], motor[1, 3], motor[1, 4], motor[1, 5]
+    kp, kd, ka = gains[0], gains[1], gains[2]
+    for t in range(n_ticks):
+        tick = tick0 + t
+        handle_commands(tick, dt, prox, active, anchor, raw_T, velocity, omega, since_tick, max_h, handle)
+        # 1. references from the proxies
+        if stage_references(T_sb, prox, hist, w_c, w_prev, min_cos, dt, refs, new_hist, singular):
+            for k in range(n):
+                if singular[k]:
+                    ik[k] += 1
+        for k in range(n):
+            # 2. inverse system with the estimated chain (paper eq. 3), then the true motors
+            chain.jacobian_rate_into(kind, axis, placement[0], ee_offset[0], q_c[k], qd_c[k], cws, Jc, J[k], Jd)
+            for i in range(nj):
+                jerk[i] = refs[3, k, i] + ka[i] * (refs[2, k, i] - qdd_c[k, i]) + kd[i] * (refs[1, k, i] - qd_c[k, i]) + kp[i] * (refs[0, k, i] - q_c[k, i])
+            chain.rnea_rate_into(
+                kind, axis, placement[0], mass[0], com[0], inertia[0], armature[0], gravity[0],
+                q_c[k], qd_c[k], qdd_c[k], jerk, cws, tau, rate,
+            )
+            F, Fd = w_c[k], refs[4, k]
+            for i in range(nj):
+                JF = JdF = JFd = 0.0
+                for r in range(6):
+                    JF += J[k, r, i] * F[r]
+                    JdF += Jd[r, i] * F[r]
+                    JFd += J[k, r, i] * Fd[r]
+                tau_req = tau[i] + est_d[i] * qd_c[k, i] + JF
+                tau_req_dot = rate[i] + est_d[i] * qdd_c[k, i] + JdF + JFd
+                U = est_La[i] * (tau_req_dot / est_kt[i]) + est_Ra[i] * (tau_req / est_kt[i]) + est_emf[i] * qd_c[k, i]
+                ss = (U - tr_emf[i] * qd_c[k, i]) / tr_Ra[i]
+                cur_n[k, i] = ss + (cur_c[k, i] - ss) * decay[i]
+                acc[i] = tr_kt[i] * cur_n[k, i] - tr_d[i] * qd_c[k, i] - JF  # joint torque for the plant
+            # 3. the true plant: q̈ = M⁻¹(τ − c), semi-implicit Euler
+            chain.forward_dynamics_into(
+                kind, axis, placement[1], mass[1], com[1], inertia[1], armature[1], gravity[1],
+                q_c[k], qd_c[k], acc, fws, M, L, qdd_n[k],
+            )
+            for i in range(nj):
+                qd_n[k, i] = qd_c[k, i] + qdd_n[k, i] * dt
+                q_n[k, i] = q_c[k, i] + qd_n[k, i] * dt
+            chain._jacobian(kind, axis, placement[1], ee_offset[1], q_n[k], fws[0], fws[1], fws[3], fws[2], J_new[k])
+        # 4. sensors, payload, proxies
+        k_now = kick if tick < kick_until else zero_kick
+        ee, w_new, sat, T_c, V_c, prox = stage_outputs(
+            q_n, qd_n, J_new, T_bs, handle, G_p, limits, w_c, active, dt1, dt2, t4, alpha, scale,
+            wrench_to_lc, k_now, T_c, V_c, T_lcp, payload[0], payload[1], payload[2], payload[3], dt,
+        )
+        w_prev, w_c = w_c, w_new
+        hist, new_hist = new_hist, hist
+        q_c, q_n = q_n, q_c
+        qd_c, qd_n = qd_n, qd_c
+        qdd_c, qdd_n = qdd_n, qdd_c
+        cur_c, cur_n = cur_n, cur_c
+    return T_c, V_c, w_c, w_prev, sat, prox, ee, handle.copy(), q_c, qd_c, qdd_c, cur_c, hist, ik

@@ -21,11 +21,12 @@ measured one from the inputs and its end effector is the proxy itself.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
 from cocarry.server import kernels
+from cocarry.server.chain import ChainArrays
 from cocarry.server.config import SessionConfig
 from cocarry.server.robot import Kinematics, RobotDynamics, controller_gains, inverse_system_voltages, plant_steps
 from cocarry.server.spatial import (
@@ -50,6 +51,27 @@ class StepInputs:
     handle_active: np.ndarray  # (N,) bool: False → trainee released, zero wrench
     measured_wrench: np.ndarray  # (N, 6) for real-robot trainees, at and in the proxy frame
     kick_wrench: np.ndarray  # (6,) disturbance at the payload CoM, in the payload frame
+
+
+@dataclass(frozen=True)
+class HandleCommands:
+    """How every handle moves over a run of ticks (for :meth:`SessionModel.advance`).
+
+    An active trainee's handle at tick t is ``anchor · raw`` with the raw pose extrapolated
+    ``h = min((t − since_tick)·dt, max_extrapolation_s)`` along ``velocity`` (station frame)
+    and ``omega`` (body frame of the raw pose); an inactive one holds nothing (its handle is
+    its own proxy, zero wrench). ``kick`` acts on the payload while t < ``kick_until``.
+    """
+
+    active: np.ndarray  # (N,) bool
+    anchor: np.ndarray  # (N, 4, 4)
+    raw_T: np.ndarray  # (N, 4, 4)
+    velocity: np.ndarray  # (N, 3) m/s
+    omega: np.ndarray  # (N, 3) rad/s
+    since_tick: np.ndarray  # (N,) int64: tick of the raw pose
+    max_extrapolation_s: float
+    kick: np.ndarray  # (6,) at the payload CoM, in the payload frame
+    kick_until: int
 
 
 @dataclass(frozen=True)
@@ -253,19 +275,14 @@ class SessionModel:
         self.gains = controller_gains(cfg.robot)
         m = self.true_robot.motor
         self.current_decay = np.exp(-m.Ra * cfg.dt / m.La)  # exact armature-current decay over one step
-        # Scratch for Pinocchio's per-robot results in the fused step (like Pinocchio's own Data,
-        # it makes a model unfit for two threads at once; each session has its own model).
-        n = self.n
-        self._scratch = (
-            (np.empty((n, 6)),)
-            + tuple(np.empty((n, 6, 6)) for _ in range(5))
-            + (np.empty((5, n, 6)), np.empty((n, 6)), np.zeros(n, dtype=np.int64))
-        )
+        self._identities = np.tile(np.eye(4), (self.n, 1, 1))  # anchors of handles given directly
         # Robot bases: placed so the home configuration q = 0 holds the initial proxy (T_Ep = I).
         T_blc0 = cfg.payload.initial_pose.matrix()
         T_E_home = self.kin.forward(np.zeros(6))
         self.T_bs = np.array([T_blc0 @ T @ TransInv(T_E_home) for T in self.T_lcp])
         self.T_sb = np.array([TransInv(T) for T in self.T_bs])
+        if self.fused:
+            self._fused_constants = self._pack_fused_constants()
         global _fused_warm
         if self.fused and not _fused_warm:
             # numba compiles per call signature: one throw-away step here, so a server's first
@@ -399,57 +416,58 @@ class SessionModel:
             ik_singular=ik_singular,
         )
 
-    def _step_fused(self, state: PhysicsState, inputs: StepInputs) -> PhysicsState:
-        """:meth:`step` for the common session (every trainee virtual, spherical wrists, inertial
-        station frame): the same math in three compiled stages around Pinocchio's passes.
-        ``tests/test_physics.py`` holds it equal to the general path."""
-        dt, n = self.dt, self.n
-        tau, dq, dv, M, J, Jd, refs, torque, singular = self._scratch  # consumed within this step
-        q_ref_hist = np.empty((n, 3, 6))
-        if kernels.stage_references(
-            self.T_sb, state.proxy_T, state.q_ref_hist, state.wrench, state.wrench_prev, self.kin.min_cos, dt,
-            refs, q_ref_hist, singular,
-        ):
-            ik_singular = state.ik_singular + singular
-        else:
-            ik_singular = state.ik_singular
+    def _pack_fused_constants(self) -> tuple:
+        """The arguments of :func:`kernels.session_ticks` that never change: both robots' chains
+        (read from their Pinocchio models), motors, gains, bases, sensors and payload."""
         est, true = self.est_robot, self.true_robot
-        q, qd, qdd = state.q, state.qd, state.qdd
-        est.dynamics_terms(q, qd, qdd, tau, dq, dv, M, J, Jd)
-        g, me, mt = self.gains, est.motor, true.motor
-        current = np.empty((n, 6))
-        kernels.stage_motors(
-            tau, dq, dv, M, J, Jd, q, qd, qdd, refs, state.wrench,
-            g.kp, g.kd, g.ka, est.damping, me.La, me.Ra, me.torque_per_amp, me.back_emf,
-            state.current, self.current_decay, mt.back_emf, mt.Ra, mt.torque_per_amp, true.damping, current, torque,
+        chains = [ChainArrays.from_pinocchio(r.model, "ee") for r in (est, true)]
+        stacked = tuple(np.ascontiguousarray(np.stack([getattr(c, f) for c in chains])) for f in ("placement", "mass", "com", "inertia", "armature", "ee_offset", "gravity"))
+        motor = np.array([
+            [est.damping, est.motor.La, est.motor.Ra, est.motor.torque_per_amp, est.motor.back_emf, np.zeros(6)],
+            [true.damping, true.motor.La, true.motor.Ra, true.motor.torque_per_amp, true.motor.back_emf, self.current_decay],
+        ])
+        g, s = self.gains, self.sensors
+        return (
+            chains[0].kind, chains[0].axis, *stacked, motor, np.array([g.kp, g.kd, g.ka]), self.T_sb, self.T_bs,
+            self.kin.min_cos, s.G_p, s.limits, s.dt1, s.dt2, s.t4, s.alpha, s.scale, self.wrench_to_lc, self.T_lcp,
+            np.array([self.payload.mass, *self.payload.principal_inertia]),
         )
-        q_new, qd_new, qdd_new, J_new = true.step_joints(q, qd, torque, dt)
-        s = self.sensors
-        handle_T = np.array(inputs.handle_T, dtype=float)
-        ee_T, wrench, saturated, T_new, V_new, proxy_T = kernels.stage_outputs(
-            q_new, qd_new, J_new, self.T_bs, handle_T, s.G_p, s.limits, state.wrench,
-            np.asarray(inputs.handle_active, dtype=bool), s.dt1, s.dt2, s.t4, s.alpha, s.scale,
-            self.wrench_to_lc, np.asarray(inputs.kick_wrench, dtype=float), state.payload_T, state.payload_V,
-            self.T_lcp, self.payload.mass, *self.payload.principal_inertia, dt,
-        )
+
+    def advance(self, state: PhysicsState, commands: HandleCommands, n_ticks: int) -> PhysicsState:
+        """``n_ticks`` steps with handles moving as ``commands`` say, in one compiled call.
+
+        Only for the common session (``self.fused``: every trainee virtual, spherical wrists,
+        inertial frame); equal to ``n_ticks`` calls of :meth:`step` with the same handle poses.
+        Pure, like :meth:`step`.
+        """
+        if not self.fused:
+            raise ValueError("advance() runs the common session only (all virtual, spherical wrists, inertial frame); use step()")
+        c = commands
+        out = kernels.session_ticks(
+            int(n_ticks), state.tick, self.dt, *self._fused_constants,
+            c.active, c.anchor, c.raw_T, c.velocity, c.omega, c.since_tick, float(c.max_extrapolation_s), c.kick, int(c.kick_until),
+            state.payload_T, state.payload_V, state.wrench, state.wrench_prev, state.proxy_T, state.q, state.qd, state.qdd,
+            state.current, state.q_ref_hist, state.ik_singular,
+        )  # fmt: skip
+        T, V, wrench, wrench_prev, saturated, proxy_T, ee_T, handle_T, q, qd, qdd, current, hist, ik = out
+        tick = state.tick + int(n_ticks)
         return PhysicsState(
-            tick=state.tick + 1,
-            time=(state.tick + 1) * dt,
-            payload_T=T_new,
-            payload_V=V_new,
-            wrench=wrench,
-            wrench_prev=state.wrench,
-            saturated=saturated,
-            proxy_T=proxy_T,
-            ee_T=ee_T,
-            handle_T=handle_T,
-            q=q_new,
-            qd=qd_new,
-            qdd=qdd_new,
-            current=current,
-            q_ref_hist=q_ref_hist,
-            ik_singular=ik_singular,
+            tick=tick, time=tick * self.dt, payload_T=T, payload_V=V, wrench=wrench, wrench_prev=wrench_prev,
+            saturated=saturated, proxy_T=proxy_T, ee_T=ee_T, handle_T=handle_T, q=q, qd=qd, qdd=qdd, current=current,
+            q_ref_hist=hist, ik_singular=ik,
         )
+
+    def _step_fused(self, state: PhysicsState, inputs: StepInputs) -> PhysicsState:
+        """:meth:`step` of the common session: one tick of :meth:`advance` holding the given handles."""
+        n = self.n
+        handle_T = np.array(inputs.handle_T, dtype=float)
+        commands = HandleCommands(
+            active=np.asarray(inputs.handle_active, dtype=bool), anchor=self._identities, raw_T=handle_T,
+            velocity=np.zeros((n, 3)), omega=np.zeros((n, 3)), since_tick=np.full(n, state.tick, dtype=np.int64),
+            max_extrapolation_s=0.0, kick=np.asarray(inputs.kick_wrench, dtype=float), kick_until=state.tick + 1,
+        )
+        new = self.advance(state, commands, 1)
+        return replace(new, handle_T=handle_T)  # an inactive trainee's handle as given, as in the general step
 
     # ---- derived quantities ------------------------------------------------------
     def team_wrench(self, state: PhysicsState) -> np.ndarray:
@@ -486,4 +504,4 @@ def warm_up() -> None:
     SessionModel(default_config(2))
 
 
-__all__ = ["PayloadDynamics", "PhysicsState", "SessionModel", "StepInputs", "VirtualForceSensors"]
+__all__ = ["HandleCommands", "PayloadDynamics", "PhysicsState", "SessionModel", "StepInputs", "VirtualForceSensors"]

@@ -7,7 +7,7 @@ import importlib
 
 import pytest
 
-MODULES = ["cocarry.server.spatial", "cocarry.server.robot", "cocarry.server.physics", "cocarry.server.config"]
+MODULES = ["cocarry.server.spatial", "cocarry.server.chain", "cocarry.server.robot", "cocarry.server.physics", "cocarry.server.config"]
 
 
 @pytest.mark.parametrize("name", MODULES)
