@@ -34,9 +34,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import math
+
 import numpy as np
 import pinocchio as pin
-from numba import njit
+from numba import njit, types
+from numba.extending import overload
 
 PRISMATIC, REVOLUTE = 0, 1
 COMPLEX_STEP = 1e-40
@@ -109,6 +112,28 @@ class ChainArrays:
         return (self.kind, self.axis, self.placement, self.mass, self.com, self.inertia, self.armature, self.ee_offset, self.gravity)
 
 
+def _cos_sin(x):  # noqa: ANN001, ANN202
+    """(cos x, sin x); compiled through the overload below."""
+    raise NotImplementedError
+
+
+@overload(_cos_sin, jit_options={"cache": True})
+def _cos_sin_impl(x):  # noqa: ANN001, ANN202
+    if isinstance(x, types.Complex):
+        # x = a + iε b with ε b far below rounding: cos x = cos a − i ε b sin a, sin x = sin a + i ε b cos a
+        # (cosh and sinh of ε b are exactly 1 and ε b in floating point), without complex libm calls.
+        def complex_step(x):  # noqa: ANN001, ANN202
+            c, s = math.cos(x.real), math.sin(x.real)
+            return complex(c, -s * x.imag), complex(s, c * x.imag)
+
+        return complex_step
+
+    def real(x):  # noqa: ANN001, ANN202
+        return math.cos(x), math.sin(x)
+
+    return real
+
+
 # ---- small 3-vector algebra, any dtype ------------------------------------------------------
 
 
@@ -132,7 +157,7 @@ def _kinematics(kind, axis, placement, q, R, p):  # noqa: ANN001, ANN202
             R[i, 0, 0] = R[i, 1, 1] = R[i, 2, 2] = 1.0
             p[i, k] += q[i]
             continue
-        c, s = np.cos(q[i]), np.sin(q[i])
+        c, s = _cos_sin(q[i])
         a, b = (k + 1) % 3, (k + 2) % 3  # the plane the joint turns
         R[i, k, k] = 1.0
         R[i, a, a] = c
@@ -171,11 +196,18 @@ def _rnea(kind, axis, placement, mass, com, inertia, armature, gravity, q, qd, q
         # child = X · parent: ω_c = Rᵀω, v_c = Rᵀ(v + ω × p); the same for accelerations
         _cross(w, p[i], t1)
         _cross(al, p[i], t2)
-        for r in range(3):
-            vc[r] = R[i, 0, r] * (v[0] + t1[0]) + R[i, 1, r] * (v[1] + t1[1]) + R[i, 2, r] * (v[2] + t1[2])
-            wc[r] = R[i, 0, r] * w[0] + R[i, 1, r] * w[1] + R[i, 2, r] * w[2]
-            ac[r] = R[i, 0, r] * (a[0] + t2[0]) + R[i, 1, r] * (a[1] + t2[1]) + R[i, 2, r] * (a[2] + t2[2])
-            alc[r] = R[i, 0, r] * al[0] + R[i, 1, r] * al[1] + R[i, 2, r] * al[2]
+        if kind[i] == PRISMATIC:  # R = I
+            for r in range(3):
+                vc[r] = v[r] + t1[r]
+                wc[r] = w[r]
+                ac[r] = a[r] + t2[r]
+                alc[r] = al[r]
+        else:
+            for r in range(3):
+                vc[r] = R[i, 0, r] * (v[0] + t1[0]) + R[i, 1, r] * (v[1] + t1[1]) + R[i, 2, r] * (v[2] + t1[2])
+                wc[r] = R[i, 0, r] * w[0] + R[i, 1, r] * w[1] + R[i, 2, r] * w[2]
+                ac[r] = R[i, 0, r] * (a[0] + t2[0]) + R[i, 1, r] * (a[1] + t2[1]) + R[i, 2, r] * (a[2] + t2[2])
+                alc[r] = R[i, 0, r] * al[0] + R[i, 1, r] * al[1] + R[i, 2, r] * al[2]
         k = axis[i]
         # + S q̇, and a += S q̈ + v × S q̇ (the motion cross product with the joint velocity)
         if kind[i] == PRISMATIC:
@@ -222,6 +254,12 @@ def _rnea(kind, axis, placement, mass, com, inertia, armature, gravity, q, qd, q
         k = axis[i]
         tau[i] = (f_lin[i, k] if kind[i] == PRISMATIC else f_ang[i, k]) + armature[i] * qdd[i]
         if i > 0:  # parent += Xᵀ f: f_p = R f, τ_p = R τ + p × (R f)
+            if kind[i] == PRISMATIC:
+                _cross(p[i], f_lin[i], t2)
+                for r in range(3):
+                    f_lin[i - 1, r] += f_lin[i, r]
+                    f_ang[i - 1, r] += t2[r] + f_ang[i, r]
+                continue
             for r in range(3):
                 t1[r] = R[i, r, 0] * f_lin[i, 0] + R[i, r, 1] * f_lin[i, 1] + R[i, r, 2] * f_lin[i, 2]
             _cross(p[i], t1, t2)
@@ -253,17 +291,21 @@ def _crba(kind, axis, mass, com, inertia, armature, R, p, ws, Ic, M):  # noqa: A
             Ic[i, r, r] += m * cc
     for i in range(n - 1, 0, -1):
         m = ms[i]
+        prismatic = kind[i] == PRISMATIC  # R = I
         for r in range(3):
-            rh[r] = R[i, r, 0] * ch[i, 0] + R[i, r, 1] * ch[i, 1] + R[i, r, 2] * ch[i, 2]
+            rh[r] = ch[i, r] if prismatic else R[i, r, 0] * ch[i, 0] + R[i, r, 1] * ch[i, 1] + R[i, r, 2] * ch[i, 2]
         pr = p[i, 0] * rh[0] + p[i, 1] * rh[1] + p[i, 2] * rh[2]
         pp = p[i, 0] * p[i, 0] + p[i, 1] * p[i, 1] + p[i, 2] * p[i, 2]
         ms[i - 1] += m
         for r in range(3):
             ch[i - 1, r] += rh[r] + m * p[i, r]
             for c in range(3):
-                rir = 0.0
-                for s in range(3):
-                    rir += R[i, r, s] * (Ic[i, s, 0] * R[i, c, 0] + Ic[i, s, 1] * R[i, c, 1] + Ic[i, s, 2] * R[i, c, 2])
+                if prismatic:
+                    rir = Ic[i, r, c]
+                else:
+                    rir = 0.0
+                    for s in range(3):
+                        rir += R[i, r, s] * (Ic[i, s, 0] * R[i, c, 0] + Ic[i, s, 1] * R[i, c, 1] + Ic[i, s, 2] * R[i, c, 2])
                 Ic[i - 1, r, c] += rir - rh[r] * p[i, c] - p[i, r] * rh[c] - m * p[i, r] * p[i, c]
             Ic[i - 1, r, r] += 2.0 * pr + m * pp
     for i in range(n):
