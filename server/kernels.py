@@ -542,27 +542,107 @@ def handle_commands(
         out[k] = matmul4(anchor[k], T)
 
 
+@njit(cache=True)
+def unpack_constants(cf: np.ndarray, n: int, nj: int):  # noqa: ANN201
+    """Views of the flat constants of :func:`session_ticks`, in the order
+    ``SessionModel._pack_fused_constants`` writes them: the chains' placement (2, nj, 3), mass (2, nj),
+    com (2, nj, 3), inertia (2, nj, 3, 3), armature (2, nj), ee_offset (2, 3), gravity (2, 3)
+    ([0] estimated, [1] true); motor (2, 6, nj), gains (3, nj), T_sb, T_bs (n, 4, 4), G_p (n, 6, 6),
+    limits (n, 6), wrench_to_lc (n, 6, 6), T_lcp (n, 4, 4), payload (4,) = (mass, Ix, Iy, Iz),
+    then the scalars (6,) = (min_cos, dt1, dt2, t4, alpha, scale)."""
+    o = 0
+    placement = cf[o : o + 6 * nj].reshape((2, nj, 3))
+    o += 6 * nj
+    mass = cf[o : o + 2 * nj].reshape((2, nj))
+    o += 2 * nj
+    com = cf[o : o + 6 * nj].reshape((2, nj, 3))
+    o += 6 * nj
+    inertia = cf[o : o + 18 * nj].reshape((2, nj, 3, 3))
+    o += 18 * nj
+    armature = cf[o : o + 2 * nj].reshape((2, nj))
+    o += 2 * nj
+    ee_offset = cf[o : o + 6].reshape((2, 3))
+    o += 6
+    gravity = cf[o : o + 6].reshape((2, 3))
+    o += 6
+    motor = cf[o : o + 12 * nj].reshape((2, 6, nj))
+    o += 12 * nj
+    gains = cf[o : o + 3 * nj].reshape((3, nj))
+    o += 3 * nj
+    T_sb = cf[o : o + 16 * n].reshape((n, 4, 4))
+    o += 16 * n
+    T_bs = cf[o : o + 16 * n].reshape((n, 4, 4))
+    o += 16 * n
+    G_p = cf[o : o + 36 * n].reshape((n, 6, 6))
+    o += 36 * n
+    limits = cf[o : o + 6 * n].reshape((n, 6))
+    o += 6 * n
+    wrench_to_lc = cf[o : o + 36 * n].reshape((n, 6, 6))
+    o += 36 * n
+    T_lcp = cf[o : o + 16 * n].reshape((n, 4, 4))
+    o += 16 * n
+    payload = cf[o : o + 4]
+    o += 4
+    scalars = cf[o : o + 6]
+    return (placement, mass, com, inertia, armature, ee_offset, gravity, motor, gains, T_sb, T_bs, G_p, limits,
+            wrench_to_lc, T_lcp, payload, scalars)  # fmt: skip
+
+
+STATE_FIELDS = (
+    ("payload_T", (4, 4)), ("payload_V", (6,)), ("wrench", (-1, 6)), ("wrench_prev", (-1, 6)), ("saturated", (-1, 6)),
+    ("proxy_T", (-1, 4, 4)), ("ee_T", (-1, 4, 4)), ("handle_T", (-1, 4, 4)), ("q", (-1, 6)), ("qd", (-1, 6)),
+    ("qdd", (-1, 6)), ("current", (-1, 6)), ("q_ref_hist", (-1, 3, 6)), ("ik_singular", (-1,)),
+)  # fmt: skip
+"""The flat state of :func:`session_ticks`: these PhysicsState fields in this order, -1 = trainees
+(booleans and counts stored as float64)."""
+
+
+@njit(cache=True)
+def unpack_state(s: np.ndarray, n: int):  # noqa: ANN201
+    """Views of a flat state in the :data:`STATE_FIELDS` order (payload_T, payload_V, wrench,
+    wrench_prev, saturated, proxy_T, ee_T, handle_T, q, qd, qdd, current, q_ref_hist, ik_singular)."""
+    o = 0
+    T = s[o : o + 16].reshape((4, 4))
+    o += 16
+    V = s[o : o + 6]
+    o += 6
+    m6, m16 = 6 * n, 16 * n
+    w, wp, sat = s[o : o + m6].reshape((n, 6)), s[o + m6 : o + 2 * m6].reshape((n, 6)), s[o + 2 * m6 : o + 3 * m6].reshape((n, 6))
+    o += 3 * m6
+    prox, ee, handle = (s[o : o + m16].reshape((n, 4, 4)), s[o + m16 : o + 2 * m16].reshape((n, 4, 4)),
+                        s[o + 2 * m16 : o + 3 * m16].reshape((n, 4, 4)))  # fmt: skip
+    o += 3 * m16
+    q, qd = s[o : o + m6].reshape((n, 6)), s[o + m6 : o + 2 * m6].reshape((n, 6))
+    qdd, cur = s[o + 2 * m6 : o + 3 * m6].reshape((n, 6)), s[o + 3 * m6 : o + 4 * m6].reshape((n, 6))
+    o += 4 * m6
+    hist = s[o : o + 18 * n].reshape((n, 3, 6))
+    o += 18 * n
+    ik = s[o : o + n]
+    return T, V, w, wp, sat, prox, ee, handle, q, qd, qdd, cur, hist, ik
+
+
 @njit(cache=True, nogil=True)  # nogil: the server's Zenoh callbacks run while the physics computes
 def session_ticks(
-    n_ticks, tick0, dt,
-    kind, axis, placement, mass, com, inertia, armature, ee_offset, gravity,  # chains, [0] estimated, [1] true
-    motor, gains, T_sb, T_bs, min_cos,
-    G_p, limits, dt1, dt2, t4, alpha, scale, wrench_to_lc, T_lcp, payload,
+    n_ticks, tick0, dt, cf, kind, axis,
     active, anchor, raw_T, velocity, omega, since_tick, max_h, kick, kick_until,
-    payload_T, payload_V, wrench, wrench_prev, proxy_T, q, qd, qdd, current, q_ref_hist, ik_singular,
+    s_in, s_out, trace_wrench, trace_saturated,
 ):  # noqa: ANN001, ANN201
     """``n_ticks`` steps of :meth:`cocarry.server.physics.SessionModel.step` for the common session
     (every trainee virtual, spherical wrists, inertial frame), the robots' dynamics by
     :mod:`cocarry.server.chain` — one compiled call, no allocation per robot pass.
 
-    ``motor[s]`` rows (s = 0 estimated, 1 true): damping, La, Ra, i·Cm, Ce·i, current decay;
-    ``gains`` rows kp, kd, ka; ``payload`` = (mass, Ix, Iy, Iz). The state arrays are read,
-    never written; returns the state after the last tick (payload T, V, wrench, previous wrench,
-    saturation, proxies, end effectors, handles, q, q̇, q̈, currents, reference history,
-    singular-IK counts).
+    ``cf``: the constants (:func:`unpack_constants`); ``motor[s]`` rows (s = 0 estimated,
+    1 true): damping, La, Ra, i·Cm, Ce·i, current decay; ``gains`` rows kp, kd, ka. ``s_in`` is
+    the flat state (:func:`unpack_state`), read only; the state after the last tick goes to
+    ``s_out``, and each tick's wrenches and saturation flags to ``trace_*[t]``.
     """
-    n = q.shape[0]
-    nj = q.shape[1]
+    n = active.shape[0]
+    nj = kind.shape[0]
+    (placement, mass, com, inertia, armature, ee_offset, gravity, motor, gains, T_sb, T_bs, G_p, limits,
+     wrench_to_lc, T_lcp, payload, scalars) = unpack_constants(cf, n, nj)  # fmt: skip
+    min_cos, dt1, dt2, t4, alpha, scale = scalars[0], scalars[1], scalars[2], scalars[3], scalars[4], scalars[5] != 0.0
+    (payload_T, payload_V, wrench, wrench_prev, _sat, proxy_T, _ee, _handle, q, qd, qdd, current, q_ref_hist,
+     ik_singular) = unpack_state(s_in, n)  # fmt: skip
     fws = chain.Workspace(nj, np.float64)
     cws = chain.Workspace(nj, np.complex128)
     Jc = np.empty((6, nj), np.complex128)
@@ -637,9 +717,26 @@ def session_ticks(
             wrench_to_lc, k_now, T_c, V_c, T_lcp, payload[0], payload[1], payload[2], payload[3], dt,
         )
         w_prev, w_c = w_c, w_new
+        trace_wrench[t] = w_new
+        trace_saturated[t] = sat
         hist, new_hist = new_hist, hist
         q_c, q_n = q_n, q_c
         qd_c, qd_n = qd_n, qd_c
         qdd_c, qdd_n = qdd_n, qdd_c
         cur_c, cur_n = cur_n, cur_c
-    return T_c, V_c, w_c, w_prev, sat, prox, ee, handle.copy(), q_c, qd_c, qdd_c, cur_c, hist, ik
+    (o_T, o_V, o_w, o_wp, o_sat, o_prox, o_ee, o_handle, o_q, o_qd, o_qdd, o_cur, o_hist,
+     o_ik) = unpack_state(s_out, n)  # fmt: skip
+    o_T[:] = T_c
+    o_V[:] = V_c
+    o_w[:] = w_c
+    o_wp[:] = w_prev
+    o_sat[:] = sat
+    o_prox[:] = prox
+    o_ee[:] = ee
+    o_handle[:] = handle
+    o_q[:] = q_c
+    o_qd[:] = qd_c
+    o_qdd[:] = qdd_c
+    o_cur[:] = cur_c
+    o_hist[:] = hist
+    o_ik[:] = ik

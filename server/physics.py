@@ -283,6 +283,14 @@ class SessionModel:
         self.T_sb = np.array([TransInv(T) for T in self.T_bs])
         if self.fused:
             self._fused_constants = self._pack_fused_constants()
+            self._flat_layout: list[tuple[str, int, int, tuple[int, ...]]] = []  # (field, start, stop, shape)
+            start = 0
+            for name, shape in kernels.STATE_FIELDS:
+                shape = tuple(self.n if d == -1 else d for d in shape)
+                stop = start + int(np.prod(shape))
+                self._flat_layout.append((name, start, stop, shape))
+                start = stop
+            self._flat_size = start
         global _fused_warm
         if self.fused and not _fused_warm:
             # numba compiles per call signature: one throw-away step here, so a server's first
@@ -416,22 +424,58 @@ class SessionModel:
             ik_singular=ik_singular,
         )
 
-    def _pack_fused_constants(self) -> tuple:
-        """The arguments of :func:`kernels.session_ticks` that never change: both robots' chains
-        (read from their Pinocchio models), motors, gains, bases, sensors and payload."""
+    def _pack_fused_constants(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(flat float constants in :func:`kernels.unpack_constants` order, joint kinds, joint axes)
+        of :func:`kernels.session_ticks`: both robots' chains (read from their Pinocchio models),
+        motors, gains, bases, sensors and payload. One array, so a call unpacks one argument."""
         est, true = self.est_robot, self.true_robot
         chains = [ChainArrays.from_pinocchio(r.model, "ee") for r in (est, true)]
-        stacked = tuple(np.ascontiguousarray(np.stack([getattr(c, f) for c in chains])) for f in ("placement", "mass", "com", "inertia", "armature", "ee_offset", "gravity"))
         motor = np.array([
             [est.damping, est.motor.La, est.motor.Ra, est.motor.torque_per_amp, est.motor.back_emf, np.zeros(6)],
             [true.damping, true.motor.La, true.motor.Ra, true.motor.torque_per_amp, true.motor.back_emf, self.current_decay],
-        ])
+        ])  # fmt: skip
         g, s = self.gains, self.sensors
-        return (
-            chains[0].kind, chains[0].axis, *stacked, motor, np.array([g.kp, g.kd, g.ka]), self.T_sb, self.T_bs,
-            self.kin.min_cos, s.G_p, s.limits, s.dt1, s.dt2, s.t4, s.alpha, s.scale, self.wrench_to_lc, self.T_lcp,
-            np.array([self.payload.mass, *self.payload.principal_inertia]),
-        )
+        parts = [np.stack([getattr(c, f) for c in chains]) for f in ("placement", "mass", "com", "inertia", "armature", "ee_offset", "gravity")]
+        parts += [motor, np.array([g.kp, g.kd, g.ka]), self.T_sb, self.T_bs, s.G_p, s.limits, self.wrench_to_lc, self.T_lcp]
+        parts += [np.array([self.payload.mass, *self.payload.principal_inertia]),
+                  np.array([self.kin.min_cos, s.dt1, s.dt2, s.t4, s.alpha, float(s.scale)])]  # fmt: skip
+        cf = np.concatenate([np.asarray(p, dtype=float).ravel() for p in parts])
+        return cf, chains[0].kind, chains[0].axis
+
+    # ---- the flat state of the compiled step -------------------------------------------
+    def flatten(self, state: PhysicsState) -> np.ndarray:
+        """The state as one float64 vector in :data:`kernels.STATE_FIELDS` order (tick and time apart)."""
+        flat = np.empty(self._flat_size)
+        for name, start, stop, shape in self._flat_layout:
+            flat[start:stop].reshape(shape)[...] = getattr(state, name)
+        return flat
+
+    def unflatten(self, flat: np.ndarray, tick: int) -> PhysicsState:
+        """The PhysicsState of a flat state at ``tick`` (views of ``flat``; flags and counts as bool/int)."""
+        values = {name: flat[start:stop].reshape(shape) for name, start, stop, shape in self._flat_layout}
+        values["saturated"] = values["saturated"] != 0.0
+        values["ik_singular"] = values["ik_singular"].astype(np.int64)
+        return PhysicsState(tick=tick, time=tick * self.dt, **values)
+
+    def advance_flat(
+        self, flat: np.ndarray, tick: int, commands: HandleCommands, n_ticks: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`advance` on a flat state (:meth:`flatten`) from ``tick``: (the flat state after
+        ``n_ticks``, each tick's wrenches (n_ticks, N, 6), each tick's saturation flags). The
+        server's session core runs on this, materialising a PhysicsState only when it needs one."""
+        if not self.fused:
+            raise ValueError("advance() runs the common session only (all virtual, spherical wrists, inertial frame); use step()")
+        c = commands
+        out = np.empty_like(flat)
+        wrenches = np.empty((n_ticks, self.n, 6))
+        saturated = np.empty((n_ticks, self.n, 6), dtype=bool)
+        cf, kind, axis = self._fused_constants
+        kernels.session_ticks(
+            int(n_ticks), int(tick), self.dt, cf, kind, axis,
+            c.active, c.anchor, c.raw_T, c.velocity, c.omega, c.since_tick, float(c.max_extrapolation_s), c.kick, int(c.kick_until),
+            flat, out, wrenches, saturated,
+        )  # fmt: skip
+        return out, wrenches, saturated
 
     def advance(self, state: PhysicsState, commands: HandleCommands, n_ticks: int) -> PhysicsState:
         """``n_ticks`` steps with handles moving as ``commands`` say, in one compiled call.
@@ -440,22 +484,8 @@ class SessionModel:
         inertial frame); equal to ``n_ticks`` calls of :meth:`step` with the same handle poses.
         Pure, like :meth:`step`.
         """
-        if not self.fused:
-            raise ValueError("advance() runs the common session only (all virtual, spherical wrists, inertial frame); use step()")
-        c = commands
-        out = kernels.session_ticks(
-            int(n_ticks), state.tick, self.dt, *self._fused_constants,
-            c.active, c.anchor, c.raw_T, c.velocity, c.omega, c.since_tick, float(c.max_extrapolation_s), c.kick, int(c.kick_until),
-            state.payload_T, state.payload_V, state.wrench, state.wrench_prev, state.proxy_T, state.q, state.qd, state.qdd,
-            state.current, state.q_ref_hist, state.ik_singular,
-        )  # fmt: skip
-        T, V, wrench, wrench_prev, saturated, proxy_T, ee_T, handle_T, q, qd, qdd, current, hist, ik = out
-        tick = state.tick + int(n_ticks)
-        return PhysicsState(
-            tick=tick, time=tick * self.dt, payload_T=T, payload_V=V, wrench=wrench, wrench_prev=wrench_prev,
-            saturated=saturated, proxy_T=proxy_T, ee_T=ee_T, handle_T=handle_T, q=q, qd=qd, qdd=qdd, current=current,
-            q_ref_hist=hist, ik_singular=ik,
-        )
+        flat, _, _ = self.advance_flat(self.flatten(state), state.tick, commands, n_ticks)
+        return self.unflatten(flat, state.tick + int(n_ticks))
 
     def _step_fused(self, state: PhysicsState, inputs: StepInputs) -> PhysicsState:
         """:meth:`step` of the common session: one tick of :meth:`advance` holding the given handles."""
