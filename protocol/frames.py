@@ -32,6 +32,7 @@ Example:
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -218,7 +219,8 @@ def msg_to_wrench(m: pb.Wrench) -> FloatArray:
     >>> msg_to_wrench(wrench_to_msg([1, 2, 3, 4, 5, 6])).tolist()
     [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]
     """
-    return np.concatenate([msg_to_vec3(m.force), msg_to_vec3(m.torque)])
+    f, t = m.force, m.torque
+    return np.array([f.x, f.y, f.z, t.x, t.y, t.z], dtype=np.float64)
 
 
 def twist_to_msg(v6: ArrayLike) -> pb.Twist:
@@ -237,7 +239,112 @@ def msg_to_twist(m: pb.Twist) -> FloatArray:
     >>> msg_to_twist(twist_to_msg([1, 0, 0, 0, 0, 2])).tolist()
     [1.0, 0.0, 0.0, 0.0, 0.0, 2.0]
     """
-    return np.concatenate([msg_to_vec3(m.linear), msg_to_vec3(m.angular)])
+    v, w = m.linear, m.angular
+    return np.array([v.x, v.y, v.z, w.x, w.y, w.z], dtype=np.float64)
+
+
+# --- unchecked conversions for the server's own arrays -------------------------
+# The server turns its own float64 arrays into thousands of messages a second,
+# where the checks and numpy-scalar arithmetic of the functions above cost more
+# than the conversion. These trust their argument (a float64 numpy array of the
+# stated shape), write straight into a message field (no copy of a temporary
+# message) and give bit for bit what the checked functions give:
+# tests/test_frames.py holds them equal on random and degenerate inputs.
+
+
+def _quaternion_of_rows(r0: list[float], r1: list[float], r2: list[float]) -> tuple[float, float, float, float]:
+    """:func:`matrix_to_quaternion` on the rows of a rotation matrix, in Python floats.
+
+    Same operations in the same order; the norm is taken with the same
+    ``ndarray.dot`` as ``np.linalg.norm`` (BLAS may fuse its multiply-adds, so
+    a plain Python sum would differ in the last bit). Anything non-finite or
+    degenerate goes to :func:`matrix_to_quaternion` itself.
+    """
+    m00, m01, m02 = r0[0], r0[1], r0[2]
+    m10, m11, m12 = r1[0], r1[1], r1[2]
+    m20, m21, m22 = r2[0], r2[1], r2[2]
+    trace = m00 + m11 + m22
+    # np.argmax((trace, m00, m11, m22)): the first largest candidate
+    if trace >= m00 and trace >= m11 and trace >= m22:
+        s = 2.0 * math.sqrt(max(1.0 + trace, 0.0))
+        q = (0.25 * s, (m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s) if s > 0.0 else None
+    elif m00 >= m11 and m00 >= m22:
+        s = 2.0 * math.sqrt(max(1.0 + m00 - m11 - m22, 0.0))
+        q = ((m21 - m12) / s, 0.25 * s, (m01 + m10) / s, (m02 + m20) / s) if s > 0.0 else None
+    elif m11 >= m22:
+        s = 2.0 * math.sqrt(max(1.0 + m11 - m00 - m22, 0.0))
+        q = ((m02 - m20) / s, (m01 + m10) / s, 0.25 * s, (m12 + m21) / s) if s > 0.0 else None
+    else:
+        s = 2.0 * math.sqrt(max(1.0 + m22 - m00 - m11, 0.0))
+        q = ((m10 - m01) / s, (m02 + m20) / s, (m12 + m21) / s, 0.25 * s) if s > 0.0 else None
+    if q is not None:
+        a = np.array(q)
+        squared_norm = float(a.dot(a))
+        if 0.0 < squared_norm < math.inf:  # also false for NaN
+            norm = math.sqrt(squared_norm)
+            w, x, y, z = q[0] / norm, q[1] / norm, q[2] / norm, q[3] / norm
+            if w < 0.0:
+                w, x, y, z = -w, -x, -y, -z
+            return w + 0.0, x + 0.0, y + 0.0, z + 0.0
+    w, x, y, z = matrix_to_quaternion(np.array([r0[:3], r1[:3], r2[:3]])).tolist()
+    return w, x, y, z
+
+
+def fill_pose_unchecked(target: pb.Pose, T: FloatArray) -> None:
+    """Write the 4x4 float64 transform ``T`` into ``target``: the :func:`matrix_to_pose` values.
+
+    >>> msg = pb.TraineeState()
+    >>> fill_pose_unchecked(msg.proxy, np.eye(4))
+    >>> msg.proxy == matrix_to_pose(np.eye(4))
+    True
+    """
+    r0, r1, r2, _ = T.tolist()
+    p = target.position
+    p.x, p.y, p.z = r0[3], r1[3], r2[3]
+    o = target.orientation
+    o.w, o.x, o.y, o.z = _quaternion_of_rows(r0, r1, r2)
+
+
+def _fill_six(first: pb.Vec3, second: pb.Vec3, v6: FloatArray) -> None:
+    first.x, first.y, first.z, second.x, second.y, second.z = v6.tolist()
+
+
+def fill_wrench_unchecked(target: pb.Wrench, w6: FloatArray) -> None:
+    """Write the (6,) float64 wrench [f, τ] into ``target``: the :func:`wrench_to_msg` values.
+
+    >>> msg = pb.WrenchOut()
+    >>> fill_wrench_unchecked(msg.wrench, np.arange(6.0))
+    >>> msg.wrench == wrench_to_msg(np.arange(6.0))
+    True
+    """
+    _fill_six(target.force, target.torque, w6)
+
+
+def fill_twist_unchecked(target: pb.Twist, v6: FloatArray) -> None:
+    """Write the (6,) float64 twist [v, ω] into ``target``: the :func:`twist_to_msg` values."""
+    _fill_six(target.linear, target.angular, v6)
+
+
+def pose_to_matrix_unchecked(pose: pb.Pose) -> FloatArray:
+    """:func:`pose_to_matrix` for a pose whose quaternion is finite and not zero (validated input).
+
+    >>> p = pb.Pose(position=pb.Vec3(x=1.0), orientation=pb.Quaternion(w=1.0))
+    >>> pose_to_matrix_unchecked(p).tolist() == pose_to_matrix(p).tolist()
+    True
+    """
+    o, p = pose.orientation, pose.position
+    w, x, y, z = o.w, o.x, o.y, o.z
+    q = np.array((w, x, y, z))
+    norm = math.sqrt(q.dot(q))  # np.linalg.norm's own dot, see _quaternion_of_rows
+    w, x, y, z = w / norm, x / norm, y / norm, z / norm
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y), p.x],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x), p.y],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y), p.z],
+            [0.0, 0.0, 0.0, 1.0],
+        ]
+    )
 
 
 # --- Unity (left-handed, y up) <-> server (right-handed, z up) ---------------
@@ -420,6 +527,10 @@ __all__: Sequence[str] = [
     "msg_to_wrench",
     "twist_to_msg",
     "msg_to_twist",
+    "fill_pose_unchecked",
+    "fill_wrench_unchecked",
+    "fill_twist_unchecked",
+    "pose_to_matrix_unchecked",
     "unity_to_server_vector",
     "server_to_unity_vector",
     "unity_to_server_pseudovector",

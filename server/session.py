@@ -72,7 +72,7 @@ from cocarry.protocol import cocarry_pb2 as pb
 from cocarry.server.config import SessionConfig
 
 ROLE_OF_CONFIG = {"vr": pb.ROLE_VR_HANDLE, "real": pb.ROLE_REAL_ROBOT}
-SATURATION_BITS = np.array([1, 2, 4, 8, 16, 32], dtype=np.int64)  # SaturationBit order [fx fy fz tx ty tz]
+SATURATION_BITS = (1, 2, 4, 8, 16, 32)  # SaturationBit values in wrench order [fx fy fz tx ty tz]
 SCHEMA_VERSION = keys.SCHEMA_VERSION
 _ACTIVE = pb.TRAINEE_STATUS_ACTIVE
 _STALE = pb.TRAINEE_STATUS_STALE
@@ -198,8 +198,9 @@ def _rejection_name(code: int) -> str:
     return pb.ErrorCode.Name(code)
 
 
-def _pose_msg(T: np.ndarray) -> pb.Pose:
-    return frames.matrix_to_pose(T)
+def _norm(v: np.ndarray) -> float:
+    """``float(np.linalg.norm(v))`` of a 1-D float64 array, without its argument handling (same dot, same bits)."""
+    return math.sqrt(v.dot(v))
 
 
 @dataclass
@@ -473,10 +474,10 @@ class SessionCore:
         )
         if isinstance(msg, int):
             return msg
-        T = frames.pose_to_matrix(msg.pose)
+        T = frames.pose_to_matrix_unchecked(msg.pose)  # validate_handle_pose checked the quaternion
         fresh = msg.tracking_valid
         if fresh and slot.raw_T is not None and not slot.needs_anchor:
-            jump = float(np.linalg.norm(T[:3, 3] - slot.raw_T[:3, 3]))
+            jump = _norm(T[:3, 3] - slot.raw_T[:3, 3])
             if jump > self.params.max_jump_m:
                 return self._reject(
                     slot, slot.name, pb.ERROR_POSE_JUMP,
@@ -497,7 +498,7 @@ class SessionCore:
             if 1e-4 <= dt_s <= 0.25:
                 v = (T[:3, 3] - slot.raw_T[:3, 3]) / dt_s
                 w = pin.log3(slot.raw_T[:3, :3].T @ T[:3, :3]) / dt_s
-                speed, rate = float(np.linalg.norm(v)), float(np.linalg.norm(w))
+                speed, rate = _norm(v), _norm(w)
                 if speed > self.params.max_extrapolation_speed:
                     v *= self.params.max_extrapolation_speed / speed
                 if rate > self.params.max_extrapolation_rate:
@@ -764,8 +765,15 @@ class SessionCore:
                     out.append((self.error_key, err))
 
     # ---- output messages ----------------------------------------------------------
+    # Built field by field from Python floats (frames.fill_*_unchecked) rather than
+    # through the checked frames.* functions: a 2-trainee session builds ~700 of
+    # these per simulated second, and the bytes are the same (tests/test_frames.py, tests/test_session_core.py).
     def _saturation_mask(self, i: int) -> int:
-        return int(np.asarray(self.state.saturated[i], dtype=np.int64) @ SATURATION_BITS)
+        mask = 0
+        for bit, saturated in zip(SATURATION_BITS, self.state.saturated[i].tolist()):
+            if saturated:
+                mask |= bit
+        return mask
 
     def _wrench_out(self, s: _TraineeSlot) -> pb.WrenchOut:
         st = self.state
@@ -778,45 +786,42 @@ class SessionCore:
             answers_seq=s.last_seq or 0,
             answers_client_time_ns=s.last_client_time_ns,
             frame=f"proxy/{s.name}",
-            wrench=frames.wrench_to_msg(st.wrench[s.index]),
             saturation=self._saturation_mask(s.index),
             status=s.status,
         )
+        frames.fill_wrench_unchecked(msg.wrench, st.wrench[s.index])
         if s.role == "real":
-            msg.proxy_command.CopyFrom(_pose_msg(st.proxy_T[s.index]))
+            frames.fill_pose_unchecked(msg.proxy_command, st.proxy_T[s.index])
         return msg
 
     def session_state(self) -> pb.SessionState:
         """The SessionState of the current tick (server_time_ns 0)."""
         st = self.state
-        team, internal = self.model.team_wrench(st), self.model.internal_wrench(st)
         msg = pb.SessionState(
             schema_version=SCHEMA_VERSION,
             session=self.session,
             tick=self.tick,
             sim_time=float(st.time),
             paused=self.paused,
-            payload_pose=_pose_msg(st.payload_T),
-            payload_twist=frames.twist_to_msg(st.payload_V),
-            team_wrench=frames.wrench_to_msg(team),
-            internal_wrench=frames.wrench_to_msg(internal),
             recording=self.recording,
         )
+        frames.fill_pose_unchecked(msg.payload_pose, st.payload_T)
+        frames.fill_twist_unchecked(msg.payload_twist, st.payload_V)
+        frames.fill_wrench_unchecked(msg.team_wrench, self.model.team_wrench(st))
+        frames.fill_wrench_unchecked(msg.internal_wrench, self.model.internal_wrench(st))
         for s in self.slots:
             i = s.index
-            msg.trainees.append(
-                pb.TraineeState(
-                    trainee=s.name,
-                    role=ROLE_OF_CONFIG[s.role],
-                    status=s.status,
-                    proxy=_pose_msg(st.proxy_T[i]),
-                    end_effector=_pose_msg(st.ee_T[i]),
-                    handle=_pose_msg(st.handle_T[i]),
-                    wrench=frames.wrench_to_msg(st.wrench[i]),
-                    saturation=self._saturation_mask(i),
-                    last_seq=s.last_seq or 0,
-                )
+            trainee = msg.trainees.add(
+                trainee=s.name,
+                role=ROLE_OF_CONFIG[s.role],
+                status=s.status,
+                saturation=self._saturation_mask(i),
+                last_seq=s.last_seq or 0,
             )
+            frames.fill_pose_unchecked(trainee.proxy, st.proxy_T[i])
+            frames.fill_pose_unchecked(trainee.end_effector, st.ee_T[i])
+            frames.fill_pose_unchecked(trainee.handle, st.handle_T[i])
+            frames.fill_wrench_unchecked(trainee.wrench, st.wrench[i])
         return msg
 
     def status(self) -> pb.Status:

@@ -129,6 +129,66 @@ def test_bad_shapes_are_refused() -> None:
         fr.unity_to_server_quaternion([0, 0, 1])
 
 
+# --- the server's unchecked fast paths: bit for bit the checked functions -----------
+
+any_float = st.floats(allow_nan=True, allow_infinity=True)
+matrices = st.lists(st.one_of(any_float, st.sampled_from([0.0, -0.0, 1.0, -1.0, 0.5])), min_size=16, max_size=16).map(
+    lambda values: np.array(values).reshape(4, 4)
+)
+
+
+def rigid(q: np.ndarray, p: np.ndarray) -> np.ndarray:
+    return fr.position_quaternion_to_matrix(p, q)
+
+
+def filled_pose(T: np.ndarray) -> pb.Pose:
+    msg = pb.TraineeState()
+    with np.errstate(all="ignore"):  # degenerate matrices warn in matrix_to_pose, as before
+        fr.fill_pose_unchecked(msg.proxy, T)
+    return msg.proxy
+
+
+@given(quaternions_wxyz(), vectors)
+def test_fill_pose_unchecked_is_matrix_to_pose_for_rigid_transforms(q: np.ndarray, p: np.ndarray) -> None:
+    T = rigid(q, p)
+    assert filled_pose(T).SerializeToString() == fr.matrix_to_pose(T).SerializeToString()
+
+
+@given(matrices)
+def test_fill_pose_unchecked_is_matrix_to_pose_for_any_matrix(T: np.ndarray) -> None:
+    """Degenerate, non-finite and non-rotation matrices too (they take the checked function's own path)."""
+    with np.errstate(all="ignore"):
+        expected = fr.matrix_to_pose(T).SerializeToString()
+    assert filled_pose(T).SerializeToString() == expected
+
+
+def test_fill_pose_unchecked_on_the_hard_cases() -> None:
+    cases = [np.eye(4), np.zeros((4, 4)), np.diag([1.0, -1.0, -1.0, 1.0]), np.diag([-1.0, 1.0, -1.0, 1.0]),
+             np.diag([-1.0, -1.0, 1.0, 1.0]), np.full((4, 4), np.nan), np.full((4, 4), np.inf)]  # fmt: skip
+    for T in cases:
+        with np.errstate(all="ignore"):
+            expected = fr.matrix_to_pose(T).SerializeToString()
+        assert filled_pose(T).SerializeToString() == expected, T
+
+
+@given(st.tuples(*[any_float] * 6).map(np.array))
+def test_fill_wrench_and_twist_unchecked_are_the_checked_messages(v: np.ndarray) -> None:
+    out = pb.SessionState()
+    fr.fill_wrench_unchecked(out.team_wrench, v)
+    fr.fill_twist_unchecked(out.payload_twist, v)
+    assert out.team_wrench.SerializeToString() == fr.wrench_to_msg(v).SerializeToString()
+    assert out.payload_twist.SerializeToString() == fr.twist_to_msg(v).SerializeToString()
+    zero = pb.SessionState()
+    fr.fill_wrench_unchecked(zero.team_wrench, np.zeros(6))  # an all-zero wrench is still present
+    assert zero.HasField("team_wrench") and zero.team_wrench.HasField("force")
+
+
+@given(quaternions_wxyz(), vectors, st.floats(1 - 1e-3, 1 + 1e-3))
+def test_pose_to_matrix_unchecked_is_pose_to_matrix(q: np.ndarray, p: np.ndarray, scale: float) -> None:
+    pose = pb.Pose(position=fr.vec3_to_msg(p), orientation=fr.quaternion_to_msg(q * scale))  # as validated: |q| ~ 1
+    assert fr.pose_to_matrix_unchecked(pose).tobytes() == fr.pose_to_matrix(pose).tobytes()
+
+
 # --- Unity <-> server ---------------------------------------------------------
 
 

@@ -103,6 +103,49 @@ def test_apply_recorded_replays_bit_for_bit():
     assert replay.cfg.trainees[0].force_limit == 300.0
 
 
+def same_bytes(a, b) -> bool:
+    return a.SerializeToString() == b.SerializeToString()
+
+
+def check_built_with_checked_frames(core: SessionCore, m) -> None:
+    """Every pose and wrench of output ``m`` is what the checked frames functions make of ``core.state``."""
+    st, names = core.state, core.trainee_names
+    if isinstance(m, pb.WrenchOut):
+        i = names.index(m.trainee)
+        assert same_bytes(m.wrench, frames.wrench_to_msg(st.wrench[i]))
+        assert m.saturation == int(np.asarray(st.saturated[i], dtype=np.int64) @ [1, 2, 4, 8, 16, 32])
+        assert m.HasField("proxy_command") == (i == 1)
+        if m.HasField("proxy_command"):
+            assert same_bytes(m.proxy_command, frames.matrix_to_pose(st.proxy_T[i]))
+    elif isinstance(m, pb.SessionState):
+        assert same_bytes(m.payload_pose, frames.matrix_to_pose(st.payload_T))
+        assert same_bytes(m.payload_twist, frames.twist_to_msg(st.payload_V))
+        assert same_bytes(m.team_wrench, frames.wrench_to_msg(core.model.team_wrench(st)))
+        assert same_bytes(m.internal_wrench, frames.wrench_to_msg(core.model.internal_wrench(st)))
+        for i, t in enumerate(m.trainees):
+            assert same_bytes(t.proxy, frames.matrix_to_pose(st.proxy_T[i]))
+            assert same_bytes(t.end_effector, frames.matrix_to_pose(st.ee_T[i]))
+            assert same_bytes(t.handle, frames.matrix_to_pose(st.handle_T[i]))
+            assert same_bytes(t.wrench, frames.wrench_to_msg(st.wrench[i]))
+
+
+def test_outputs_carry_exactly_the_checked_frame_conversions():
+    """Outputs are built with frames.fill_*_unchecked: byte for byte the checked conversions (VR and real robot)."""
+    core = make_core(real=True)
+    base = proxy(core, 0)
+    checked: list = []
+    for k in range(120):
+        if k % 3 == 0:
+            submit_pose(core, "trainee1", k + 1, moved(base, dx=0.004 * k / 3, dz=-0.003 * k / 3))
+            measured = pb.MeasuredWrench(schema_version=1, seq=k + 1, wrench=frames.wrench_to_msg([90.0, -13.0 * k, 5.0, 0, 1.0, -2.0]))
+            core.submit(keys.measured_wrench_key(S, "trainee2"), measured.SerializeToString(), core.tick * 1_000_000)
+        for _key, m in core.advance(1):  # one tick: every output describes the state after it
+            check_built_with_checked_frames(core, m)
+            checked.append(m)
+    assert sum(isinstance(m, pb.SessionState) for m in checked) >= 7
+    assert any(isinstance(m, pb.WrenchOut) and m.saturation for m in checked)  # the 90 N+ pushes saturate
+
+
 def test_output_schedule_250hz_wrench_60hz_state():
     core = make_core()
     out = core.advance(1000)
