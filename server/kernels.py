@@ -61,23 +61,23 @@ def exp6(V: np.ndarray) -> np.ndarray:
         A = math.sin(theta) / theta
         B = (1.0 - math.cos(theta)) / t2
         C = (theta - math.sin(theta)) / (t2 * theta)
-    # W = [ω], W² = ωωᵀ − θ² I
-    W = np.array([[0.0, -w2, w1], [w2, 0.0, -w0], [-w1, w0, 0.0]])
-    W2 = np.empty((3, 3))
+    # T = [[I + A W + B W², (I + B W + C W²) v], [0, 1]] with W = [ω], W² = ωωᵀ − θ² I
     w = (w0, w1, w2)
-    for i in range(3):
-        for j in range(3):
-            W2[i, j] = w[i] * w[j] - (t2 if i == j else 0.0)
-    T = np.zeros((4, 4))
     v = (v0, v1, v2)
+    T = np.zeros((4, 4))
     for i in range(3):
-        for j in range(3):
-            eye = 1.0 if i == j else 0.0
-            T[i, j] = eye + A * W[i, j] + B * W2[i, j]
         s = 0.0
         for j in range(3):
+            if i == j:
+                W = 0.0
+            elif j == (i + 1) % 3:
+                W = -w[(i + 2) % 3]
+            else:
+                W = w[(i + 1) % 3]
+            W2 = w[i] * w[j] - (t2 if i == j else 0.0)
             eye = 1.0 if i == j else 0.0
-            s += (eye + B * W[i, j] + C * W2[i, j]) * v[j]
+            T[i, j] = eye + A * W + B * W2
+            s += (eye + B * W + C * W2) * v[j]
         T[i, 3] = s
     T[3, 3] = 1.0
     return T
@@ -219,35 +219,52 @@ def sensor_wrenches(
 # ---- payload ---------------------------------------------------------------------------
 
 
-@njit(cache=True)
-def _accel(V: np.ndarray, F: np.ndarray, m: float, Ix: float, Iy: float, Iz: float) -> np.ndarray:
-    v0, v1, v2, w0, w1, w2 = V[0], V[1], V[2], V[3], V[4], V[5]
-    out = np.empty(6)
-    out[0] = F[0] / m - (w1 * v2 - w2 * v1)
-    out[1] = F[1] / m - (w2 * v0 - w0 * v2)
-    out[2] = F[2] / m - (w0 * v1 - w1 * v0)
-    out[3] = (F[3] - (w1 * Iz * w2 - w2 * Iy * w1)) / Ix
-    out[4] = (F[4] - (w2 * Ix * w0 - w0 * Iz * w2)) / Iy
-    out[5] = (F[5] - (w0 * Iy * w1 - w1 * Ix * w0)) / Iz
-    return out
+# Six-tuples, not arrays: numba keeps tuples in registers, and these run 13 times a tick.
+@njit(cache=True, inline="always")
+def _accel(V, F, m, Ix, Iy, Iz):  # noqa: ANN001, ANN202
+    v0, v1, v2, w0, w1, w2 = V
+    return (
+        F[0] / m - (w1 * v2 - w2 * v1),
+        F[1] / m - (w2 * v0 - w0 * v2),
+        F[2] / m - (w0 * v1 - w1 * v0),
+        (F[3] - (w1 * Iz * w2 - w2 * Iy * w1)) / Ix,
+        (F[4] - (w2 * Ix * w0 - w0 * Iz * w2)) / Iy,
+        (F[5] - (w0 * Iy * w1 - w1 * Ix * w0)) / Iz,
+    )
 
 
-@njit(cache=True)
-def _bracket(x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    out = np.empty(6)
-    out[0] = x[4] * y[2] - x[5] * y[1] + x[1] * y[5] - x[2] * y[4]
-    out[1] = x[5] * y[0] - x[3] * y[2] + x[2] * y[3] - x[0] * y[5]
-    out[2] = x[3] * y[1] - x[4] * y[0] + x[0] * y[4] - x[1] * y[3]
-    out[3] = x[4] * y[5] - x[5] * y[4]
-    out[4] = x[5] * y[3] - x[3] * y[5]
-    out[5] = x[3] * y[4] - x[4] * y[3]
-    return out
+@njit(cache=True, inline="always")
+def _bracket(x, y):  # noqa: ANN001, ANN202
+    return (
+        x[4] * y[2] - x[5] * y[1] + x[1] * y[5] - x[2] * y[4],
+        x[5] * y[0] - x[3] * y[2] + x[2] * y[3] - x[0] * y[5],
+        x[3] * y[1] - x[4] * y[0] + x[0] * y[4] - x[1] * y[3],
+        x[4] * y[5] - x[5] * y[4],
+        x[5] * y[3] - x[3] * y[5],
+        x[3] * y[4] - x[4] * y[3],
+    )
 
 
-@njit(cache=True)
-def _dxi(xi: np.ndarray, V: np.ndarray) -> np.ndarray:
+@njit(cache=True, inline="always")
+def _axpy(a, x, y):  # noqa: ANN001, ANN202
+    """y + a x for six-tuples."""
+    return (y[0] + a * x[0], y[1] + a * x[1], y[2] + a * x[2], y[3] + a * x[3], y[4] + a * x[4], y[5] + a * x[5])
+
+
+@njit(cache=True, inline="always")
+def _scale(a, x):  # noqa: ANN001, ANN202
+    return (a * x[0], a * x[1], a * x[2], a * x[3], a * x[4], a * x[5])
+
+
+@njit(cache=True, inline="always")
+def _dxi(xi, V):  # noqa: ANN001, ANN202
+    """dexp⁻¹ to third order: V + ½[ξ, V] + [ξ, [ξ, V]]/12."""
     b = _bracket(xi, V)
-    return V + 0.5 * b + _bracket(xi, b) / 12.0
+    c = _bracket(xi, b)
+    return (
+        V[0] + 0.5 * b[0] + c[0] / 12.0, V[1] + 0.5 * b[1] + c[1] / 12.0, V[2] + 0.5 * b[2] + c[2] / 12.0,
+        V[3] + 0.5 * b[3] + c[3] / 12.0, V[4] + 0.5 * b[4] + c[4] / 12.0, V[5] + 0.5 * b[5] + c[5] / 12.0,
+    )
 
 
 @njit(cache=True)
@@ -256,15 +273,19 @@ def payload_rkmk4(
 ) -> tuple[np.ndarray, np.ndarray]:
     """:meth:`cocarry.server.physics.PayloadDynamics.step` for an inertial station frame."""
     h = 0.5 * dt
-    k1x, k1v = V, _accel(V, F, m, Ix, Iy, Iz)
-    V2 = V + h * k1v
-    k2x, k2v = _dxi(h * k1x, V2), _accel(V2, F, m, Ix, Iy, Iz)
-    V3 = V + h * k2v
-    k3x, k3v = _dxi(h * k2x, V3), _accel(V3, F, m, Ix, Iy, Iz)
-    V4 = V + dt * k3v
-    k4x, k4v = _dxi(dt * k3x, V4), _accel(V4, F, m, Ix, Iy, Iz)
-    xi = dt / 6.0 * (k1x + 2.0 * k2x + 2.0 * k3x + k4x)
-    V_new = V + dt / 6.0 * (k1v + 2.0 * k2v + 2.0 * k3v + k4v)
+    Vt = (V[0], V[1], V[2], V[3], V[4], V[5])
+    k1x, k1v = Vt, _accel(Vt, F, m, Ix, Iy, Iz)
+    V2 = _axpy(h, k1v, Vt)
+    k2x, k2v = _dxi(_scale(h, k1x), V2), _accel(V2, F, m, Ix, Iy, Iz)
+    V3 = _axpy(h, k2v, Vt)
+    k3x, k3v = _dxi(_scale(h, k2x), V3), _accel(V3, F, m, Ix, Iy, Iz)
+    V4 = _axpy(dt, k3v, Vt)
+    k4x, k4v = _dxi(_scale(dt, k3x), V4), _accel(V4, F, m, Ix, Iy, Iz)
+    xi = np.empty(6)
+    V_new = np.empty(6)
+    for i in range(6):
+        xi[i] = dt / 6.0 * (k1x[i] + 2.0 * k2x[i] + 2.0 * k3x[i] + k4x[i])
+        V_new[i] = V[i] + dt / 6.0 * (k1v[i] + 2.0 * k2v[i] + 2.0 * k3v[i] + k4v[i])
     return matmul4(T, exp6(xi)), V_new
 
 
