@@ -37,7 +37,6 @@ from cocarry.server.spatial import (
     SingularPoseError,
     SpatialInertia,
     TransInv,
-    TransformWrench,
     adTV,
     adV,
 )
@@ -502,7 +501,12 @@ class SessionModel:
     # ---- derived quantities ------------------------------------------------------
     def team_wrench(self, state: PhysicsState) -> np.ndarray:
         """Σ of the trainees' wrenches at the payload CoM, in the payload frame."""
-        return sum((TransformWrench(self.T_lcp[i], state.wrench[i]) for i in range(self.n)), np.zeros(6))
+        return self.mapped_wrenches(state).sum(axis=0)
+
+    def mapped_wrenches(self, state: PhysicsState) -> np.ndarray:
+        """(N, 6): each trainee's wrench at the payload CoM, in the payload frame, Ad(T_{p,lc})ᵀ F_p
+        (:func:`TransformWrench` by the proxies' constant maps)."""
+        return np.einsum("kij,kj->ki", self.wrench_to_lc, state.wrench)
 
     def internal_wrench(self, state: PhysicsState) -> np.ndarray:
         """The squeeze: the part of the trainees' wrenches that cancels out at the CoM.
@@ -512,7 +516,7 @@ class SessionModel:
         remainders' magnitudes per component (for two trainees pushing against
         each other with ±F it is F). Signs follow trainee 1's remainder.
         """
-        mapped = np.array([TransformWrench(self.T_lcp[i], state.wrench[i]) for i in range(self.n)])
+        mapped = self.mapped_wrenches(state)
         remainder = mapped - mapped.mean(axis=0)
         return 0.5 * np.abs(remainder).sum(axis=0) * np.where(remainder[0] < 0, -1.0, 1.0)
 

@@ -420,11 +420,14 @@ class TrainingServer:
 
     def _declare_session(self, z: zenoh.Session, srt: _SessionRuntime) -> None:
         core = srt.core
-        express = dict(express=True, priority=zenoh.Priority.INTERACTIVE_HIGH)
+        # Not express: an express put writes its own TCP frame in this (the physics) thread, 22-40 us
+        # each; a queued put costs 2 us and Zenoh's TX task sends at once when the link is idle
+        # (same round trip on loopback) and coalesces a tick's burst of WrenchOuts into one frame.
+        # The wrenches outrank the state on the link.
         for name in core.trainee_names:
             key = core.wrench_keys[name]
-            srt.publishers[key] = z.declare_publisher(key, **express)
-        srt.publishers[core.state_key] = z.declare_publisher(core.state_key, express=True)
+            srt.publishers[key] = z.declare_publisher(key, priority=zenoh.Priority.INTERACTIVE_HIGH)
+        srt.publishers[core.state_key] = z.declare_publisher(core.state_key)
         srt.publishers[core.error_key] = z.declare_publisher(core.error_key)
         srt.queryables = {
             "status": z.declare_queryable(keys.status_key(srt.name)),

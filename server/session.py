@@ -270,6 +270,9 @@ class SessionCore:
         self._inputs_cls = StepInputs
         self.model = SessionModel(cfg)
         self.state = self.model.initial_state()
+        self._commands: Any = None  # HandleCommands of the compiled path
+        self._commands_epoch = -1  # self._epoch when they were built
+        self._epoch = 0  # counts calls that may change a slot's pose command (submit, command, join)
         self.tick = 0
         self.paused = False
         self.recording = self.params.recording
@@ -292,6 +295,23 @@ class SessionCore:
         self.state_key = keys.state_key(session)
         self.error_key = keys.error_key(session)
         self.control_key = keys.control_key(session)
+
+    # ---- the physics state ---------------------------------------------------------
+    # A session whose model runs the compiled path (model.fused) keeps its physics state flat
+    # (SessionModel.flatten) and advances it many ticks per call; the PhysicsState is built
+    # from it only when something reads ``state`` (outputs on the 60 Hz schedule, status, anchoring).
+    @property
+    def state(self) -> Any:  # physics.PhysicsState
+        """The physics state after the last tick (read only: nothing may write into its arrays)."""
+        if self._state is None:
+            self._state = self.model.unflatten(self._flat, self._physics_tick)
+        return self._state
+
+    @state.setter
+    def state(self, value: Any) -> None:
+        self._state = value
+        self._physics_tick = value.tick
+        self._flat = self.model.flatten(value) if self.model.fused else None
 
     # ---- construction helpers ---------------------------------------------------
     @classmethod
@@ -385,6 +405,7 @@ class SessionCore:
         ``.../<trainee>/measured_wrench``). Never raises on bad input.
         """
         payload = bytes(payload)
+        self._epoch += 1
         code = self._submit(key, payload, receive_time_ns)
         return self._record(key, payload, receive_time_ns, code)
 
@@ -537,6 +558,7 @@ class SessionCore:
     def join(self, key: str, payload: bytes, receive_time_ns: int) -> tuple[pb.JoinReply, pb.RecordedInput]:
         """Answer a Join on ``.../<trainee>/join``. Accepting resets the trainee's seq numbering."""
         payload = bytes(payload)
+        self._epoch += 1
         reply, code = self._join(key, payload)
         return reply, self._record(key, payload, receive_time_ns, code)
 
@@ -578,6 +600,7 @@ class SessionCore:
     def command(self, cmd_bytes: bytes, receive_time_ns: int) -> tuple[pb.CommandReply, pb.RecordedInput]:
         """Apply an instructor Command (pause/resume/reset/set_parameter/kick/start|stop_recording)."""
         payload = bytes(cmd_bytes)
+        self._epoch += 1
         ok, message, code = self._command(payload)
         if not ok and code is not None:
             self._reject(None, "", code, message)
@@ -725,33 +748,113 @@ class SessionCore:
         Pending Errors come first, then per tick: WrenchOut(s) and, on its
         schedule, the SessionState. While paused the physics does not step but
         ticks, timeouts and outputs go on.
+
+        The compiled path runs every quiet stretch (no status change, SessionState or
+        Error flush due before its last tick) in one call; its outputs are the same, tick
+        for tick, as stepping one tick at a time (``tests/test_session_core.py``).
         """
         out: list[tuple[str, Message]] = []
         self._flush_errors(out, force_due=False)
-        for _ in range(int(n_ticks)):
+        remaining = int(n_ticks)
+        while remaining > 0:
             self._update_status()
-            if not self.paused:
-                try:
-                    self.state = self.model.step(self.state, self._step_inputs())
-                except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
-                    # The physics refused this step (a bug or an impossible state): keep the
-                    # last good state, pause, and say so; the instructor can reset.
-                    self.paused = True
-                    self._reject(None, "", pb.ERROR_UNSPECIFIED, f"physics step {self.tick} failed ({exc}); session paused, send reset")
-                    self._flush_errors(out, force_due=False)
-            self.tick += 1
-            periodic = self.tick % self.params.wrench_every_ticks == 0
-            for s in self.slots:
-                if periodic or (self.params.answer_promptly and s.answer_pending):
-                    out.append((self.wrench_keys[s.name], self._wrench_out(s)))
-                    s.answer_pending = False
-            slot_no = math.floor(self.tick * self.cfg.dt * self.params.state_rate_hz + 1e-9)
-            if slot_no > self._state_slot:
-                self._state_slot = slot_no
-                out.append((self.state_key, self.session_state()))
-            if self._error_pending and self.tick % self._error_ticks == 0:
-                self._flush_errors(out, force_due=True)
+            if self.model.fused and not self.paused:
+                k = self._quiet_ticks(remaining)
+                self._advance_compiled(k, out)
+            else:
+                k = 1
+                self._advance_one(out)
+            remaining -= k
+            self._scheduled_outputs(out)
         return out
+
+    def _advance_one(self, out: list[tuple[str, Message]]) -> None:
+        """One tick through :meth:`SessionModel.step` (and none while paused)."""
+        if not self.paused:
+            try:
+                self.state = self.model.step(self.state, self._step_inputs())
+            except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
+                # The physics refused this step (a bug or an impossible state): keep the
+                # last good state, pause, and say so; the instructor can reset.
+                self.paused = True
+                self._reject(None, "", pb.ERROR_UNSPECIFIED, f"physics step {self.tick} failed ({exc}); session paused, send reset")
+                self._flush_errors(out, force_due=False)
+        self.tick += 1
+        st = self.state
+        self._wrench_outputs(out, st.wrench, st.saturated, float(st.time))
+
+    def _advance_compiled(self, k: int, out: list[tuple[str, Message]]) -> None:
+        """``k`` quiet ticks in one :meth:`SessionModel.advance_flat` call; WrenchOuts from its traces."""
+        flat, wrenches, saturated = self.model.advance_flat(self._flat, self.tick, self._handle_commands(), k)
+        phys0 = self._physics_tick
+        self._flat, self._state, self._physics_tick = flat, None, phys0 + k
+        dt = self.cfg.dt
+        for j in range(k):
+            self.tick += 1
+            self._wrench_outputs(out, wrenches[j], saturated[j], (phys0 + j + 1) * dt)
+
+    def _wrench_outputs(self, out: list[tuple[str, Message]], wrench: np.ndarray, saturated: np.ndarray, sim_time: float) -> None:
+        periodic = self.tick % self.params.wrench_every_ticks == 0
+        for s in self.slots:
+            if periodic or (self.params.answer_promptly and s.answer_pending):
+                out.append((self.wrench_keys[s.name], self._wrench_out(s, wrench[s.index], saturated[s.index], sim_time)))
+                s.answer_pending = False
+
+    def _scheduled_outputs(self, out: list[tuple[str, Message]]) -> None:
+        """The SessionState and throttled Errors due at the current tick."""
+        slot_no = math.floor(self.tick * self.cfg.dt * self.params.state_rate_hz + 1e-9)
+        if slot_no > self._state_slot:
+            self._state_slot = slot_no
+            out.append((self.state_key, self.session_state()))
+        if self._error_pending and self.tick % self._error_ticks == 0:
+            self._flush_errors(out, force_due=True)
+
+    def _quiet_ticks(self, limit: int) -> int:
+        """How many ticks from now (at most ``limit``) run with nothing but WrenchOuts in between:
+        no trainee changes status before the last, and the next SessionState or Error flush is
+        due at the last tick at the earliest."""
+        tick, k = self.tick, limit
+        for s in self.slots:  # status at tick t follows from the age t − last_input_tick
+            if s.last_input_tick is None:
+                continue
+            age = tick - s.last_input_tick
+            if age <= self._stale_ticks:
+                k = min(k, self._stale_ticks + 1 - age)
+            elif age <= self._release_ticks:
+                k = min(k, self._release_ticks + 1 - age)
+        rate = self.cfg.dt * self.params.state_rate_hz
+        for j in range(1, k):  # the next SessionState (60 Hz: within 17 ticks)
+            if math.floor((tick + j) * rate + 1e-9) > self._state_slot:
+                k = j
+                break
+        if self._error_pending:
+            k = min(k, self._error_ticks - tick % self._error_ticks)
+        return max(1, k)
+
+    def _handle_commands(self) -> Any:  # physics.HandleCommands
+        """Each slot's hold/extrapolation for the compiled path (rows rebuilt after any input)."""
+        from cocarry.server.physics import HandleCommands
+
+        n = len(self.slots)
+        c = self._commands
+        if c is None or c.active.shape[0] != n:
+            c = self._commands = HandleCommands(
+                active=np.zeros(n, dtype=bool), anchor=np.tile(np.eye(4), (n, 1, 1)), raw_T=np.tile(np.eye(4), (n, 1, 1)),
+                velocity=np.zeros((n, 3)), omega=np.zeros((n, 3)), since_tick=np.zeros(n, dtype=np.int64),
+                max_extrapolation_s=0.0, kick=np.zeros(6), kick_until=0,
+            )  # fmt: skip
+            self._commands_epoch = -1
+        rebuild = self._commands_epoch != self._epoch
+        self._commands_epoch = self._epoch
+        for s in self.slots:
+            i = s.index
+            c.active[i] = (s.status == _ACTIVE or s.status == _STALE) and s.role == "vr" and s.raw_T is not None
+            if rebuild and c.active[i]:
+                c.anchor[i], c.raw_T[i], c.velocity[i], c.omega[i] = s.anchor, s.raw_T, s.velocity, s.omega
+                c.since_tick[i] = s.last_input_tick
+        if rebuild:  # the kick and the extrapolation limit change by commands only
+            c = self._commands = dataclasses.replace(c, max_extrapolation_s=self.params.max_extrapolation_s, kick=self._kick.copy(), kick_until=self._kick_until)
+        return c
 
     def _flush_errors(self, out: list[tuple[str, Message]], force_due: bool) -> None:
         for err in self._errors:
@@ -768,30 +871,32 @@ class SessionCore:
     # Built field by field from Python floats (frames.fill_*_unchecked) rather than
     # through the checked frames.* functions: a 2-trainee session builds ~700 of
     # these per simulated second, and the bytes are the same (tests/test_frames.py, tests/test_session_core.py).
-    def _saturation_mask(self, i: int) -> int:
+    @staticmethod
+    def _saturation_mask(saturated: np.ndarray) -> int:
+        """SATURATION_BITS of one trainee's six flags."""
         mask = 0
-        for bit, saturated in zip(SATURATION_BITS, self.state.saturated[i].tolist()):
-            if saturated:
+        for bit, flag in zip(SATURATION_BITS, saturated.tolist()):
+            if flag:
                 mask |= bit
         return mask
 
-    def _wrench_out(self, s: _TraineeSlot) -> pb.WrenchOut:
-        st = self.state
+    def _wrench_out(self, s: _TraineeSlot, wrench: np.ndarray, saturated: np.ndarray, sim_time: float) -> pb.WrenchOut:
+        """The trainee's WrenchOut at the current tick, from its wrench and saturation flags then."""
         msg = pb.WrenchOut(
             schema_version=SCHEMA_VERSION,
             session=self.session,
             trainee=s.name,
             tick=self.tick,
-            sim_time=float(st.time),
+            sim_time=sim_time,
             answers_seq=s.last_seq or 0,
             answers_client_time_ns=s.last_client_time_ns,
             frame=f"proxy/{s.name}",
-            saturation=self._saturation_mask(s.index),
+            saturation=self._saturation_mask(saturated),
             status=s.status,
         )
-        frames.fill_wrench_unchecked(msg.wrench, st.wrench[s.index])
+        frames.fill_wrench_unchecked(msg.wrench, wrench)
         if s.role == "real":
-            frames.fill_pose_unchecked(msg.proxy_command, st.proxy_T[s.index])
+            frames.fill_pose_unchecked(msg.proxy_command, self.state.proxy_T[s.index])
         return msg
 
     def session_state(self) -> pb.SessionState:
@@ -815,7 +920,7 @@ class SessionCore:
                 trainee=s.name,
                 role=ROLE_OF_CONFIG[s.role],
                 status=s.status,
-                saturation=self._saturation_mask(i),
+                saturation=self._saturation_mask(st.saturated[i]),
                 last_seq=s.last_seq or 0,
             )
             frames.fill_pose_unchecked(trainee.proxy, st.proxy_T[i])
