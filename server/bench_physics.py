@@ -1,7 +1,9 @@
 """``cocarry bench physics``: solution time per simulated second, beside the paper's 0.1852 s.
 
-Cases: the 1-DOF step of Table 2 (one trainee, full 6-D model, x only), the
-two-trainee 6-DOF antagonism session, and the per-stage cost of one step.
+Cases: the 1-DOF step of Table 2 (one trainee, full 6-D model, x only) and the
+two-trainee 6-DOF antagonism session, one ``SessionModel.step`` call per tick as the
+paper's solver steps; then the server's own path (``SessionModel.advance_flat``,
+many ticks a call) for 2, 8 and 32 trainees.
 Figures are wall-clock seconds per simulated second on this machine; the
 paper's figure (MATLAB, its machine) is printed beside them, and the ratio of
 our two cases is measured in the same run.
@@ -28,6 +30,30 @@ def _time_case(cfg, motion, seconds: float, repeats: int) -> float:
         tr = sc.simulate(cfg, motion, seconds, stride=1000)
         best = min(best, tr.wall_time / seconds)
     return best
+
+
+def _compiled_us_per_tick(n_trainees: int, ticks: int, repeats: int) -> float:
+    """µs per tick of the session core's compiled path (SessionModel.advance_flat, ``ticks`` a
+    call) for ``n_trainees`` holding handles offset 1 cm from their proxies: the best of repeats."""
+    from cocarry.server.config import default_config
+    from cocarry.server.physics import HandleCommands, SessionModel
+
+    model = SessionModel(default_config(n_trainees=n_trainees))
+    state = model.initial_state()
+    raw = state.proxy_T.copy()
+    raw[:, 0, 3] += 0.01
+    commands = HandleCommands(
+        active=np.ones(n_trainees, dtype=bool), anchor=np.tile(np.eye(4), (n_trainees, 1, 1)), raw_T=raw,
+        velocity=np.zeros((n_trainees, 3)), omega=np.zeros((n_trainees, 3)), since_tick=np.zeros(n_trainees, dtype=np.int64),
+        max_extrapolation_s=0.0, kick=np.zeros(6), kick_until=0,
+    )  # fmt: skip
+    flat, _, _ = model.advance_flat(model.flatten(state), 0, commands, 50)
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        model.advance_flat(flat, 50, commands, ticks)
+        best = min(best, (time.perf_counter() - t0) / ticks)
+    return best * 1e6
 
 
 def configure_physics_parser(p: argparse.ArgumentParser) -> None:
@@ -57,6 +83,8 @@ def run_physics_bench(args: argparse.Namespace) -> dict:
         "target_two_trainee_s_per_sim_s": TARGET_TWO_TRAINEE,
         "meets_target": bool(two <= TARGET_TWO_TRAINEE),
         "real_time": bool(two < 1.0),
+        # the server's path: the session core runs quiet stretches of ticks in one compiled call
+        "compiled_us_per_tick": {str(n): _compiled_us_per_tick(n, 500, args.repeats) for n in (2, 8, 32)},
     }
 
 
@@ -69,6 +97,8 @@ def format_physics(result: dict) -> str:
             f"({result['per_step_us_two_trainee']:.0f} µs per 1 ms step; target {TARGET_TWO_TRAINEE} s: "
             f"{'met' if result['meets_target'] else 'NOT met'})",
             f"  ratio 2-trainee / paper:     {result['ratio_two_trainee_to_paper']:.2f}",
+            "  server path (session core, 500 ticks a call), µs per 1 ms tick: "
+            + ", ".join(f"{n} trainees {us:.1f}" for n, us in result["compiled_us_per_tick"].items()),
             f"  (load average {result['machine']['load_average_1min']:.1f} on {result['machine']['cpus']} CPUs)",
         ]
     )

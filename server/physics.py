@@ -290,6 +290,7 @@ class SessionModel:
                 self._flat_layout.append((name, start, stop, shape))
                 start = stop
             self._flat_size = start
+            self._last_flat: tuple[PhysicsState | None, np.ndarray | None] = (None, None)
         global _fused_warm
         if self.fused and not _fused_warm:
             # numba compiles per call signature: one throw-away step here, so a server's first
@@ -444,10 +445,10 @@ class SessionModel:
     # ---- the flat state of the compiled step -------------------------------------------
     def flatten(self, state: PhysicsState) -> np.ndarray:
         """The state as one float64 vector in :data:`kernels.STATE_FIELDS` order (tick and time apart)."""
-        flat = np.empty(self._flat_size)
-        for name, start, stop, shape in self._flat_layout:
-            flat[start:stop].reshape(shape)[...] = getattr(state, name)
-        return flat
+        last_state, last_flat = self._last_flat
+        if state is last_state:  # the state :meth:`step` just made from this vector
+            return last_flat
+        return np.concatenate([np.ravel(getattr(state, name)) for name, _, _, _ in self._flat_layout]).astype(float, copy=False)
 
     def unflatten(self, flat: np.ndarray, tick: int) -> PhysicsState:
         """The PhysicsState of a flat state at ``tick`` (views of ``flat``; flags and counts as bool/int)."""
@@ -495,8 +496,12 @@ class SessionModel:
             velocity=np.zeros((n, 3)), omega=np.zeros((n, 3)), since_tick=np.full(n, state.tick, dtype=np.int64),
             max_extrapolation_s=0.0, kick=np.asarray(inputs.kick_wrench, dtype=float), kick_until=state.tick + 1,
         )
-        new = self.advance(state, commands, 1)
-        return replace(new, handle_T=handle_T)  # an inactive trainee's handle as given, as in the general step
+        flat, _, _ = self.advance_flat(self.flatten(state), state.tick, commands, 1)
+        # an inactive trainee's handle as given, as in the general step (the kernel never reads
+        # the handles of its input, so ``flat`` still serves as the next step's input)
+        new = replace(self.unflatten(flat, state.tick + 1), handle_T=handle_T)
+        self._last_flat = (new, flat)
+        return new
 
     # ---- derived quantities ------------------------------------------------------
     def team_wrench(self, state: PhysicsState) -> np.ndarray:
