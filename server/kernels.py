@@ -669,9 +669,10 @@ def session_ticks(
     Jc = np.empty((6, nj), np.complex128)
     M = np.zeros((nj, nj))
     L = np.zeros((nj, nj))
-    J = np.empty((n, 6, nj))
-    Jd = np.empty((6, nj))
-    J_new = np.empty((n, 6, nj))
+    J = np.empty((n, 6, nj))  # J_b and dJ_b/dt at (q, q̇) of the tick's start; the kinematics are
+    Jd = np.empty((n, 6, nj))  # the same in both parameter sets, and the end of a tick computes them
+    J_new = np.empty((n, 6, nj))  # for the next one (V_E needs J at the new q anyway)
+    Jd_new = np.empty((n, 6, nj))
     tau = np.empty(nj)
     rate = np.empty(nj)
     jerk = np.empty(nj)
@@ -692,6 +693,8 @@ def session_ticks(
     est_d, est_La, est_Ra, est_kt, est_emf = motor[0, 0], motor[0, 1], motor[0, 2], motor[0, 3], motor[0, 4]
     tr_d, tr_Ra, tr_kt, tr_emf, decay = motor[1, 0], motor[1, 2], motor[1, 3], motor[1, 4], motor[1, 5]
     kp, kd, ka = gains[0], gains[1], gains[2]
+    for k in range(n):
+        chain.jacobian_rate_into(kind, axis, placement[1], ee_offset[1], q_c[k], qd_c[k], cws, Jc, J[k], Jd[k])
     for t in range(n_ticks):
         tick = tick0 + t
         handle_commands(tick, dt, prox, active, anchor, raw_T, velocity, omega, since_tick, max_h, handle)
@@ -702,7 +705,6 @@ def session_ticks(
                     ik[k] += 1
         for k in range(n):
             # 2. inverse system with the estimated chain (paper eq. 3), then the true motors
-            chain.jacobian_rate_into(kind, axis, placement[0], ee_offset[0], q_c[k], qd_c[k], cws, Jc, J[k], Jd)
             for i in range(nj):
                 jerk[i] = refs[3, k, i] + ka[i] * (refs[2, k, i] - qdd_c[k, i]) + kd[i] * (refs[1, k, i] - qd_c[k, i]) + kp[i] * (refs[0, k, i] - q_c[k, i])
             chain.rnea_rate_into(
@@ -714,7 +716,7 @@ def session_ticks(
                 JF = JdF = JFd = 0.0
                 for r in range(6):
                     JF += J[k, r, i] * F[r]
-                    JdF += Jd[r, i] * F[r]
+                    JdF += Jd[k, r, i] * F[r]
                     JFd += J[k, r, i] * Fd[r]
                 tau_req = tau[i] + est_d[i] * qd_c[k, i] + JF
                 tau_req_dot = rate[i] + est_d[i] * qdd_c[k, i] + JdF + JFd
@@ -730,7 +732,7 @@ def session_ticks(
             for i in range(nj):
                 qd_n[k, i] = qd_c[k, i] + qdd_n[k, i] * dt
                 q_n[k, i] = q_c[k, i] + qd_n[k, i] * dt
-            chain._jacobian(kind, axis, placement[1], ee_offset[1], q_n[k], fws[0], fws[1], fws[3], fws[2], J_new[k])
+            chain.jacobian_rate_into(kind, axis, placement[1], ee_offset[1], q_n[k], qd_n[k], cws, Jc, J_new[k], Jd_new[k])
         # 4. sensors, payload, proxies
         k_now = kick if tick < kick_until else zero_kick
         ee, w_new, sat, T_c, V_c, prox = stage_outputs(
@@ -745,6 +747,8 @@ def session_ticks(
         qd_c, qd_n = qd_n, qd_c
         qdd_c, qdd_n = qdd_n, qdd_c
         cur_c, cur_n = cur_n, cur_c
+        J, J_new = J_new, J
+        Jd, Jd_new = Jd_new, Jd
     (o_T, o_V, o_w, o_wp, o_sat, o_prox, o_ee, o_handle, o_q, o_qd, o_qdd, o_cur, o_hist,
      o_ik) = unpack_state(s_out, n)  # fmt: skip
     o_T[:] = T_c
