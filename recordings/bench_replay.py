@@ -6,9 +6,12 @@ at ~90 Hz with jitter, one bad pose, one stale duplicate, one live parameter
 change, outputs stamped with a server time and queued through a
 RecorderThread), then replays it and prints:
 
-* ``replay.speed_x_real_time``: simulated seconds per wall second of replay;
+* ``replay.speed_x_real_time``: simulated seconds per wall second of replay, the wall time
+  including ``replay.setup_seconds`` before the first tick (config, build check, core);
 * ``replay.physics_fraction``: share of the replay spent inside SessionCore
   (the rest is reading, decoding and comparing);
+* ``replay_costs_us``: the non-physics work per message, each part timed alone
+  (:func:`measure_replay_costs`);
 * ``record.write_us_per_message`` / ``record.flush_ms_max``: recorder cost as
   seen from its thread (includes waiting for the GIL while physics runs);
   ``record_single_thread``: the same work alone (its real CPU cost);
@@ -26,6 +29,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -56,12 +60,15 @@ def synthesize_recording(
     config_toml: str | None = None,
     events: bool = True,
     max_queue: int = 1_000_000,
+    server_time_offset_ns: int = 0,
 ) -> dict[str, Any]:
     """Drive a SessionCore like the runtime and record it to ``path``.
 
     Returns the recorder stats plus ``ticks`` and ``record_wall_s`` (which
     includes the physics). ``events`` adds a NaN pose, a duplicate sequence
-    and a ``set_parameter sensor.dt1`` command half-way.
+    and a ``set_parameter sensor.dt1`` command half-way. Outputs get
+    ``server_time_ns`` = their log time + ``server_time_offset_ns`` (the
+    runtime stamps both from one clock reading: offset 0).
     """
     from cocarry.server.session import SessionCore, default_session_toml
 
@@ -93,7 +100,7 @@ def synthesize_recording(
         for key, msg in outs:
             stamp = WALL_BASE_NS + int(core.tick * core.cfg.dt * 1e9)
             if "server_time_ns" in msg.DESCRIPTOR.fields_by_name:
-                msg.server_time_ns = stamp + 12345  # the runtime stamps wall time; replay must ignore it
+                msg.server_time_ns = stamp + server_time_offset_ns  # wall time: replay must ignore it
             rt.put_output(key, msg, stamp)
 
     for tick, _order, kind, i in schedule:
@@ -157,6 +164,66 @@ def measure_recorder_cost(path: str | Path, out_path: str | Path) -> dict[str, A
     }
 
 
+def _best_of(repeats: int, run: Callable[[], Any]) -> float:
+    """Smallest wall time of ``run()`` over ``repeats`` runs (s)."""
+    best = math.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        run()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def measure_replay_costs(path: str | Path, repeats: int = 3) -> dict[str, float]:
+    """What the non-physics work of a replay of ``path`` costs per message (us), each part alone.
+
+    Best of ``repeats``, so warm caches: inside a replay, where the physics runs
+    in between, the same work costs more. ``read``: one pass over the recorded
+    inputs and outputs; ``compare``: a recorded output checked against the same
+    message as the core would produce it; ``submit``: a recorded input
+    re-applied to the core (SessionCore.apply_recorded, the ticks between not
+    counted); ``session_state``: building one SessionState (its team and
+    internal wrench come from the physics model).
+    """
+    from cocarry.recordings.reader import Recording
+    from cocarry.recordings.recorder import INPUT_PREFIX, OUTPUT_PREFIX, output_key
+    from cocarry.recordings.replay import ReplayResult, _canonical, _Comparator, make_core
+
+    recording = Recording(path)
+    messages = list(recording.messages(prefixes=[INPUT_PREFIX, OUTPUT_PREFIX]))
+    outputs = [m for m in messages if m.topic.startswith(OUTPUT_PREFIX)]
+    inputs = [pb.RecordedInput.FromString(m.data) for m in messages if m.topic.startswith(INPUT_PREFIX)]
+    read = _best_of(repeats, lambda: sum(1 for _ in recording.messages(prefixes=[INPUT_PREFIX, OUTPUT_PREFIX])))
+
+    compare = math.inf
+    for _ in range(repeats):
+        replayed = [(output_key(m.topic), _canonical(m.decode())) for m in outputs]  # as the core makes them
+        recorded = iter(outputs)
+        comparator = _Comparator(lambda: next(recorded, None), ReplayResult(ok=False, file=str(path)), keep_going=True)
+        t0 = time.perf_counter()
+        for key, msg in replayed:
+            comparator.feed(key, msg, 0)
+        compare = min(compare, time.perf_counter() - t0)
+
+    submit = math.inf
+    for _ in range(repeats):
+        core, spent = make_core(recording.config_toml, recording.session), 0.0
+        for rec in inputs:
+            core.advance(rec.apply_tick - core.tick)
+            t0 = time.perf_counter()
+            core.apply_recorded(rec)
+            spent += time.perf_counter() - t0
+        submit = min(submit, spent)
+    n = 200
+    session_state = _best_of(repeats, lambda: [core.session_state() for _ in range(n)]) / n
+    return {
+        "read": read / max(1, len(messages)) * 1e6,
+        "compare": compare / max(1, len(outputs)) * 1e6,
+        "submit": submit / max(1, len(inputs)) * 1e6,
+        "session_state": session_state * 1e6,
+    }
+
+
 def configure_replay_parser(p: argparse.ArgumentParser) -> None:
     """Arguments of ``cocarry bench replay``."""
     p.add_argument("--file", type=Path, help="replay this recording instead of synthesizing one")
@@ -197,6 +264,10 @@ def run_replay_bench(args: argparse.Namespace) -> dict[str, Any]:
             # the figures above come from a thread sharing the GIL with the physics;
             # this is the recorder's own cost
             out["record_single_thread"] = measure_recorder_cost(path, Path(tmp) / "rerecord.mcap")
+        if args.file is not None:
+            from cocarry.server.physics import warm_up
+
+            warm_up()  # compile the physics first, as set-up does (synthesizing did it above): replay is timed, not numba
         print(f"replaying {path} ...", file=sys.stderr)
         result = replay(path)
         out["replay"] = {
@@ -205,6 +276,7 @@ def run_replay_bench(args: argparse.Namespace) -> dict[str, Any]:
             "ticks": result.ticks,
             "sim_seconds": result.sim_seconds,
             "wall_seconds": result.wall_seconds,
+            "setup_seconds": result.setup_seconds,
             "speed_x_real_time": result.speed_x_real_time,
             "physics_fraction": result.physics_seconds / result.wall_seconds if result.wall_seconds else None,
             "speed_x_real_time_excluding_physics": (
@@ -216,6 +288,7 @@ def run_replay_bench(args: argparse.Namespace) -> dict[str, Any]:
             "first_mismatch": None if result.first_mismatch is None else str(result.first_mismatch),
             "goal_x_real_time": 100.0,
         }
+        out["replay_costs_us"] = measure_replay_costs(path)
         from cocarry.recordings.grade import grade
 
         t0 = time.perf_counter()
@@ -235,7 +308,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         print(json.dumps(out))
     else:
-        for section in ("record", "record_single_thread", "replay", "grade"):
+        for section in ("record", "record_single_thread", "replay", "replay_costs_us", "grade"):
             for k, v in out.get(section, {}).items():
                 print(f"{section}.{k}: {v:.4g}" if isinstance(v, float) else f"{section}.{k}: {v}")
     return 0 if out["replay"]["ok"] else 1

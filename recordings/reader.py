@@ -36,7 +36,7 @@ import zlib
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from google.protobuf.message import Message
@@ -72,6 +72,7 @@ _U64 = struct.Struct("<Q")
 _MSG_HEAD = struct.Struct("<HIQQ")  # channel_id, sequence, log_time, publish_time
 _CHUNK_HEAD = struct.Struct("<QQQI")  # start, end, uncompressed_size, uncompressed_crc
 _OPLEN = struct.Struct("<BQ")
+_UNROUTED = object()  # a channel not looked up yet
 
 
 class _Bad(Exception):
@@ -91,9 +92,12 @@ class ReadIssue:
         return f"{Path(self.path).name}@{self.offset}: {self.kind}: {self.detail}"
 
 
-@dataclass(frozen=True)
-class RecordedMessage:
-    """One message as stored: raw protobuf bytes plus MCAP envelope."""
+class RecordedMessage(NamedTuple):
+    """One message as stored: raw protobuf bytes plus MCAP envelope.
+
+    A NamedTuple rather than a frozen dataclass: a replay reads ~1000 of these
+    per simulated second, and a tuple is built 3x faster.
+    """
 
     topic: str
     schema: str  # protobuf full name, e.g. "cocarry.v1.SessionState"
@@ -252,6 +256,17 @@ class _PartState:
     channel_schema_names: dict[int, str] = field(default_factory=dict)  # from cocarry.channel metadata
     reported_unknown: set[int] = field(default_factory=set)
     complete: bool = False
+    # channel id -> (topic, schema name) of a wanted channel, None for one filtered out;
+    # cleared whenever a schema or channel is declared, so it never goes stale
+    routes: dict[int, tuple[str, str] | None] = field(default_factory=dict)
+
+    def add_schema(self, sid: int, name: str, data: bytes) -> None:
+        self.schemas.setdefault(sid, (name, data))
+        self.routes.clear()
+
+    def add_channel(self, cid: int, topic: str, sid: int) -> None:
+        self.channels.setdefault(cid, (topic, sid))
+        self.routes.clear()
 
 
 class Recording:
@@ -372,9 +387,11 @@ class Recording:
         self,
         want_messages: bool,
         progress: Callable[[int], None] | None = None,
-    ) -> Iterator[tuple[str, Any]]:
-        """Events over all parts: ("metadata", (part, name, dict)) and
-        ("message", RecordedMessage); chunks are only decoded if wanted."""
+        wanted: Callable[[str], bool] | None = None,
+    ) -> Iterator[Any]:
+        """With ``want_messages`` the RecordedMessages (on topics ``wanted`` accepts,
+        default all) of all parts, else their metadata records as (part, name, dict)
+        without decoding any chunk."""
         for index, path in enumerate(self.paths, start=1):
             st = _PartState(index=index, path=path)
             data = self._open(path)
@@ -386,23 +403,23 @@ class Recording:
                 for offset, op, body in self._records(st, buf, progress):
                     try:
                         if op == OP_CHUNK:
-                            if want_messages:
-                                yield from self._chunk(st, offset, body)
+                            records = self._chunk(st, offset, body) if want_messages else None
+                            if records is not None:
+                                yield from self._walk(st, offset, records, wanted)
                         elif op == OP_METADATA:
                             name, data = _parse_metadata(body)
                             if name == "cocarry.channel":
                                 self._note_channel_metadata(st, data)
-                            yield "metadata", (index, name, data)
+                            if not want_messages:
+                                yield index, name, data
                         elif op == OP_SCHEMA:
                             sid, name, _enc, sdata = _parse_schema(body)
-                            st.schemas.setdefault(sid, (name, sdata))
+                            st.add_schema(sid, name, sdata)
                         elif op == OP_CHANNEL:
                             cid, sid, topic, _enc = _parse_channel(body)
-                            st.channels.setdefault(cid, (topic, sid))
-                        elif op == OP_MESSAGE and want_messages:
-                            msg = self._message(st, offset, body)
-                            if msg is not None:
-                                yield "message", msg
+                            st.add_channel(cid, topic, sid)
+                        elif op == OP_MESSAGE and want_messages:  # outside any chunk: walk the one record
+                            yield from self._walk(st, offset, buf[offset : offset + 9 + len(body)], wanted)
                     except (_Bad, struct.error) as exc:
                         kind = "corrupt_chunk" if op == OP_CHUNK else "corrupt_record"
                         self._issue(path, offset, kind, f"{OPCODE_NAMES.get(op, op)}: {exc}; skipped")
@@ -417,48 +434,66 @@ class Recording:
         st.channel_schema_names[cid] = data.get("schema", "")
         if cid not in st.channels and "topic" in data:
             st.channels[cid] = (data["topic"], -1)
+        st.routes.clear()
 
-    def _chunk(self, st: _PartState, offset: int, body: memoryview) -> Iterator[tuple[str, Any]]:
+    def _chunk(self, st: _PartState, offset: int, body: memoryview) -> bytes | None:
+        """The records of a Chunk, None (and an issue) if it is corrupt."""
         try:
-            data, t0, t1 = _chunk_records(body)
+            return _chunk_records(body)[0]
         except (_Bad, struct.error) as exc:
             self._issue(st.path, offset, "corrupt_chunk", f"{exc}; chunk skipped")
-            return
-        inner = memoryview(data)
-        pos, size = 0, len(inner)
+            return None
+
+    def _walk(
+        self, st: _PartState, offset: int, records: bytes | memoryview, wanted: Callable[[str], bool] | None
+    ) -> Iterator[RecordedMessage]:
+        """The wanted messages among ``records`` (a chunk's content, or one top-level Message
+        record); ``offset`` names it in issues.
+
+        The reader's hot loop: one pass per record, message records decoded inline.
+        """
+        unpack_record, unpack_message = _OPLEN.unpack_from, _MSG_HEAD.unpack_from
+        routes, part = st.routes, st.index  # add_channel/add_schema clear routes in place
+        pos, size = 0, len(records)
         while pos < size:
             if pos + 9 > size:
                 raise _Bad(f"chunk at {offset}: inner record header out of bounds")
-            op, length = _OPLEN.unpack_from(inner, pos)
-            end = pos + 9 + length
+            op, length = unpack_record(records, pos)
+            start = pos + 9
+            end = start + length
             if end > size:
                 raise _Bad(f"chunk at {offset}: inner record out of bounds")
-            rec = inner[pos + 9 : end]
             if op == OP_MESSAGE:
-                msg = self._message(st, offset, rec)
-                if msg is not None:
-                    yield "message", msg
+                if length < _MSG_HEAD.size:
+                    raise _Bad("message record too short")
+                cid, seq, log_t, pub_t = unpack_message(records, start)
+                route = routes.get(cid, _UNROUTED)
+                if route is _UNROUTED:
+                    route = self._route(st, offset, cid, wanted)
+                if route is not None:
+                    data = bytes(records[start + _MSG_HEAD.size : end])  # no copy when records is bytes
+                    yield RecordedMessage(route[0], route[1], log_t, pub_t, seq, data, part)
             elif op == OP_CHANNEL:
-                cid, sid, topic, _enc = _parse_channel(rec)
-                st.channels.setdefault(cid, (topic, sid))
+                cid, sid, topic, _enc = _parse_channel(memoryview(records)[start:end])
+                st.add_channel(cid, topic, sid)
             elif op == OP_SCHEMA:
-                sid, name, _enc, sdata = _parse_schema(rec)
-                st.schemas.setdefault(sid, (name, sdata))
+                sid, name, _enc, sdata = _parse_schema(memoryview(records)[start:end])
+                st.add_schema(sid, name, sdata)
             pos = end
 
-    def _message(self, st: _PartState, offset: int, body: memoryview) -> RecordedMessage | None:
-        if len(body) < _MSG_HEAD.size:
-            raise _Bad("message record too short")
-        cid, seq, log_t, pub_t = _MSG_HEAD.unpack_from(body, 0)
+    def _route(self, st: _PartState, offset: int, cid: int, wanted: Callable[[str], bool] | None) -> tuple[str, str] | None:
+        """(topic, schema name) of channel ``cid`` if its messages are wanted, else None (cached once known)."""
         ch = st.channels.get(cid)
         if ch is None:
             if cid not in st.reported_unknown:
                 st.reported_unknown.add(cid)
                 self._issue(st.path, offset, "unknown_channel", f"messages on undeclared channel {cid} skipped")
-            return None
+            return None  # not cached: the channel may still be declared
         topic, sid = ch
         schema = st.schemas.get(sid, (st.channel_schema_names.get(cid, ""), b""))[0]
-        return RecordedMessage(topic, schema, log_t, pub_t, seq, bytes(body[_MSG_HEAD.size :]), st.index)
+        route = (topic, schema) if wanted is None or wanted(topic) else None
+        st.routes[cid] = route
+        return route
 
     # ------------------------------------------------------------- public API
     def messages(
@@ -471,14 +506,14 @@ class Recording:
         topic and/or topic prefix. ``progress(n_bytes)`` is called as bytes are read."""
         topic_set = set(topics) if topics is not None else None
         prefix_tuple = tuple(prefixes) if prefixes is not None else None
+
+        def wanted(topic: str) -> bool:  # asked once per channel, not per message
+            return (topic_set is not None and topic in topic_set) or (
+                prefix_tuple is not None and topic.startswith(prefix_tuple)
+            )
+
         everything = topic_set is None and prefix_tuple is None
-        for kind, item in self._scan(True, progress):
-            if kind == "metadata":
-                continue
-            if everything or (topic_set is not None and item.topic in topic_set) or (
-                prefix_tuple is not None and item.topic.startswith(prefix_tuple)
-            ):
-                yield item
+        return self._scan(True, progress, None if everything else wanted)
 
     def decoded(self, topics: Iterable[str] | None = None, prefixes: Iterable[str] | None = None) -> Iterator[tuple[RecordedMessage, Message]]:
         """(envelope, decoded protobuf) pairs; see :meth:`messages`."""
@@ -489,7 +524,7 @@ class Recording:
     def metadata(self) -> list[tuple[int, str, dict[str, str]]]:
         """All metadata records as (part, name, data), in file order (cached)."""
         if self._metadata is None:
-            self._metadata = [item for kind, item in self._scan(False) if kind == "metadata"]
+            self._metadata = list(self._scan(False))
         return self._metadata
 
     def metadata_named(self, name: str) -> list[dict[str, str]]:

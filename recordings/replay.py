@@ -9,7 +9,10 @@ applied them) and compares each output the core produces with the recorded one
 on the same topic: protobuf ``SerializeToString`` equality with
 ``server_time_ns`` cleared (the one field that is wall-clock). The first
 difference is named by tick, topic and field path
-(e.g. ``trainees[1].wrench.force.x``).
+(e.g. ``trainees[1].wrench.force.x``). The file is read once for both inputs
+and outputs, and an output is first compared as bytes, carrying the recorded
+``server_time_ns`` (see ``_Comparator._same_as_recorded``): the same verdict,
+at a fraction of the cost of parsing and re-serializing both.
 
 Outputs are matched per topic by their MCAP sequence number (the per-topic
 publication count stamped by the producer), so outputs the recorder dropped
@@ -98,6 +101,16 @@ def _diff_value(fd: Any, va: Any, vb: Any, name: str) -> tuple[str, str, str] | 
     return None
 
 
+def _stamp(msg: Message, names: tuple[str, ...], time_ns: int) -> bool:
+    """Set the wall-clock fields ``names`` of ``msg`` to ``time_ns``; False if it does not fit them."""
+    try:
+        for name in names:
+            setattr(msg, name, time_ns)
+    except ValueError:  # a log time beyond int64
+        return False
+    return True
+
+
 def _canonical(msg: Message) -> Message:
     for name in CLEARED_FIELDS:
         if name in msg.DESCRIPTOR.fields_by_name:
@@ -130,6 +143,7 @@ class ReplayResult:
     ticks: int = 0
     sim_seconds: float = 0.0
     wall_seconds: float = 0.0
+    setup_seconds: float = 0.0  # part of wall_seconds before the first tick: config, build check, the core
     physics_seconds: float = 0.0  # time inside SessionCore (advance + submit)
     speed_x_real_time: float = 0.0
     inputs: int = 0
@@ -196,20 +210,64 @@ def make_core(config_toml: str, session: str, overrides: dict[str, Any] | None =
     return session_mod.SessionCore(cfg, session, params)
 
 
-def _apply(core: Any, rec: pb.RecordedInput) -> None:
+def _input_applier(core: Any) -> Callable[[pb.RecordedInput], None]:
+    """How ``core`` re-applies a recorded input (looked up once, not per input)."""
     apply_recorded = getattr(core, "apply_recorded", None)
     if apply_recorded is not None:
-        apply_recorded(rec)
-    elif rec.key.endswith("/control"):
-        core.command(rec.payload, rec.receive_time_ns)
-    else:
-        core.submit(rec.key, rec.payload, rec.receive_time_ns)
+        return apply_recorded
+
+    def apply(rec: pb.RecordedInput) -> None:  # a core without apply_recorded
+        if rec.key.endswith("/control"):
+            core.command(rec.payload, rec.receive_time_ns)
+        else:
+            core.submit(rec.key, rec.payload, rec.receive_time_ns)
+
+    return apply
 
 
-def _input_stream(recording: Recording, result: ReplayResult | None) -> Iterator[pb.RecordedInput]:
-    """Recorded inputs in file order; counts gaps (dropped inputs) in ``result``."""
+class _RecordingStreams:
+    """One pass over a recording's inputs and outputs, consumed as two streams.
+
+    Replay takes inputs in file order and reads outputs ahead of them (to find
+    the counterpart of each replayed one); reading the file once and buffering
+    whatever the other stream has not taken yet halves the reading cost. The
+    buffers stay short because the file holds both in production order.
+    """
+
+    def __init__(self, recording: Recording) -> None:
+        self._messages = recording.messages(prefixes=[INPUT_PREFIX, OUTPUT_PREFIX])
+        self._inputs: deque[RecordedMessage] = deque()
+        self._outputs: deque[RecordedMessage] = deque()
+
+    def next_output(self) -> RecordedMessage | None:
+        """The next recorded output, None at the end of the recording."""
+        if self._outputs:
+            return self._outputs.popleft()
+        for m in self._messages:
+            if not m.topic.startswith(INPUT_PREFIX):
+                return m
+            self._inputs.append(m)
+        return None
+
+    def inputs(self) -> Iterator[RecordedMessage]:
+        """The recorded inputs, in file order."""
+        while True:
+            if self._inputs:
+                yield self._inputs.popleft()
+                continue
+            m = next(self._messages, None)
+            if m is None:
+                return
+            if m.topic.startswith(INPUT_PREFIX):
+                yield m
+            else:
+                self._outputs.append(m)
+
+
+def _input_stream(inputs: Iterator[RecordedMessage], result: ReplayResult | None) -> Iterator[pb.RecordedInput]:
+    """Recorded inputs (``/in/`` messages in file order) decoded; counts gaps (dropped inputs) in ``result``."""
     last_seq: dict[str, int] = {}
-    for m in recording.messages(prefixes=[INPUT_PREFIX]):
+    for m in inputs:
         prev = last_seq.get(m.topic, 0)
         if m.sequence != prev + 1 and result is not None:
             result.inputs_missing += max(0, m.sequence - prev - 1)
@@ -217,9 +275,7 @@ def _input_stream(recording: Recording, result: ReplayResult | None) -> Iterator
                 f"{m.topic}: inputs {prev + 1}..{m.sequence - 1} missing from the recording (dropped): exact replay impossible"
             )
         last_seq[m.topic] = m.sequence
-        rec = pb.RecordedInput()
-        rec.ParseFromString(m.data)
-        yield rec
+        yield pb.RecordedInput.FromString(m.data)
 
 
 def _output_tick(msg: Message, default: int) -> int:
@@ -235,14 +291,16 @@ the replay produced something the recording does not have."""
 class _Comparator:
     """Pairs replayed outputs with recorded ones, per topic, by sequence number."""
 
-    def __init__(self, recorded: Iterator[RecordedMessage], result: ReplayResult, keep_going: bool) -> None:
-        self._recorded = recorded
+    def __init__(self, next_recorded: Callable[[], RecordedMessage | None], result: ReplayResult, keep_going: bool) -> None:
+        self._next_recorded = next_recorded  # the next recorded output, None at the end
         self._exhausted = False
         self._pending: dict[str, deque[RecordedMessage]] = {}
         self._produced: dict[str, int] = {}
+        self._topics: dict[str, str] = {}  # output key -> recording topic
+        # per output type: its CLEARED_FIELDS and a message to parse recorded ones into (see _same_as_recorded)
+        self._wall_clock: dict[type[Message], tuple[tuple[str, ...], Message]] = {}
         self.result = result
         self.keep_going = keep_going
-        self.max_recorded_tick = 0
 
     def _pull_until(self, topic: str) -> bool | None:
         """Read recorded outputs until ``topic`` has one pending: True; False if
@@ -255,9 +313,8 @@ class _Comparator:
             if pulled >= LOOKAHEAD:
                 return None
             pulled += 1
-            try:
-                m = next(self._recorded)
-            except StopIteration:
+            m = self._next_recorded()
+            if m is None:
                 self._exhausted = True
                 return False
             self.result.outputs_recorded += 1
@@ -267,9 +324,8 @@ class _Comparator:
 
     def drain_recorded(self) -> None:
         while not self._exhausted:
-            try:
-                m = next(self._recorded)
-            except StopIteration:
+            m = self._next_recorded()
+            if m is None:
                 self._exhausted = True
                 break
             self.result.outputs_recorded += 1
@@ -283,11 +339,13 @@ class _Comparator:
 
     def feed(self, key: str, msg: Message, core_tick: int) -> bool:
         """Compare one replayed output; False once we should stop."""
-        topic = output_topic(key)
+        topic = self._topics.get(key)
+        if topic is None:
+            topic = self._topics[key] = output_topic(key)
         seq = self._produced.get(topic, 0) + 1
         self._produced[topic] = seq
-        r = self.result
-        while True:
+        queue = self._pending.get(topic)
+        if not queue:
             found = self._pull_until(topic)
             if found is None:
                 return self._mismatch(
@@ -296,27 +354,59 @@ class _Comparator:
                 )
             if not found:
                 return True  # the recording ended before this output: not a divergence
-            head = self._pending[topic][0]
-            if head.sequence < seq:  # recorded more than once? treat as a divergence
-                self._pending[topic].popleft()
-                return self._mismatch(Mismatch(core_tick, topic, head.sequence, "", "duplicate", "-", "recorded sequence repeats"))
-            break
+            queue = self._pending[topic]
+        head = queue[0]
+        if head.sequence < seq:  # recorded more than once? treat as a divergence
+            queue.popleft()
+            return self._mismatch(Mismatch(core_tick, topic, head.sequence, "", "duplicate", "-", "recorded sequence repeats"))
         if head.sequence > seq:
-            r.outputs_skipped_dropped += 1  # this output was dropped by the recorder
+            self.result.outputs_skipped_dropped += 1  # this output was dropped by the recorder
             return True
-        self._pending[topic].popleft()
+        queue.popleft()
+        if self._same_as_recorded(msg, head):
+            self.result.outputs_compared += 1
+            return True
+        return self._compare_canonical(msg, head, topic, seq, core_tick)
+
+    def _same_as_recorded(self, msg: Message, head: RecordedMessage) -> bool:
+        """Whether ``msg``, given the recorded wall-clock fields (CLEARED_FIELDS), serializes to ``head.data``.
+
+        The common case, made cheap. Equal bytes mean equal messages, so True is
+        exact; False may still be equal (e.g. another serializer's field order),
+        which :meth:`_compare_canonical` decides. The runtime stamps
+        ``server_time_ns`` with the time it records the output at, so the log
+        time is tried before parsing the recorded message for the value.
+        """
+        cls = type(msg)
+        known = self._wall_clock.get(cls)
+        if known is None:
+            names = tuple(n for n in CLEARED_FIELDS if n in cls.DESCRIPTOR.fields_by_name)
+            known = self._wall_clock[cls] = (names, cls())
+        names, recorded = known
+        data = head.data
+        if names and _stamp(msg, names, head.log_time_ns) and msg.SerializeToString() == data:
+            return True
+        if names:
+            try:
+                recorded.ParseFromString(data)
+            except Exception:  # noqa: BLE001 - reported by _compare_canonical
+                return False
+            for name in names:
+                setattr(msg, name, getattr(recorded, name))
+        return msg.SerializeToString() == data
+
+    def _compare_canonical(self, msg: Message, head: RecordedMessage, topic: str, seq: int, core_tick: int) -> bool:
+        """Both messages with CLEARED_FIELDS cleared, compared by serialization; a difference is named."""
         rec_msg = type(msg)()
         try:
             rec_msg.ParseFromString(head.data)
         except Exception as exc:  # noqa: BLE001 - a bad record is a divergence, not a crash
             return self._mismatch(Mismatch(core_tick, topic, seq, "", "<unparsable>", "-", f"recorded message does not parse: {exc}"))
-        tick = _output_tick(rec_msg, core_tick)
-        self.max_recorded_tick = max(self.max_recorded_tick, tick)
+        self.result.outputs_compared += 1
         replayed = _canonical(msg)  # the core's own fresh message: clearing in place is fine
         if _canonical(rec_msg).SerializeToString() == replayed.SerializeToString():
-            r.outputs_compared += 1
             return True
-        r.outputs_compared += 1
+        tick = _output_tick(rec_msg, core_tick)
         if head.schema and head.schema != msg.DESCRIPTOR.full_name:
             return self._mismatch(Mismatch(tick, topic, seq, "", head.schema, msg.DESCRIPTOR.full_name, "message type differs"))
         diff = first_difference(rec_msg, replayed)
@@ -331,10 +421,6 @@ class _Comparator:
         if r.first_mismatch is None:
             r.first_mismatch = mm
         return self.keep_going
-
-
-def _recorded_outputs(recording: Recording) -> Iterator[RecordedMessage]:
-    return recording.messages(prefixes=[OUTPUT_PREFIX])
 
 
 def _start_tick(recording: Recording) -> int:
@@ -372,7 +458,10 @@ def replay(
             f"recording starts at tick {start_tick}, not at the session start: exact replay needs the whole session"
         )
     core = make_core(config_toml, session)
-    comparator = _Comparator(_recorded_outputs(recording), result, keep_going)
+    result.setup_seconds = time.perf_counter() - t_wall
+    streams = _RecordingStreams(recording)
+    comparator = _Comparator(streams.next_output, result, keep_going)
+    apply = _input_applier(core)
     physics_s = 0.0
     stop = False
 
@@ -390,7 +479,7 @@ def replay(
                 progress(core.tick, 0)
         return True
 
-    for rec in _input_stream(recording, result):
+    for rec in _input_stream(streams.inputs(), result):
         result.inputs += 1
         if rec.apply_tick < core.tick:
             result.inputs_out_of_order += 1
@@ -406,7 +495,7 @@ def replay(
             stop = True
             break
         t0 = time.perf_counter()
-        _apply(core, rec)
+        apply(rec)
         physics_s += time.perf_counter() - t0
     if not stop:
         # run on until every recorded output has a counterpart (the session ran
@@ -518,7 +607,7 @@ def resimulate_to_recording(
                 if progress is not None:
                     progress(core.tick, last_out_tick)
 
-        for original in _input_stream(recording, None):
+        for original in _input_stream(recording.messages(prefixes=[INPUT_PREFIX]), None):
             run_to(original.apply_tick)
             # re-submit through the new core: it re-judges the input and we record its verdict
             if original.key.endswith("/control"):

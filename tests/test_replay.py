@@ -104,6 +104,43 @@ def test_cli_exit_codes_and_json(recording: Path, tmp_path: Path, capsys: pytest
     assert cocarry_main(["replay", str(tmp_path / "missing.mcap")]) == 2
 
 
+def test_server_times_apart_from_the_log_time_are_ignored_too(recording: Path, tmp_path: Path) -> None:
+    """The runtime stamps server_time_ns with the log time (replay's cheap guess); any other value is ignored as well."""
+
+    def shift_server_time(m: RecordedMessage) -> bytes:
+        if m.topic.startswith("/out/") and m.schema != "cocarry.v1.Error":
+            msg = m.decode()
+            msg.server_time_ns = m.log_time_ns + 777 * m.sequence
+            return msg.SerializeToString()
+        return m.data
+
+    shifted = tmp_path / "shifted.mcap"
+    rewrite(recording, shifted, shift_server_time)
+    result = replay(shifted)
+    assert result.ok, result.first_mismatch
+    assert result.outputs_compared == replay(recording).outputs_compared
+
+
+def test_outputs_serialized_in_another_field_order_still_match(recording: Path, tmp_path: Path) -> None:
+    """Equal messages whose recorded bytes are not this serializer's (fields out of order) are equal, not a divergence."""
+
+    def reorder(m: RecordedMessage) -> bytes:
+        if m.topic.endswith("/wrench"):
+            msg = m.decode()
+            wrench_only = type(msg)()
+            wrench_only.wrench.CopyFrom(msg.wrench)
+            msg.ClearField("wrench")
+            data = wrench_only.SerializeToString() + msg.SerializeToString()  # field 10 first: parses as the same message
+            assert data != m.data and type(msg).FromString(data).SerializeToString() == m.data
+            return data
+        return m.data
+
+    reordered = tmp_path / "reordered.mcap"
+    rewrite(recording, reordered, reorder)
+    result = replay(reordered)
+    assert result.ok, result.first_mismatch
+
+
 def test_dropped_outputs_are_skipped_but_dropped_inputs_make_replay_inexact(recording: Path, tmp_path: Path) -> None:
     no_wrench = tmp_path / "no_wrench.mcap"
     rewrite(recording, no_wrench, lambda m: None if m.topic.endswith("/wrench") and m.sequence % 5 == 0 else m.data)
@@ -172,3 +209,6 @@ def test_bench_replay_reports_figures(recording: Path) -> None:
     assert out["replay"]["ok"] is True
     assert out["replay"]["speed_x_real_time"] > 0
     assert 0 < out["replay"]["physics_fraction"] < 1
+    assert 0 < out["replay"]["setup_seconds"] < out["replay"]["wall_seconds"]
+    assert set(out["replay_costs_us"]) == {"read", "compare", "submit", "session_state"}
+    assert all(us > 0 for us in out["replay_costs_us"].values())
