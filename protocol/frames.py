@@ -337,14 +337,13 @@ def pose_to_matrix_unchecked(pose: pb.Pose) -> FloatArray:
     q = np.array((w, x, y, z))
     norm = math.sqrt(q.dot(q))  # np.linalg.norm's own dot, see _quaternion_of_rows
     w, x, y, z = w / norm, x / norm, y / norm, z / norm
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y), p.x],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x), p.y],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y), p.z],
-            [0.0, 0.0, 0.0, 1.0],
-        ]
-    )
+    flat = (
+        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y), p.x,
+        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x), p.y,
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y), p.z,
+        0.0, 0.0, 0.0, 1.0,
+    )  # fmt: skip
+    return np.array(flat).reshape(4, 4)  # a flat tuple converts faster than nested lists
 
 
 # --- Unity (left-handed, y up) <-> server (right-handed, z up) ---------------
