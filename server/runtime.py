@@ -13,8 +13,9 @@ Threads and their jobs (the physics never waits on the network):
   monotonic clock. The thread sleeps until the next batch boundary
   (``batch_ms``, 4 ms) or until an input arrives; a fresh input is answered
   at once by running the next tick early (the session may lead the wall clock
-  by ``max_lead_ticks``, 1), so a pose waits for at most the step in progress
-  plus its own step. Each pass advances at most ``max_batch_ticks`` ticks
+  by ``max_lead_ticks``, 4: with 8 trainees a pose arrives every 1.4 ms, and a
+  lead of 1 made many wait for the wall clock's next tick), so a pose waits for
+  at most the step in progress plus its own step. Each pass advances at most ``max_batch_ticks`` ticks
   per session before draining inputs again (low latency when the physics is
   slow). When a session falls more than ``max_lag_ticks`` behind the wall
   clock, the excess ticks are dropped: the session's clock slips (it runs
@@ -161,7 +162,7 @@ class ServerConfig:
     batch_ms: float = 4.0  # pacing period when no input waits for an answer
     max_batch_ticks: int = 1  # ticks per session per pass before inputs are drained again (latency under load)
     max_lag_ticks: int = 50  # beyond this lag the session clock slips (counted as overruns)
-    max_lead_ticks: int = 1  # a fresh input may run the next tick early (saves up to a tick of latency)
+    max_lead_ticks: int = 4  # fresh inputs may run ticks early, up to this far ahead of the wall clock
     inbox_size: int = 8192  # input messages buffered between Zenoh callbacks and the physics
     report_unknown_sessions: bool = True
     token_check_s: float = 0.5  # how long to wait for other servers' tokens before claiming a session
