@@ -273,6 +273,7 @@ class SessionCore:
         self._commands: Any = None  # HandleCommands of the compiled path
         self._commands_epoch = -1  # self._epoch when they were built
         self._epoch = 0  # counts calls that may change a slot's pose command (submit, command, join)
+        self._kick_source: Any = None  # the self._kick the commands' kick copies
         self.tick = 0
         self.paused = False
         self.recording = self.params.recording
@@ -852,7 +853,9 @@ class SessionCore:
             if rebuild and c.active[i]:
                 c.anchor[i], c.raw_T[i], c.velocity[i], c.omega[i] = s.anchor, s.raw_T, s.velocity, s.omega
                 c.since_tick[i] = s.last_input_tick
-        if rebuild:  # the kick and the extrapolation limit change by commands only
+        if (c.kick_until, c.max_extrapolation_s) != (self._kick_until, self.params.max_extrapolation_s) or self._kick is not self._kick_source:
+            # a command changed the kick or the extrapolation limit (self._kick is replaced, never written)
+            self._kick_source = self._kick
             c = self._commands = dataclasses.replace(c, max_extrapolation_s=self.params.max_extrapolation_s, kick=self._kick.copy(), kick_until=self._kick_until)
         return c
 
