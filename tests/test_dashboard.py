@@ -295,7 +295,8 @@ def test_dashboard_attaches_and_builds_scene() -> None:
         wait_until(lambda: np.allclose(dash.node("trainee2/proxy").position, (1.0, 0.0, 0.0), atol=1e-6), "trainee 2's proxy at +x")
         wait_until(lambda: dash.latest_status() is not None, "a status poll")
         assert dash.latest_status().server_id == SERVER_ID
-        assert dash.counters["states"] > 0 and dash.counters["bad_states"] == 0
+        wait_until(lambda: dash.counters["states"] > 0, "a SessionState")  # 60 Hz, but the attach may be fresh
+        assert dash.counters["bad_states"] == 0
         # A bad handle pose (NaN) is refused by the server: the dashboard shows its Error and the count.
         bad = pb.HandlePose(schema_version=1, session=SESSION, trainee="trainee1", seq=1, tracking_valid=True)
         bad.pose.position.x = float("nan")
