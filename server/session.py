@@ -271,8 +271,7 @@ class SessionCore:
         self.model = SessionModel(cfg)
         self.state = self.model.initial_state()
         self._commands: Any = None  # HandleCommands of the compiled path
-        self._commands_epoch = -1  # self._epoch when they were built
-        self._epoch = 0  # counts calls that may change a slot's pose command (submit, command, join)
+        self._commands_stale: set[int] = set()  # slots whose row in it is out of date
         self._kick_source: Any = None  # the self._kick the commands' kick copies
         self.tick = 0
         self.paused = False
@@ -406,7 +405,6 @@ class SessionCore:
         ``.../<trainee>/measured_wrench``). Never raises on bad input.
         """
         payload = bytes(payload)
-        self._epoch += 1
         code = self._submit(key, payload, receive_time_ns)
         return self._record(key, payload, receive_time_ns, code)
 
@@ -487,6 +485,7 @@ class SessionCore:
         slot.last_input_tick = self.tick
         slot.status = pb.TRAINEE_STATUS_ACTIVE
         slot.answer_pending = True
+        self._commands_stale.add(slot.index)  # a new pose (and velocity, maybe anchor) to hold
 
     def _submit_handle(self, slot: _TraineeSlot, payload: bytes, receive_time_ns: int) -> int | None:
         msg = self._decode_input(
@@ -559,7 +558,6 @@ class SessionCore:
     def join(self, key: str, payload: bytes, receive_time_ns: int) -> tuple[pb.JoinReply, pb.RecordedInput]:
         """Answer a Join on ``.../<trainee>/join``. Accepting resets the trainee's seq numbering."""
         payload = bytes(payload)
-        self._epoch += 1
         reply, code = self._join(key, payload)
         return reply, self._record(key, payload, receive_time_ns, code)
 
@@ -601,7 +599,6 @@ class SessionCore:
     def command(self, cmd_bytes: bytes, receive_time_ns: int) -> tuple[pb.CommandReply, pb.RecordedInput]:
         """Apply an instructor Command (pause/resume/reset/set_parameter/kick/start|stop_recording)."""
         payload = bytes(cmd_bytes)
-        self._epoch += 1
         ok, message, code = self._command(payload)
         if not ok and code is not None:
             self._reject(None, "", code, message)
@@ -643,6 +640,7 @@ class SessionCore:
 
     def _regrab(self) -> None:
         """Re-anchor every held handle on its proxy: hands moved during a pause must not yank the payload."""
+        self._commands_stale.update(range(len(self.slots)))
         for s in self.slots:
             if s.role == "vr" and s.raw_T is not None:
                 s.anchor = self.state.proxy_T[s.index] @ np.linalg.inv(s.raw_T)
@@ -650,6 +648,7 @@ class SessionCore:
 
     def _reset(self) -> None:
         self.state = self.model.initial_state()
+        self._commands_stale.update(range(len(self.slots)))
         self._kick = np.zeros(6)
         self._kick_until = 0
         for s in self.slots:
@@ -713,15 +712,18 @@ class SessionCore:
                 continue
             age = self.tick - s.last_input_tick
             if age > self._release_ticks:
-                if s.status != pb.TRAINEE_STATUS_RELEASED:
-                    s.status = pb.TRAINEE_STATUS_RELEASED
+                status = pb.TRAINEE_STATUS_RELEASED
+                if s.status != status:
                     s.needs_anchor = True
                     s.last_seq = None  # a restarted client may number from scratch
                     s.measured = np.zeros(6)
             elif age > self._stale_ticks:
-                s.status = pb.TRAINEE_STATUS_STALE
+                status = pb.TRAINEE_STATUS_STALE
             else:
-                s.status = pb.TRAINEE_STATUS_ACTIVE
+                status = pb.TRAINEE_STATUS_ACTIVE
+            if s.status != status:
+                s.status = status
+                self._commands_stale.add(s.index)  # held or let go
 
     def _step_inputs(self):  # noqa: ANN202 - physics.StepInputs
         """What the physics sees this tick: held/extrapolated commands, activity, measured wrenches, kick."""
@@ -833,7 +835,8 @@ class SessionCore:
         return max(1, k)
 
     def _handle_commands(self) -> Any:  # physics.HandleCommands
-        """Each slot's hold/extrapolation for the compiled path (rows rebuilt after any input)."""
+        """Each slot's hold/extrapolation for the compiled path (rows rebuilt for the slots marked stale:
+        a fresh pose, a status change, a re-grab or a reset)."""
         from cocarry.server.physics import HandleCommands
 
         n = len(self.slots)
@@ -844,15 +847,15 @@ class SessionCore:
                 velocity=np.zeros((n, 3)), omega=np.zeros((n, 3)), since_tick=np.zeros(n, dtype=np.int64),
                 max_extrapolation_s=0.0, kick=np.zeros(6), kick_until=0,
             )  # fmt: skip
-            self._commands_epoch = -1
-        rebuild = self._commands_epoch != self._epoch
-        self._commands_epoch = self._epoch
-        for s in self.slots:
-            i = s.index
-            c.active[i] = (s.status == _ACTIVE or s.status == _STALE) and s.role == "vr" and s.raw_T is not None
-            if rebuild and c.active[i]:
-                c.anchor[i], c.raw_T[i], c.velocity[i], c.omega[i] = s.anchor, s.raw_T, s.velocity, s.omega
-                c.since_tick[i] = s.last_input_tick
+            self._commands_stale.update(range(n))
+        for i in self._commands_stale:
+            slot = self.slots[i]
+            active = (slot.status == _ACTIVE or slot.status == _STALE) and slot.role == "vr" and slot.raw_T is not None
+            c.active[i] = active
+            if active:
+                c.anchor[i], c.raw_T[i], c.velocity[i], c.omega[i] = slot.anchor, slot.raw_T, slot.velocity, slot.omega
+                c.since_tick[i] = slot.last_input_tick
+        self._commands_stale.clear()
         if (c.kick_until, c.max_extrapolation_s) != (self._kick_until, self.params.max_extrapolation_s) or self._kick is not self._kick_source:
             # a command changed the kick or the extrapolation limit (self._kick is replaced, never written)
             self._kick_source = self._kick
