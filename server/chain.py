@@ -182,7 +182,7 @@ def Workspace(n, dtype):  # noqa: ANN001, ANN201, N802
 
 @njit(cache=True)
 def _rnea(kind, axis, placement, mass, com, inertia, armature, gravity, q, qd, qdd, R, p, ws, tau):  # noqa: ANN001, ANN202
-    """RNEA into ``tau``; R, p and ws from :func:`_workspace` (R, p left holding the kinematics)."""
+    """RNEA into ``tau``; R, p and ws from :func:`Workspace` (R, p left holding the kinematics)."""
     n = q.shape[0]
     _kinematics(kind, axis, placement, q, R, p)
     v, w, a, al = ws[0], ws[1], ws[2], ws[3]  # parent's [v, ω] and spatial acceleration [a, α]

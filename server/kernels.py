@@ -13,7 +13,9 @@ have the trainee as their leading axis.
 
 from __future__ import annotations
 
+import hashlib
 import math
+from pathlib import Path
 
 import numpy as np
 from numba import njit
@@ -765,3 +767,27 @@ def session_ticks(
     o_cur[:] = cur_c
     o_hist[:] = hist
     o_ik[:] = ik
+
+
+def drop_stale_cache(cache_dir: Path, source: Path, pattern: str, stamp_name: str) -> bool:
+    """Delete the numba cache files ``cache_dir/pattern`` unless ``cache_dir/stamp_name`` holds the
+    SHA-256 of ``source``, then stamp it; True if anything was deleted. numba checks a cached
+    function against its own source file only, and :func:`session_ticks` compiles
+    :mod:`cocarry.server.chain`'s kernels into itself: a change to chain.py must drop it too."""
+    digest = hashlib.sha256(source.read_bytes()).hexdigest()
+    stamp = cache_dir / stamp_name
+    if stamp.is_file() and stamp.read_text() == digest:
+        return False
+    dropped = False
+    for cached in cache_dir.glob(pattern):
+        cached.unlink(missing_ok=True)
+        dropped = True
+    stamp.write_text(digest)
+    return dropped
+
+
+try:  # before the first call: so no process runs session_ticks with old robot dynamics
+    drop_stale_cache(Path(session_ticks._cache._cache_path), Path(chain.__file__),
+                     "kernels.session_ticks-*.nb[ic]", "kernels.session_ticks.chain-sha256")  # fmt: skip
+except (AttributeError, OSError):  # another numba, or no writable cache folder (then numba caches nothing there)
+    pass

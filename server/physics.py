@@ -21,7 +21,7 @@ measured one from the inputs and its end effector is the proxy itself.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, fields
 
 import numpy as np
 
@@ -289,7 +289,7 @@ class SessionModel:
                 stop = start + int(np.prod(shape))
                 self._flat_layout.append((name, start, stop, shape))
                 start = stop
-            self._flat_size = start
+            self._handle_field = [f[0] for f in self._flat_layout].index("handle_T")
             self._last_flat: tuple[PhysicsState | None, np.ndarray | None] = (None, None)
         global _fused_warm
         if self.fused and not _fused_warm:
@@ -446,13 +446,15 @@ class SessionModel:
     def flatten(self, state: PhysicsState) -> np.ndarray:
         """The state as one float64 vector in :data:`kernels.STATE_FIELDS` order (tick and time apart)."""
         last_state, last_flat = self._last_flat
-        if state is last_state:  # the state :meth:`step` just made from this vector
+        if state is last_state:  # the state :meth:`step` just made, and its vector
             return last_flat
         return np.concatenate([np.ravel(getattr(state, name)) for name, _, _, _ in self._flat_layout]).astype(float, copy=False)
 
     def unflatten(self, flat: np.ndarray, tick: int) -> PhysicsState:
         """The PhysicsState of a flat state at ``tick`` (views of ``flat``; flags and counts as bool/int)."""
         values = {name: flat[start:stop].reshape(shape) for name, start, stop, shape in self._flat_layout}
+        for view in values.values():
+            view.flags.writeable = False  # the next compiled step reads ``flat``: states are read only
         values["saturated"] = values["saturated"] != 0.0
         values["ik_singular"] = values["ik_singular"].astype(np.int64)
         return PhysicsState(tick=tick, time=tick * self.dt, **values)
@@ -465,6 +467,8 @@ class SessionModel:
         server's session core runs on this, materialising a PhysicsState only when it needs one."""
         if not self.fused:
             raise ValueError("advance() runs the common session only (all virtual, spherical wrists, inertial frame); use step()")
+        if n_ticks < 1:
+            raise ValueError(f"advance() needs n_ticks >= 1, got {n_ticks}")
         c = commands
         out = np.empty_like(flat)
         wrenches = np.empty((n_ticks, self.n, 6))
@@ -497,9 +501,9 @@ class SessionModel:
             max_extrapolation_s=0.0, kick=np.asarray(inputs.kick_wrench, dtype=float), kick_until=state.tick + 1,
         )
         flat, _, _ = self.advance_flat(self.flatten(state), state.tick, commands, 1)
-        # an inactive trainee's handle as given, as in the general step (the kernel never reads
-        # the handles of its input, so ``flat`` still serves as the next step's input)
-        new = replace(self.unflatten(flat, state.tick + 1), handle_T=handle_T)
+        name, start, stop, shape = self._flat_layout[self._handle_field]
+        flat[start:stop] = handle_T.ravel()  # an inactive trainee's handle as given, as in the general step
+        new = self.unflatten(flat, state.tick + 1)
         self._last_flat = (new, flat)
         return new
 
@@ -531,13 +535,15 @@ class SessionModel:
             raise ValueError("a live config change cannot add or remove trainees")
         model = SessionModel(cfg)
         model.T_bs, model.T_sb = self.T_bs, self.T_sb
+        if model.fused:
+            model._fused_constants = model._pack_fused_constants()  # with the kept bases
         return model
 
 
 def warm_up() -> None:
-    """Compile (or load from numba's cache) everything a session step runs, including the fused
-    stages' exact call signatures: build one default session model (set-up and the test suite
-    call this, so no server start-up deadline pays for compilation)."""
+    """Compile (or load from numba's cache) everything a session step runs, with the compiled
+    step's exact call signature: build one default session model, which takes one step (set-up
+    and the test suite call this, so no server start-up deadline pays for compilation)."""
     from cocarry.server.config import default_config
 
     SessionModel(default_config(2))

@@ -754,7 +754,7 @@ class SessionCore:
 
         The compiled path runs every quiet stretch (no status change, SessionState or
         Error flush due before its last tick) in one call; its outputs are the same, tick
-        for tick, as stepping one tick at a time (``tests/test_session_core.py``).
+        for tick, as stepping one tick at a time (``tests/test_session_batching.py``).
         """
         out: list[tuple[str, Message]] = []
         self._flush_errors(out, force_due=False)
@@ -762,8 +762,7 @@ class SessionCore:
         while remaining > 0:
             self._update_status()
             if self.model.fused and not self.paused:
-                k = self._quiet_ticks(remaining)
-                self._advance_compiled(k, out)
+                k = self._advance_compiled(self._quiet_ticks(remaining), out)
             else:
                 k = 1
                 self._advance_one(out)
@@ -786,15 +785,25 @@ class SessionCore:
         st = self.state
         self._wrench_outputs(out, st.wrench, st.saturated, float(st.time))
 
-    def _advance_compiled(self, k: int, out: list[tuple[str, Message]]) -> None:
-        """``k`` quiet ticks in one :meth:`SessionModel.advance_flat` call; WrenchOuts from its traces."""
-        flat, wrenches, saturated = self.model.advance_flat(self._flat, self.tick, self._handle_commands(), k)
+    def _advance_compiled(self, k: int, out: list[tuple[str, Message]]) -> int:
+        """``k`` quiet ticks in one :meth:`SessionModel.advance_flat` call, WrenchOuts from its traces;
+        returns the ticks done (1 if the physics refused them: the session pauses, as in :meth:`_advance_one`)."""
+        try:
+            flat, wrenches, saturated = self.model.advance_flat(self._flat, self.tick, self._handle_commands(), k)
+        except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:  # as in _advance_one
+            self.paused = True
+            self._reject(None, "", pb.ERROR_UNSPECIFIED, f"physics steps {self.tick}+{k} failed ({exc}); session paused, send reset")
+            self._flush_errors(out, force_due=False)
+            self.tick += 1  # the tick goes on, paused (one tick: the caller's loop continues tick by tick)
+            self._wrench_outputs(out, self.state.wrench, self.state.saturated, float(self.state.time))
+            return 1
         phys0 = self._physics_tick
         self._flat, self._state, self._physics_tick = flat, None, phys0 + k
         dt = self.cfg.dt
         for j in range(k):
             self.tick += 1
             self._wrench_outputs(out, wrenches[j], saturated[j], (phys0 + j + 1) * dt)
+        return k
 
     def _wrench_outputs(self, out: list[tuple[str, Message]], wrench: np.ndarray, saturated: np.ndarray, sim_time: float) -> None:
         periodic = self.tick % self.params.wrench_every_ticks == 0
@@ -805,12 +814,16 @@ class SessionCore:
 
     def _scheduled_outputs(self, out: list[tuple[str, Message]]) -> None:
         """The SessionState and throttled Errors due at the current tick."""
-        slot_no = math.floor(self.tick * self.cfg.dt * self.params.state_rate_hz + 1e-9)
+        slot_no = self._state_slot_at(self.tick)
         if slot_no > self._state_slot:
             self._state_slot = slot_no
             out.append((self.state_key, self.session_state()))
         if self._error_pending and self.tick % self._error_ticks == 0:
             self._flush_errors(out, force_due=True)
+
+    def _state_slot_at(self, tick: int) -> int:
+        """Index of the SessionState schedule slot ``tick`` falls in (one is due when it grows)."""
+        return math.floor(tick * self.cfg.dt * self.params.state_rate_hz + 1e-9)
 
     def _quiet_ticks(self, limit: int) -> int:
         """How many ticks from now (at most ``limit``) run with nothing but WrenchOuts in between:
@@ -825,9 +838,8 @@ class SessionCore:
                 k = min(k, self._stale_ticks + 1 - age)
             elif age <= self._release_ticks:
                 k = min(k, self._release_ticks + 1 - age)
-        rate = self.cfg.dt * self.params.state_rate_hz
         for j in range(1, k):  # the next SessionState (60 Hz: within 17 ticks)
-            if math.floor((tick + j) * rate + 1e-9) > self._state_slot:
+            if self._state_slot_at(tick + j) > self._state_slot:
                 k = j
                 break
         if self._error_pending:

@@ -111,3 +111,23 @@ def test_inverse_system_kernel_matches_a_numpy_transcription():
     tau_dot = dq[0] @ qd[0] + dv[0] @ qdd[0] + M[0] @ jerk + est.damping * qdd[0] + Jd[0].T @ F[0] + J[0].T @ Fd[0]
     expected = m.La * tau_dot / m.torque_per_amp + m.Ra * tau_req / m.torque_per_amp + m.back_emf * qd[0]
     np.testing.assert_allclose(U[0], expected, rtol=1e-12, atol=1e-9)
+
+
+def test_a_change_to_chain_py_drops_the_compiled_steps_cache(tmp_path):
+    """numba revalidates session_ticks' cache against kernels.py only; chain.py is compiled into it."""
+    source = tmp_path / "chain.py"
+    source.write_text("v1")
+    cached = [tmp_path / "kernels.session_ticks-640.py311.nbi", tmp_path / "kernels.session_ticks-640.py311.1.nbc"]
+    other = tmp_path / "kernels.exp6-49.py311.nbi"
+    for f in [*cached, other]:
+        f.write_text("x")
+    args = (tmp_path, source, "kernels.session_ticks-*.nb[ic]", "stamp")
+    assert K.drop_stale_cache(*args)  # no stamp yet: whatever is cached is of unknown age
+    assert not any(f.exists() for f in cached) and other.exists()
+    for f in cached:
+        f.write_text("x")  # recompiled
+    assert not K.drop_stale_cache(*args)  # same source: the cache stays
+    assert all(f.exists() for f in cached)
+    source.write_text("v2")
+    assert K.drop_stale_cache(*args)
+    assert not any(f.exists() for f in cached) and other.exists()

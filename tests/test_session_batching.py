@@ -67,3 +67,13 @@ def test_chunked_advance_equals_one_tick_at_a_time():
     assert {pb.TRAINEE_STATUS_ACTIVE, pb.TRAINEE_STATUS_STALE, pb.TRAINEE_STATUS_RELEASED} <= statuses
     assert a.rejected_count("trainee1", pb.ERROR_NOT_FINITE) == 1
     assert any(b"/error" in x[:40] for x in one)
+
+
+def test_the_state_schedule_is_the_same_in_chunks_at_an_awkward_rate():
+    """One rounding of tick·dt·rate for both the schedule and the stretch ends (this rate puts a
+    slot boundary where two roundings of the product differ)."""
+    params = CoreParams(state_rate_hz=182.9268292652439)
+    one, many = SessionCore(default_config(2), S, params), SessionCore(default_config(2), S, params)
+    ticks_one = [m.tick for _ in range(400) for _k, m in one.advance(1) if isinstance(m, pb.SessionState)]
+    ticks_many = [m.tick for _k, m in many.advance(400) if isinstance(m, pb.SessionState)]
+    assert len(ticks_one) == 73 and ticks_one == ticks_many
