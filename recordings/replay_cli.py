@@ -82,7 +82,8 @@ def run(args: argparse.Namespace) -> int:
     verdict = "IDENTICAL" if result.ok else "DIVERGED" if result.first_mismatch else "NOT EXACT"
     print(
         f"{verdict}: {result.outputs_compared} outputs compared over {result.ticks} ticks "
-        f"({result.sim_seconds:.3f} s simulated in {result.wall_seconds:.3f} s, {result.speed_x_real_time:.1f}x real time)",
+        f"({result.sim_seconds:.3f} s simulated in {result.wall_seconds:.3f} s, {result.speed_x_real_time:.1f}x real time; "
+        f"{result.setup_seconds:.3f} s of it set-up)",
         file=out,
     )
     if result.first_mismatch is not None:
