@@ -78,6 +78,8 @@ _ACTIVE = pb.TRAINEE_STATUS_ACTIVE
 _STALE = pb.TRAINEE_STATUS_STALE
 _ZERO6 = np.zeros(6)
 _ZERO6.setflags(write=False)
+PHYSICS_ERRORS = (ValueError, ArithmeticError, np.linalg.LinAlgError)
+"""What a refused physics step raises (the session pauses and reports it, never crashes)."""
 RUNTIME_TABLE = "runtime"
 """Name of the TOML table holding :class:`CoreParams` next to a SessionConfig."""
 
@@ -775,27 +777,27 @@ class SessionCore:
         if not self.paused:
             try:
                 self.state = self.model.step(self.state, self._step_inputs())
-            except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
-                # The physics refused this step (a bug or an impossible state): keep the
-                # last good state, pause, and say so; the instructor can reset.
-                self.paused = True
-                self._reject(None, "", pb.ERROR_UNSPECIFIED, f"physics step {self.tick} failed ({exc}); session paused, send reset")
-                self._flush_errors(out, force_due=False)
+            except PHYSICS_ERRORS as exc:
+                self._physics_refused(out, f"physics step {self.tick} failed ({exc})")
         self.tick += 1
         st = self.state
         self._wrench_outputs(out, st.wrench, st.saturated, float(st.time))
+
+    def _physics_refused(self, out: list[tuple[str, Message]], what: str) -> None:
+        """The physics refused to step (a bug or an impossible state): keep the last good state,
+        pause, and say so; the instructor can reset."""
+        self.paused = True
+        self._reject(None, "", pb.ERROR_UNSPECIFIED, f"{what}; session paused, send reset")
+        self._flush_errors(out, force_due=False)
 
     def _advance_compiled(self, k: int, out: list[tuple[str, Message]]) -> int:
         """``k`` quiet ticks in one :meth:`SessionModel.advance_flat` call, WrenchOuts from its traces;
         returns the ticks done (1 if the physics refused them: the session pauses, as in :meth:`_advance_one`)."""
         try:
             flat, wrenches, saturated = self.model.advance_flat(self._flat, self.tick, self._handle_commands(), k)
-        except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:  # as in _advance_one
-            self.paused = True
-            self._reject(None, "", pb.ERROR_UNSPECIFIED, f"physics steps {self.tick}+{k} failed ({exc}); session paused, send reset")
-            self._flush_errors(out, force_due=False)
-            self.tick += 1  # the tick goes on, paused (one tick: the caller's loop continues tick by tick)
-            self._wrench_outputs(out, self.state.wrench, self.state.saturated, float(self.state.time))
+        except PHYSICS_ERRORS as exc:
+            self._physics_refused(out, f"physics steps {self.tick}..{self.tick + k - 1} failed ({exc})")
+            self._advance_one(out)  # paused now: the tick goes on without physics
             return 1
         phys0 = self._physics_tick
         self._flat, self._state, self._physics_tick = flat, None, phys0 + k
@@ -849,11 +851,11 @@ class SessionCore:
     def _handle_commands(self) -> Any:  # physics.HandleCommands
         """Each slot's hold/extrapolation for the compiled path (rows rebuilt for the slots marked stale:
         a fresh pose, a status change, a re-grab or a reset)."""
-        from cocarry.server.physics import HandleCommands
-
         n = len(self.slots)
         c = self._commands
         if c is None or c.active.shape[0] != n:
+            from cocarry.server.physics import HandleCommands
+
             c = self._commands = HandleCommands(
                 active=np.zeros(n, dtype=bool), anchor=np.tile(np.eye(4), (n, 1, 1)), raw_T=np.tile(np.eye(4), (n, 1, 1)),
                 velocity=np.zeros((n, 3)), omega=np.zeros((n, 3)), since_tick=np.zeros(n, dtype=np.int64),
