@@ -400,3 +400,35 @@ class RecordedInput(_message.Message):
     accepted: bool
     rejection: ErrorCode
     def __init__(self, schema_version: _Optional[int] = ..., key: _Optional[str] = ..., apply_tick: _Optional[int] = ..., receive_time_ns: _Optional[int] = ..., payload: _Optional[bytes] = ..., accepted: _Optional[bool] = ..., rejection: _Optional[_Union[ErrorCode, str]] = ...) -> None: ...
+
+class Checkpoint(_message.Message):
+    __slots__ = ("schema_version", "session", "tick", "config_toml", "core_json", "input_sequences", "output_sequences")
+    class InputSequencesEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: int
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[int] = ...) -> None: ...
+    class OutputSequencesEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: int
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[int] = ...) -> None: ...
+    SCHEMA_VERSION_FIELD_NUMBER: _ClassVar[int]
+    SESSION_FIELD_NUMBER: _ClassVar[int]
+    TICK_FIELD_NUMBER: _ClassVar[int]
+    CONFIG_TOML_FIELD_NUMBER: _ClassVar[int]
+    CORE_JSON_FIELD_NUMBER: _ClassVar[int]
+    INPUT_SEQUENCES_FIELD_NUMBER: _ClassVar[int]
+    OUTPUT_SEQUENCES_FIELD_NUMBER: _ClassVar[int]
+    schema_version: int
+    session: str
+    tick: int
+    config_toml: str
+    core_json: str
+    input_sequences: _containers.ScalarMap[str, int]
+    output_sequences: _containers.ScalarMap[str, int]
+    def __init__(self, schema_version: _Optional[int] = ..., session: _Optional[str] = ..., tick: _Optional[int] = ..., config_toml: _Optional[str] = ..., core_json: _Optional[str] = ..., input_sequences: _Optional[_Mapping[str, int]] = ..., output_sequences: _Optional[_Mapping[str, int]] = ...) -> None: ...

@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import tempfile
 import time
@@ -61,6 +62,7 @@ def synthesize_recording(
     events: bool = True,
     max_queue: int = 1_000_000,
     server_time_offset_ns: int = 0,
+    checkpoint_interval_s: float = 1.0,
 ) -> dict[str, Any]:
     """Drive a SessionCore like the runtime and record it to ``path``.
 
@@ -103,9 +105,25 @@ def synthesize_recording(
                 msg.server_time_ns = stamp + server_time_offset_ns  # wall time: replay must ignore it
             rt.put_output(key, msg, stamp)
 
+    checkpoint_ticks = max(1, round(checkpoint_interval_s / core.cfg.dt))
+    next_checkpoint = 0
+
+    def checkpoint() -> None:
+        nonlocal next_checkpoint
+        rt.put_checkpoint(core.checkpoint(), WALL_BASE_NS + int(core.tick * core.cfg.dt * 1e9))
+        next_checkpoint = core.tick + checkpoint_ticks
+
+    def advance_to(tick: int) -> None:
+        """Advance like the runtime: outputs published, then a checkpoint when one is due."""
+        while core.tick < tick:
+            publish(core.advance(min(tick, next_checkpoint) - core.tick))
+            if core.tick == next_checkpoint:
+                checkpoint()
+
+    checkpoint()  # the first, before any input (as at the runtime's recording start)
     for tick, _order, kind, i in schedule:
         if tick > core.tick:
-            publish(core.advance(tick - core.tick))
+            advance_to(tick)
         receive_ns = WALL_BASE_NS + int(tick * core.cfg.dt * 1e9) + int(rng.integers(0, 900_000))
         name = names[i]
         key = f"cocarry/v1/{session}/{name}/handle"
@@ -120,7 +138,7 @@ def synthesize_recording(
             payload = _handle_payload(session, name, seq[i], tick * core.cfg.dt, 0.3 * i, nan=(kind == "nan"))
             recorded = core.submit(key, payload, receive_ns)
         rt.put_input(recorded)
-    publish(core.advance(n_ticks - core.tick))
+    advance_to(n_ticks)
     stats = rt.stop()
     stats["ticks"] = int(core.tick)
     stats["record_wall_s"] = time.perf_counter() - t0
@@ -230,6 +248,7 @@ def configure_replay_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seconds", type=float, default=5.0, help="length of the synthesized session (s)")
     p.add_argument("--trainees", type=int, default=2, help="trainees in the synthesized session")
     p.add_argument("--keep", type=Path, help="keep the synthesized recording at this path")
+    p.add_argument("--jobs", type=int, default=0, help="processes for the parallel replay (default: one per CPU)")
     try:
         p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     except argparse.ArgumentError:
@@ -269,7 +288,7 @@ def run_replay_bench(args: argparse.Namespace) -> dict[str, Any]:
 
             warm_up()  # compile the physics first, as set-up does (synthesizing did it above): replay is timed, not numba
         print(f"replaying {path} ...", file=sys.stderr)
-        result = replay(path)
+        result = replay(path, jobs=1)
         out["replay"] = {
             "file": str(path),
             "ok": result.ok,
@@ -285,7 +304,23 @@ def run_replay_bench(args: argparse.Namespace) -> dict[str, Any]:
                 else None
             ),
             "outputs_compared": result.outputs_compared,
+            "checkpoints_verified": result.checkpoints_verified,
             "first_mismatch": None if result.first_mismatch is None else str(result.first_mismatch),
+            "goal_x_real_time": 100.0,
+        }
+        jobs = args.jobs if getattr(args, "jobs", 0) > 0 else (os.cpu_count() or 1)
+        print(f"replaying it again in {jobs} processes ...", file=sys.stderr)
+        parallel = replay(path, jobs=jobs)
+        out["replay_parallel"] = {
+            "ok": parallel.ok and parallel.outputs_compared == result.outputs_compared,
+            "jobs": jobs,
+            "segments": len(parallel.segments),
+            "wall_seconds": parallel.wall_seconds,
+            "setup_seconds": parallel.setup_seconds,
+            "speed_x_real_time": parallel.speed_x_real_time,
+            "speedup_over_one_process": result.wall_seconds / parallel.wall_seconds if parallel.wall_seconds else None,
+            "segment_wall_seconds": [seg["wall_seconds"] for seg in parallel.segments],
+            "first_mismatch": None if parallel.first_mismatch is None else str(parallel.first_mismatch),
             "goal_x_real_time": 100.0,
         }
         out["replay_costs_us"] = measure_replay_costs(path)
@@ -308,7 +343,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         print(json.dumps(out))
     else:
-        for section in ("record", "record_single_thread", "replay", "replay_costs_us", "grade"):
+        for section in ("record", "record_single_thread", "replay", "replay_parallel", "replay_costs_us", "grade"):
             for k, v in out.get(section, {}).items():
                 print(f"{section}.{k}: {v:.4g}" if isinstance(v, float) else f"{section}.{k}: {v}")
     return 0 if out["replay"]["ok"] else 1

@@ -67,6 +67,7 @@ TF_TOPIC = "/tf"
 SCENE_TOPIC = "/scene"
 INPUT_PREFIX = "/in/"
 OUTPUT_PREFIX = "/out/"
+CHECKPOINT_TOPIC = "/checkpoint"
 PART_RE = re.compile(r"^(?P<stem>.*)-part(?P<index>\d{4})\.mcap$")
 
 FINGERPRINT_PACKAGES = (
@@ -570,16 +571,30 @@ class RecorderThread:
     def put(self, topic: str, message: Message, log_time_ns: int, publish_time_ns: int | None = None) -> bool:
         """Queue a message; False if it was dropped (queue full, stopped, failed)."""
         with self._lock:
-            seq = self._published.get(topic, 0) + 1
-            self._published[topic] = seq
-            if not self._stopping and self.error is None:
-                try:
-                    self._queue.put_nowait(_Item(topic, message, log_time_ns, publish_time_ns, seq))
-                    return True
-                except queue.Full:
-                    pass
-            self._dropped[topic] = self._dropped.get(topic, 0) + 1
-            return False
+            return self._put_locked(topic, message, log_time_ns, publish_time_ns)
+
+    def _put_locked(self, topic: str, message: Message, log_time_ns: int, publish_time_ns: int | None) -> bool:
+        seq = self._published.get(topic, 0) + 1
+        self._published[topic] = seq
+        if not self._stopping and self.error is None:
+            try:
+                self._queue.put_nowait(_Item(topic, message, log_time_ns, publish_time_ns, seq))
+                return True
+            except queue.Full:
+                pass
+        self._dropped[topic] = self._dropped.get(topic, 0) + 1
+        return False
+
+    def put_checkpoint(self, checkpoint: pb.Checkpoint, log_time_ns: int) -> bool:
+        """Queue a :class:`pb.Checkpoint`, stamped with how many inputs and outputs of each topic were
+        published before it (its place in the streams, which replay starts or stops at)."""
+        with self._lock:
+            for topic, count in self._published.items():
+                if topic.startswith(INPUT_PREFIX):
+                    checkpoint.input_sequences[topic] = count
+                elif topic.startswith(OUTPUT_PREFIX):
+                    checkpoint.output_sequences[topic] = count
+            return self._put_locked(CHECKPOINT_TOPIC, checkpoint, log_time_ns, None)
 
     def put_input(self, recorded: pb.RecordedInput) -> bool:
         """Queue a RecordedInput. Call in the same order as SessionCore.submit

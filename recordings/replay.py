@@ -41,7 +41,7 @@ from google.protobuf.message import Message
 
 from cocarry.protocol import cocarry_pb2 as pb
 from cocarry.recordings.reader import Recording, RecordedMessage
-from cocarry.recordings.recorder import INPUT_PREFIX, OUTPUT_PREFIX, SessionRecorder, output_topic
+from cocarry.recordings.recorder import CHECKPOINT_TOPIC, INPUT_PREFIX, OUTPUT_PREFIX, SessionRecorder, output_topic
 
 CLEARED_FIELDS = ("server_time_ns",)
 """Fields set from the wall clock at publication; ignored by the comparison."""
@@ -151,6 +151,9 @@ class ReplayResult:
     outputs_compared: int = 0
     outputs_skipped_dropped: int = 0
     inputs_missing: int = 0  # dropped by the recorder: exact replay impossible
+    checkpoints_verified: int = 0  # recorded core states reproduced exactly
+    first_tick: int = 0  # where the replay started (a checkpoint's tick, or 0)
+    segments: list[dict[str, Any]] = field(default_factory=list)  # one per process with jobs > 1
     inputs_out_of_order: int = 0
     mismatches: int = 0
     first_mismatch: Mismatch | None = None
@@ -226,56 +229,46 @@ def _input_applier(core: Any) -> Callable[[pb.RecordedInput], None]:
 
 
 class _RecordingStreams:
-    """One pass over a recording's inputs and outputs, consumed as two streams.
+    """One pass over a recording's inputs, checkpoints and outputs, consumed as two streams.
 
-    Replay takes inputs in file order and reads outputs ahead of them (to find
-    the counterpart of each replayed one); reading the file once and buffering
-    whatever the other stream has not taken yet halves the reading cost. The
-    buffers stay short because the file holds both in production order.
+    Replay takes events (inputs and checkpoints) in file order and reads outputs
+    ahead of them (to find the counterpart of each replayed one); reading the file
+    once and buffering whatever the other stream has not taken yet halves the
+    reading cost. The buffers stay short because the file holds both in production
+    order. Outputs ``output_wanted`` refuses (another segment's) are dropped as read.
     """
 
-    def __init__(self, recording: Recording) -> None:
-        self._messages = recording.messages(prefixes=[INPUT_PREFIX, OUTPUT_PREFIX])
-        self._inputs: deque[RecordedMessage] = deque()
+    def __init__(self, recording: Recording, output_wanted: Callable[[RecordedMessage], bool] | None = None) -> None:
+        self._messages = recording.messages(prefixes=[INPUT_PREFIX, OUTPUT_PREFIX, CHECKPOINT_TOPIC])
+        self._events: deque[RecordedMessage] = deque()
         self._outputs: deque[RecordedMessage] = deque()
+        self._wanted = output_wanted
 
     def next_output(self) -> RecordedMessage | None:
         """The next recorded output, None at the end of the recording."""
         if self._outputs:
             return self._outputs.popleft()
         for m in self._messages:
-            if not m.topic.startswith(INPUT_PREFIX):
-                return m
-            self._inputs.append(m)
+            if m.topic.startswith(OUTPUT_PREFIX):
+                if self._wanted is None or self._wanted(m):
+                    return m
+            else:
+                self._events.append(m)
         return None
 
-    def inputs(self) -> Iterator[RecordedMessage]:
-        """The recorded inputs, in file order."""
+    def events(self) -> Iterator[RecordedMessage]:
+        """The recorded inputs and checkpoints, in file order."""
         while True:
-            if self._inputs:
-                yield self._inputs.popleft()
+            if self._events:
+                yield self._events.popleft()
                 continue
             m = next(self._messages, None)
             if m is None:
                 return
-            if m.topic.startswith(INPUT_PREFIX):
+            if not m.topic.startswith(OUTPUT_PREFIX):
                 yield m
-            else:
+            elif self._wanted is None or self._wanted(m):
                 self._outputs.append(m)
-
-
-def _input_stream(inputs: Iterator[RecordedMessage], result: ReplayResult | None) -> Iterator[pb.RecordedInput]:
-    """Recorded inputs (``/in/`` messages in file order) decoded; counts gaps (dropped inputs) in ``result``."""
-    last_seq: dict[str, int] = {}
-    for m in inputs:
-        prev = last_seq.get(m.topic, 0)
-        if m.sequence != prev + 1 and result is not None:
-            result.inputs_missing += max(0, m.sequence - prev - 1)
-            result.notes.append(
-                f"{m.topic}: inputs {prev + 1}..{m.sequence - 1} missing from the recording (dropped): exact replay impossible"
-            )
-        last_seq[m.topic] = m.sequence
-        yield pb.RecordedInput.FromString(m.data)
 
 
 def _output_tick(msg: Message, default: int) -> int:
@@ -289,18 +282,29 @@ the replay produced something the recording does not have."""
 
 
 class _Comparator:
-    """Pairs replayed outputs with recorded ones, per topic, by sequence number."""
+    """Pairs replayed outputs with recorded ones, per topic, by sequence number.
 
-    def __init__(self, next_recorded: Callable[[], RecordedMessage | None], result: ReplayResult, keep_going: bool) -> None:
+    ``produced``: outputs per topic published before the replay's start (a checkpoint's
+    ``output_sequences``); the replay's first output on a topic is number ``produced + 1``.
+    """
+
+    def __init__(
+        self, next_recorded: Callable[[], RecordedMessage | None], result: ReplayResult, keep_going: bool,
+        produced: dict[str, int] | None = None,
+    ) -> None:  # fmt: skip
         self._next_recorded = next_recorded  # the next recorded output, None at the end
         self._exhausted = False
         self._pending: dict[str, deque[RecordedMessage]] = {}
-        self._produced: dict[str, int] = {}
+        self._produced: dict[str, int] = dict(produced or {})
         self._topics: dict[str, str] = {}  # output key -> recording topic
         # per output type: its CLEARED_FIELDS and a message to parse recorded ones into (see _same_as_recorded)
         self._wall_clock: dict[type[Message], tuple[tuple[str, ...], Message]] = {}
         self.result = result
         self.keep_going = keep_going
+
+    def produced(self) -> dict[str, int]:
+        """Outputs per topic so far (a checkpoint's ``output_sequences`` at the same point)."""
+        return dict(self._produced)
 
     def _pull_until(self, topic: str) -> bool | None:
         """Read recorded outputs until ``topic`` has one pending: True; False if
@@ -430,40 +434,101 @@ def _start_tick(recording: Recording) -> int:
         return 0
 
 
-def replay(
-    path: str | Path,
-    keep_going: bool = False,
-    progress: Callable[[int, int], None] | None = None,
-    max_extra_ticks: int = 2000,
-) -> ReplayResult:
-    """Re-simulate ``path`` and compare (see module docstring).
+# ------------------------------------------------------------ checkpoints
+@dataclass(frozen=True)
+class CheckpointInfo:
+    """Where a recording's ``/checkpoint`` number ``index`` (0-based, file order) stands."""
 
-    ``progress(ticks_done, ticks_hint)`` is called now and then. After the
-    last input the core runs on until every recorded output was matched (at
-    most ``max_extra_ticks`` past the last recorded output tick).
-    """
+    index: int
+    tick: int
+    inputs_before: int  # inputs published before it, all topics
+    outputs_before: int
+
+
+def checkpoints(recording: Recording) -> list[CheckpointInfo]:
+    """The recording's checkpoints in file order (ticks and stream positions; not their states)."""
+    out = []
+    for i, m in enumerate(recording.messages(topics=[CHECKPOINT_TOPIC])):
+        try:
+            cp = pb.Checkpoint.FromString(m.data)
+        except Exception:  # noqa: BLE001 - an unreadable checkpoint is no boundary
+            continue
+        out.append(CheckpointInfo(i, int(cp.tick), sum(cp.input_sequences.values()), sum(cp.output_sequences.values())))
+    return out
+
+
+def _first_difference_json(a: str, b: str) -> str:
+    """Dotted path of the first difference of two checkpoint JSON texts ("" if none found)."""
+    import json
+
+    def walk(x: Any, y: Any, path: str) -> str | None:
+        if isinstance(x, dict) and isinstance(y, dict):
+            for k in list(x) + [k for k in y if k not in x]:
+                found = walk(x.get(k), y.get(k), f"{path}.{k}" if path else k)
+                if found is not None:
+                    return found
+            return None
+        if isinstance(x, list) and isinstance(y, list):
+            for i in range(max(len(x), len(y))):
+                found = walk(x[i] if i < len(x) else None, y[i] if i < len(y) else None, f"{path}[{i}]")
+                if found is not None:
+                    return found
+            return None
+        return None if (x == y or (x != x and y != y)) else path
+
+    try:
+        return walk(json.loads(a), json.loads(b), "") or ""
+    except ValueError:
+        return ""
+
+
+# ------------------------------------------------------------------- replay
+@dataclass(frozen=True)
+class _Segment:
+    """Replay from checkpoint ``start`` (None: the session start) to checkpoint ``stop``
+    (None: the end of the recording), verifying every checkpoint on the way."""
+
+    start: int | None
+    stop: int | None
+
+
+def _replay_segment(
+    path: str | Path,
+    segment: _Segment,
+    keep_going: bool,
+    progress: Callable[[int], None] | None,
+    max_extra_ticks: int,
+) -> ReplayResult:
+    """One segment's replay; the counts in its result are its own (see :func:`replay`)."""
+    from cocarry.server.session import SessionCore
+
     recording = Recording(path)
     result = ReplayResult(ok=False, file=str(path))
-    t_wall = time.perf_counter()
-    try:
-        config_toml, session = recording.config_toml, recording.session
-    except ValueError as exc:
-        result.notes.append(str(exc))
-        result.issues = [str(i) for i in recording.issues]
-        return result
-    _compare_builds(recording, result.notes)
-    start_tick = _start_tick(recording)
-    if start_tick != 0:
-        result.notes.append(
-            f"recording starts at tick {start_tick}, not at the session start: exact replay needs the whole session"
-        )
-    core = make_core(config_toml, session)
-    result.setup_seconds = time.perf_counter() - t_wall
-    streams = _RecordingStreams(recording)
-    comparator = _Comparator(streams.next_output, result, keep_going)
+    session = recording.session
+    start_cp: pb.Checkpoint | None = None
+    if segment.start is not None:  # the starting state, and where in the streams it stood
+        for i, m in enumerate(recording.messages(topics=[CHECKPOINT_TOPIC])):
+            if i == segment.start:
+                start_cp = pb.Checkpoint.FromString(m.data)
+                break
+        if start_cp is None:
+            result.notes.append(f"checkpoint #{segment.start} is missing")
+            return result
+        core = SessionCore.from_checkpoint(start_cp.config_toml, session, start_cp.core_json)
+        out_before = dict(start_cp.output_sequences)
+    else:
+        core = make_core(recording.config_toml, session)
+        out_before = {}
+    t_start = time.perf_counter()
+
+    def ours(m: RecordedMessage) -> bool:  # outputs before the start belong to an earlier segment
+        return m.sequence > out_before.get(m.topic, 0)
+
+    streams = _RecordingStreams(recording, ours if out_before else None)
+    comparator = _Comparator(streams.next_output, result, keep_going, out_before)
     apply = _input_applier(core)
     physics_s = 0.0
-    stop = False
+    last_seq: dict[str, int] = dict(start_cp.input_sequences) if start_cp is not None else {}
 
     def run_to(tick: int) -> bool:
         nonlocal physics_s
@@ -476,10 +541,59 @@ def replay(
                 if not comparator.feed(key, msg, core.tick):
                     return False
             if progress is not None:
-                progress(core.tick, 0)
+                progress(core.tick)
         return True
 
-    for rec in _input_stream(streams.inputs(), result):
+    def check(cp: pb.Checkpoint, index: int) -> bool:
+        """The core at a recorded checkpoint: same state, same outputs so far."""
+        if not run_to(cp.tick):
+            return False
+        result.checkpoints_verified += 1
+        produced, recorded = comparator.produced(), dict(cp.output_sequences)
+        if any(produced.get(t, 0) != recorded.get(t, 0) for t in set(produced) | set(recorded)):
+            counts = ", ".join(f"{t} {recorded.get(t, 0)}/{produced.get(t, 0)}" for t in sorted(set(produced) | set(recorded))
+                               if produced.get(t, 0) != recorded.get(t, 0))  # fmt: skip
+            return comparator._mismatch(Mismatch(int(cp.tick), CHECKPOINT_TOPIC, index + 1, "", "", "",
+                                                 f"outputs before checkpoint #{index} (recorded/replayed): {counts}"))  # fmt: skip
+        replayed = core.checkpoint_json()
+        if replayed != cp.core_json or core.config_toml() != cp.config_toml:
+            where = _first_difference_json(cp.core_json, replayed) if replayed != cp.core_json else "config_toml"
+            return comparator._mismatch(Mismatch(int(cp.tick), CHECKPOINT_TOPIC, index + 1, where, "(recorded state)", "(replayed state)",
+                                                 f"core state differs at checkpoint #{index}"))  # fmt: skip
+        return True
+
+    stopped = False  # at a mismatch (keep_going False) or an out-of-order input
+    reached_stop = False
+    cp_index = -1
+    started = segment.start is None
+    for m in streams.events():
+        if m.topic == CHECKPOINT_TOPIC:
+            cp_index += 1
+            if not started:
+                started = cp_index == segment.start
+                continue
+            try:
+                cp = pb.Checkpoint.FromString(m.data)
+            except Exception as exc:  # noqa: BLE001 - a bad record is reported, not crashed on
+                result.notes.append(f"checkpoint #{cp_index} does not parse ({exc}); not verified")
+                continue
+            if not check(cp, cp_index):
+                stopped = True
+                break
+            if cp_index == segment.stop:
+                reached_stop = True
+                break
+            continue
+        if not started:
+            continue  # before the starting checkpoint: its state has these inputs in it
+        prev = last_seq.get(m.topic, 0)
+        if m.sequence != prev + 1:
+            result.inputs_missing += max(0, m.sequence - prev - 1)
+            result.notes.append(
+                f"{m.topic}: inputs {prev + 1}..{m.sequence - 1} missing from the recording (dropped): exact replay impossible"
+            )
+        last_seq[m.topic] = m.sequence
+        rec = pb.RecordedInput.FromString(m.data)
         result.inputs += 1
         if rec.apply_tick < core.tick:
             result.inputs_out_of_order += 1
@@ -487,17 +601,19 @@ def replay(
                 f"input #{result.inputs} ({rec.key}) has apply_tick {rec.apply_tick} < current tick {core.tick}: "
                 "recorded out of order"
             )
-            stop = not keep_going
-            if stop:
+            stopped = not keep_going
+            if stopped:
                 break
             continue
         if not run_to(rec.apply_tick):
-            stop = True
+            stopped = True
             break
         t0 = time.perf_counter()
         apply(rec)
         physics_s += time.perf_counter() - t0
-    if not stop:
+    if not started:
+        result.notes.append(f"checkpoint #{segment.start} not found in the recording")
+    elif not stopped and not reached_stop:
         # run on until every recorded output has a counterpart (the session ran
         # past its last input), but not forever
         comparator.drain_recorded()
@@ -518,9 +634,115 @@ def replay(
                          f"{left} recorded outputs were never produced by the replay")  # fmt: skip
             )
     result.ticks = int(core.tick)
-    result.sim_seconds = core.tick * core.cfg.dt
-    result.wall_seconds = time.perf_counter() - t_wall
+    result.first_tick = int(start_cp.tick) if start_cp is not None else 0
+    result.sim_seconds = (result.ticks - result.first_tick) * core.cfg.dt
     result.physics_seconds = physics_s
+    result.wall_seconds = time.perf_counter() - t_start
+    result.ok = started and result.first_mismatch is None and result.inputs_missing == 0 and result.inputs_out_of_order == 0
+    return result
+
+
+def _plan_segments(infos: list[CheckpointInfo], first: int | None, jobs: int) -> list[_Segment]:
+    """Split the replay at up to ``jobs - 1`` checkpoints after ``first``, balancing the inputs and
+    outputs each segment re-does (their count tracks the work better than ticks do)."""
+    later = [c for c in infos if first is None or c.index > first]
+    if jobs <= 1 or not later:
+        return [_Segment(first, None)]
+    start_work = next((c.inputs_before + c.outputs_before for c in infos if c.index == first), 0)
+    last = later[-1]
+    # the part after the last checkpoint: assume as long as the mean gap between checkpoints
+    span = (last.inputs_before + last.outputs_before - start_work) * (1 + 1 / max(1, len(later)))
+    cuts: list[int] = []
+    for j in range(1, jobs):
+        target = start_work + span * j / jobs
+        best = min(later, key=lambda c: abs(c.inputs_before + c.outputs_before - target))
+        if best.index not in cuts:
+            cuts.append(best.index)
+    cuts.sort()
+    bounds = [first, *cuts]
+    return [_Segment(a, b) for a, b in zip(bounds, [*cuts, None])]
+
+
+_PROGRESS: Any = None  # per-segment ticks done, shared with forked workers (multiprocessing.Array)
+
+
+def _segment_worker(path: str, segment: _Segment, slot: int, keep_going: bool, max_extra_ticks: int) -> ReplayResult:
+    def report(tick: int) -> None:
+        _PROGRESS[slot] = tick
+
+    return _replay_segment(path, segment, keep_going, report if _PROGRESS is not None else None, max_extra_ticks)
+
+
+def _merge(plan: list[_Segment], parts: list[ReplayResult], into: ReplayResult) -> None:
+    """Sum the segments' counts into ``into``; the earliest segment's mismatch is the first."""
+    for r in parts:
+        for name in ("inputs", "outputs_recorded", "outputs_compared", "outputs_skipped_dropped", "inputs_missing",
+                     "inputs_out_of_order", "mismatches", "checkpoints_verified", "physics_seconds"):  # fmt: skip
+            setattr(into, name, getattr(into, name) + getattr(r, name))
+        if into.first_mismatch is None and r.first_mismatch is not None:
+            into.first_mismatch = r.first_mismatch
+        into.notes.extend(r.notes)
+    into.first_tick = parts[0].first_tick
+    into.ticks = max(r.ticks for r in parts)
+    into.sim_seconds = sum(r.sim_seconds for r in parts)
+    into.segments = [
+        {"from_checkpoint": seg.start, "to_checkpoint": seg.stop, "first_tick": r.first_tick, "last_tick": r.ticks,
+         "wall_seconds": r.wall_seconds, "ok": r.ok}  # fmt: skip
+        for seg, r in zip(plan, parts)
+    ]
+
+
+def replay(
+    path: str | Path,
+    keep_going: bool = False,
+    progress: Callable[[int, int], None] | None = None,
+    max_extra_ticks: int = 2000,
+    jobs: int = 1,
+) -> ReplayResult:
+    """Re-simulate ``path`` and compare (see module docstring).
+
+    Every recorded checkpoint on the way must be reproduced exactly (state and
+    output counts), so a replay may also start from one: a recording that began
+    mid-session replays from its first checkpoint. With ``jobs`` > 1 the replay
+    is cut at checkpoints into segments replayed side by side in forked
+    processes; each segment ends by reproducing the checkpoint the next starts
+    from, so the verdict is that of one straight replay.
+
+    ``progress(ticks_done, ticks_hint)`` is called now and then. After the
+    last input the core runs on until every recorded output was matched (at
+    most ``max_extra_ticks`` past the last recorded output tick).
+    """
+    recording = Recording(path)
+    result = ReplayResult(ok=False, file=str(path))
+    t_wall = time.perf_counter()
+    try:
+        config_toml, session = recording.config_toml, recording.session
+    except ValueError as exc:
+        result.notes.append(str(exc))
+        result.issues = [str(i) for i in recording.issues]
+        return result
+    _compare_builds(recording, result.notes)
+    infos = checkpoints(recording)
+    start_tick = _start_tick(recording)
+    first: int | None = None
+    if start_tick != 0 or (infos and infos[0].inputs_before + infos[0].outputs_before == 0 and infos[0].tick != 0):
+        if infos:
+            first = infos[0].index
+            result.notes.append(f"recording starts at tick {start_tick}: replayed from its first checkpoint (tick {infos[0].tick})")
+        else:
+            result.notes.append(
+                f"recording starts at tick {start_tick}, not at the session start, and has no checkpoint: exact replay needs the whole session"
+            )
+    plan = _plan_segments(infos, first, max(1, int(jobs)))
+    if len(plan) == 1:
+        done = [_replay_segment(path, plan[0], keep_going, (lambda t: progress(t, 0)) if progress else None, max_extra_ticks)]
+        result.setup_seconds = time.perf_counter() - t_wall - done[0].wall_seconds
+    else:
+        make_core(config_toml, session)  # load the compiled step once, before the fork, for every worker
+        result.setup_seconds = time.perf_counter() - t_wall
+        done = _run_parallel(str(path), plan, keep_going, max_extra_ticks, progress)
+    _merge(plan, done, result)
+    result.wall_seconds = time.perf_counter() - t_wall
     result.speed_x_real_time = result.sim_seconds / result.wall_seconds if result.wall_seconds > 0 else math.inf
     result.issues = [str(i) for i in recording.issues]
     if result.issues:
@@ -528,13 +750,35 @@ def replay(
     if result.outputs_compared == 0:
         result.notes.append("no output was compared (empty recording?)")
     result.ok = (
-        result.first_mismatch is None
-        and result.inputs_missing == 0
-        and result.inputs_out_of_order == 0
+        all(r.ok for r in done)
+        and result.first_mismatch is None
         and result.outputs_compared > 0
-        and start_tick == 0
+        and (start_tick == 0 or first is not None)
     )
     return result
+
+
+def _run_parallel(
+    path: str, plan: list[_Segment], keep_going: bool, max_extra_ticks: int, progress: Callable[[int, int], None] | None
+) -> list[ReplayResult]:
+    """The segments of ``plan`` in forked worker processes (they inherit the loaded compiled step)."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, wait
+
+    global _PROGRESS
+    ctx = multiprocessing.get_context("fork")
+    _PROGRESS = ctx.Array("q", len(plan), lock=False)
+    try:
+        with ProcessPoolExecutor(max_workers=len(plan), mp_context=ctx) as pool:
+            futures = [pool.submit(_segment_worker, path, seg, i, keep_going, max_extra_ticks) for i, seg in enumerate(plan)]
+            pending = set(futures)
+            while pending:
+                _done, pending = wait(pending, timeout=0.2)
+                if progress is not None:
+                    progress(max(_PROGRESS), 0)
+            return [f.result() for f in futures]
+    finally:
+        _PROGRESS = None
 
 
 def _compare_builds(recording: Recording, notes: list[str]) -> None:
@@ -607,7 +851,7 @@ def resimulate_to_recording(
                 if progress is not None:
                     progress(core.tick, last_out_tick)
 
-        for original in _input_stream(recording.messages(prefixes=[INPUT_PREFIX]), None):
+        for original in (pb.RecordedInput.FromString(m.data) for m in recording.messages(prefixes=[INPUT_PREFIX])):
             run_to(original.apply_tick)
             # re-submit through the new core: it re-judges the input and we record its verdict
             if original.key.endswith("/control"):

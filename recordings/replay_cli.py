@@ -8,12 +8,18 @@ impossible (dropped inputs), 2 when the file cannot be replayed at all.
 ``trainees.1.force_limit=300``, ``runtime.max_jump_m=0.3``) runs a
 counterfactual instead: the same inputs on the changed config, written to a new
 recording in ``--out`` with a comparison JSON and PNG.
+
+Recordings carry checkpoints of the server's session state (one a second), and
+replay reproduces each exactly. ``--jobs N`` cuts the replay at checkpoints into
+N segments replayed side by side, each ending on the checkpoint the next starts
+from; a recording started mid-session replays from its first checkpoint.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -27,6 +33,10 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
         help="counterfactual: change a config key (repeatable)",
     )  # fmt: skip
     parser.add_argument("--out", type=Path, help="output directory for --set (default: next to FILE)")
+    parser.add_argument(
+        "--jobs", type=int, default=0, metavar="N",
+        help="replay in N processes, cut at checkpoints (default: one per CPU; 1 = one straight pass)",
+    )  # fmt: skip
     parser.add_argument("--keep-going", action="store_true", help="count all mismatches instead of stopping at the first")
     parser.add_argument("--no-plot", action="store_true", help="with --set: skip the PNG")
     parser.add_argument("--json", action="store_true", help="print one JSON object on stdout")
@@ -66,7 +76,8 @@ def run(args: argparse.Namespace) -> int:
                     print(f"  {name}: peak |force| {v['original']!r} N -> {v['counterfactual']!r} N")
                 print(f"  report {report['json']}" + (f", plot {report['plot']}" if "plot" in report else ""))
             return 0
-        result = replay(args.file, keep_going=args.keep_going, progress=update)
+        jobs = args.jobs if args.jobs > 0 else (os.cpu_count() or 1)
+        result = replay(args.file, keep_going=args.keep_going, progress=update, jobs=jobs)
     except FileNotFoundError as exc:
         print(f"cocarry replay: {exc}", file=sys.stderr)
         return 2
@@ -86,6 +97,9 @@ def run(args: argparse.Namespace) -> int:
         f"{result.setup_seconds:.3f} s of it set-up)",
         file=out,
     )
+    if result.checkpoints_verified or len(result.segments) > 1:
+        print(f"{result.checkpoints_verified} recorded checkpoints reproduced exactly; {len(result.segments)} segment(s) "
+              f"from tick {result.first_tick}", file=out)  # fmt: skip
     if result.first_mismatch is not None:
         print(f"first divergence: {result.first_mismatch}", file=out)
         if result.mismatches > 1:

@@ -70,6 +70,7 @@ import collections
 import dataclasses
 import json
 import logging
+import math
 import os
 import re
 import signal
@@ -172,6 +173,7 @@ class ServerConfig:
     gil_switch_interval_s: float | None = 0.0005  # callbacks get the GIL within ~0.5 ms of a physics burst
     echo: bool = False  # bench: echo cocarry/v1/@bench/<server_id>/ping on .../pong from the callback
     recorder_queue: int = 50000
+    checkpoint_interval_s: float = 1.0  # a recording gets a SessionCore checkpoint this often (and at its start)
 
     def __post_init__(self) -> None:
         keys.check_name(self.server_id, "server id")
@@ -184,6 +186,8 @@ class ServerConfig:
             raise ValueError(f"mode must be peer, client or router, got {self.mode!r}")
         if self.batch_ms <= 0 or self.max_batch_ticks < 1 or self.max_lag_ticks < self.max_batch_ticks:
             raise ValueError("need batch_ms > 0, max_batch_ticks >= 1, max_lag_ticks >= max_batch_ticks")
+        if not (math.isfinite(self.checkpoint_interval_s) and self.checkpoint_interval_s > 0):
+            raise ValueError(f"checkpoint_interval_s must be a positive number of seconds, got {self.checkpoint_interval_s!r}")
 
     @property
     def resolved_mode(self) -> str | None:
@@ -238,6 +242,7 @@ class _SessionRuntime:
         self.claimed_ns = 0  # wall clock when this server claimed the session (0: not yet)
         self.claim_queryable: Any = None  # answers other servers' questions about the claim
         self.recorder: Any = None  # recordings.recorder.RecorderThread
+        self.next_checkpoint_tick = 0  # the recording's next SessionCore checkpoint is due at this tick
         self.recording_path = ""
         self.latency_ms: dict[str, float] = {}
         self.answered_seq: dict[str, int] = {}
@@ -740,6 +745,8 @@ class TrainingServer:
             outputs = core.advance(n)
             srt.rate_ticks += n
             self._publish(srt, outputs)
+            if srt.recorder is not None and core.tick >= srt.next_checkpoint_tick:
+                self._checkpoint(srt)
         elapsed = now - srt.rate_start_ns
         if elapsed >= 250_000_000:  # tick rate over 0.25 s windows, smoothed
             rate = srt.rate_ticks * 1e9 / elapsed
@@ -954,7 +961,13 @@ class TrainingServer:
             return
         srt.recorder = RecorderThread(recorder, max_queue=self.config.recorder_queue).start()
         srt.recording_path = str(path)
+        self._checkpoint(srt)  # first thing in the file: a recording started late replays from here
         log.info("session %s: recording to %s", srt.name, path)
+
+    def _checkpoint(self, srt: _SessionRuntime) -> None:
+        """Record the core's checkpoint (physics thread, between ticks: inputs since go after it)."""
+        srt.recorder.put_checkpoint(srt.core.checkpoint(), time.time_ns())
+        srt.next_checkpoint_tick = srt.core.tick + max(1, round(self.config.checkpoint_interval_s / srt.core.cfg.dt))
 
     def _stop_recording(self, srt: _SessionRuntime, wait: bool) -> None:
         recorder, srt.recorder = srt.recorder, None

@@ -57,6 +57,7 @@ trainee 1's remainder, i.e. exactly ``(F_1' - F_2') / 2`` for two trainees.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import tomllib
 from collections import Counter, deque
@@ -706,6 +707,96 @@ class SessionCore:
             self.join(rec.key, rec.payload, rec.receive_time_ns)
         else:
             self.submit(rec.key, rec.payload, rec.receive_time_ns)
+
+    # ---- checkpoints ----------------------------------------------------------------
+    # Everything the core's future outputs depend on, as canonical JSON: Python's float repr
+    # round-trips float64 exactly, so equal states give equal text and a restored core goes on
+    # bit for bit as the original would (tests/test_checkpoint.py).
+    def checkpoint_json(self) -> str:
+        """The whole core state (physics, slots, throttles, schedule) as canonical JSON.
+
+        Take it between ticks, with the inputs of the tick to come not yet applied
+        (the runtime takes it right after :meth:`advance`).
+        """
+        slots = []
+        for s in self.slots:
+            entry = {}
+            for f in dataclasses.fields(_TraineeSlot):
+                value = getattr(s, f.name)
+                if isinstance(value, np.ndarray):
+                    value = value.tolist()
+                elif isinstance(value, Counter):
+                    value = sorted(value.items())
+                elif isinstance(value, deque):
+                    value = list(value)
+                entry[f.name] = value
+            slots.append(entry)
+        data = {
+            "tick": self.tick,
+            "paused": self.paused,
+            "recording": self.recording,
+            "commands_applied": self.commands_applied,
+            "kick": self._kick.tolist(),
+            "kick_until": self._kick_until,
+            "state_slot": self._state_slot,
+            "session_rejected": sorted(self.session_rejected.items()),
+            # insertion order kept: it is the order pending Errors are flushed in
+            "errors": [e.SerializeToString().hex() for e in self._errors],
+            "error_last_tick": [[n, c, t] for (n, c), t in self._error_last_tick.items()],
+            "error_pending": [[n, c, e.SerializeToString().hex()] for (n, c), e in self._error_pending.items()],
+            "robot_bases": self.model.T_bs.tolist(),
+            "physics": {k: v.tolist() for k, v in self.state.to_arrays().items()},
+            "slots": slots,
+        }
+        return json.dumps(data, separators=(",", ":"))
+
+    def checkpoint(self) -> pb.Checkpoint:
+        """A :class:`pb.Checkpoint` of the core now (the recorder adds the stream positions)."""
+        return pb.Checkpoint(
+            schema_version=SCHEMA_VERSION, session=self.session, tick=self.tick,
+            config_toml=self.config_toml(), core_json=self.checkpoint_json(),
+        )  # fmt: skip
+
+    @classmethod
+    def from_checkpoint(cls, config_toml: str, session: str, core_json: str) -> "SessionCore":
+        """The core :meth:`checkpoint_json` described, under the session TOML in force then."""
+        from cocarry.server.physics import PhysicsState
+
+        core = cls.from_toml(config_toml, session)
+        data = json.loads(core_json)
+        T_bs = np.array(data["robot_bases"], dtype=float)
+        if not np.array_equal(T_bs, core.model.T_bs):  # bases are kept from the session start
+            core.model.T_bs, core.model.T_sb = T_bs, np.array([np.linalg.inv(T) for T in T_bs])
+            core.model = core.model.with_config(core.cfg)
+        core.tick = int(data["tick"])
+        core.paused = bool(data["paused"])
+        core.recording = bool(data["recording"])
+        core.commands_applied = int(data["commands_applied"])
+        core._kick = np.array(data["kick"], dtype=float)
+        core._kick_until = int(data["kick_until"])
+        core._state_slot = int(data["state_slot"])
+        core.session_rejected = Counter(dict((int(c), n) for c, n in data["session_rejected"]))
+        core._errors = [pb.Error.FromString(bytes.fromhex(h)) for h in data["errors"]]
+        core._error_last_tick = {(n, int(c)): int(t) for n, c, t in data["error_last_tick"]}
+        core._error_pending = {(n, int(c)): pb.Error.FromString(bytes.fromhex(h)) for n, c, h in data["error_pending"]}
+        phys = data["physics"]
+        arrays = {k: np.array(v) for k, v in phys.items()}
+        arrays["saturated"] = arrays["saturated"].astype(bool)
+        arrays["ik_singular"] = arrays["ik_singular"].astype(np.int64)
+        core.state = PhysicsState.from_arrays(arrays)
+        defaults = _TraineeSlot(0, "", "vr")
+        for s, entry in zip(core.slots, data["slots"]):
+            for name, value in entry.items():
+                old = getattr(defaults, name)
+                if isinstance(old, np.ndarray) or name == "raw_T":
+                    value = None if value is None else np.array(value, dtype=float)
+                elif isinstance(old, Counter):
+                    value = Counter(dict((int(c), n) for c, n in value))
+                elif isinstance(old, deque):
+                    value = deque(value, maxlen=old.maxlen)
+                setattr(s, name, value)
+        core._commands_stale.update(range(len(core.slots)))
+        return core
 
     # ---- ticks ------------------------------------------------------------------
     def _update_status(self) -> None:

@@ -254,7 +254,7 @@ def test_presence_is_tracked(port):
 def test_live_recording_replays_bit_for_bit(port, tmp_path):
     from cocarry.recordings.replay import replay
 
-    with make_server(port, record_dir=tmp_path) as server:
+    with make_server(port, record_dir=tmp_path, checkpoint_interval_s=0.1) as server:
         with TraineeClient("rt", "trainee1", [endpoint(port)]) as client:
             client.join(timeout=3.0)
             T = frames.pose_to_matrix(client.my_state(client.wait_for_state(timeout=3.0)).proxy)
@@ -270,6 +270,11 @@ def test_live_recording_replays_bit_for_bit(port, tmp_path):
     result = replay(path)
     assert result.ok, result.to_dict()
     assert result.inputs >= 42 and result.outputs_compared > 100 and result.mismatches == 0
+    assert result.checkpoints_verified >= 5  # the live core's states, every 0.1 s, reproduced exactly
+    halves = replay(path, jobs=2)  # cut at a checkpoint, the halves replayed side by side
+    assert halves.ok and len(halves.segments) == 2, halves.to_dict()
+    assert (halves.inputs, halves.outputs_compared, halves.checkpoints_verified) == (
+        result.inputs, result.outputs_compared, result.checkpoints_verified)  # fmt: skip
 
 
 def test_serve_subprocess_sigterm_exits_zero_and_closes_recording(port, tmp_path):
@@ -371,8 +376,16 @@ def test_start_and_stop_recording_commands(port, tmp_path, monkeypatch):
             path = Path(started.recording_path)
             assert path.parent == Path("out/recordings") and "-t" in path.name
             assert wait_until(lambda: instructor.wait_for_state(1.0).recording, what="state says recording")
+            time.sleep(0.3)  # some recorded ticks
             assert instructor.stop_recording().ok
             wait_until(lambda: not instructor.query_status().recording, what="recording off")
     from cocarry.recordings.reader import Recording
 
     assert Recording(tmp_path / path).session == "rt"
+    from cocarry.recordings.replay import replay
+
+    # started mid-session: exact from the checkpoint the recording opens with
+    wait_until(lambda: Recording(tmp_path / path).last_stats is not None, what="recording closed")
+    late = replay(tmp_path / path)
+    assert late.ok and late.first_tick > 0 and late.outputs_compared > 10, late.to_dict()
+    assert any("first checkpoint" in note for note in late.notes)
