@@ -252,17 +252,17 @@ def msg_to_twist(m: pb.Twist) -> FloatArray:
 # tests/test_frames.py holds them equal on random and degenerate inputs.
 
 
-def _quaternion_of_rows(r0: list[float], r1: list[float], r2: list[float]) -> tuple[float, float, float, float]:
-    """:func:`matrix_to_quaternion` on the rows of a rotation matrix, in Python floats.
+def _quaternion_of_rows(m: list[float], o: int) -> tuple[float, float, float, float]:
+    """:func:`matrix_to_quaternion` of the rotation in the row-major 4x4 ``m[o:o + 16]``, in Python floats.
 
     Same operations in the same order; the norm is taken with the same
     ``ndarray.dot`` as ``np.linalg.norm`` (BLAS may fuse its multiply-adds, so
     a plain Python sum would differ in the last bit). Anything non-finite or
     degenerate goes to :func:`matrix_to_quaternion` itself.
     """
-    m00, m01, m02 = r0[0], r0[1], r0[2]
-    m10, m11, m12 = r1[0], r1[1], r1[2]
-    m20, m21, m22 = r2[0], r2[1], r2[2]
+    m00, m01, m02 = m[o], m[o + 1], m[o + 2]
+    m10, m11, m12 = m[o + 4], m[o + 5], m[o + 6]
+    m20, m21, m22 = m[o + 8], m[o + 9], m[o + 10]
     trace = m00 + m11 + m22
     # np.argmax((trace, m00, m11, m22)): the first largest candidate
     if trace >= m00 and trace >= m11 and trace >= m22:
@@ -286,7 +286,7 @@ def _quaternion_of_rows(r0: list[float], r1: list[float], r2: list[float]) -> tu
             if w < 0.0:
                 w, x, y, z = -w, -x, -y, -z
             return w + 0.0, x + 0.0, y + 0.0, z + 0.0
-    w, x, y, z = matrix_to_quaternion(np.array([r0[:3], r1[:3], r2[:3]])).tolist()
+    w, x, y, z = matrix_to_quaternion(np.array([[m00, m01, m02], [m10, m11, m12], [m20, m21, m22]])).tolist()
     return w, x, y, z
 
 
@@ -298,15 +298,31 @@ def fill_pose_unchecked(target: pb.Pose, T: FloatArray) -> None:
     >>> msg.proxy == matrix_to_pose(np.eye(4))
     True
     """
-    r0, r1, r2, _ = T.tolist()
+    fill_pose_flat_unchecked(target, T.ravel().tolist(), 0)
+
+
+def fill_pose_flat_unchecked(target: pb.Pose, m: list[float], o: int) -> None:
+    """:func:`fill_pose_unchecked` of the transform stored row-major in ``m[o:o + 16]`` (Python floats):
+    poses straight out of a flat state vector's ``tolist()``.
+
+    >>> msg = pb.Pose()
+    >>> fill_pose_flat_unchecked(msg, [9.0, *np.eye(4).ravel().tolist()], 1)
+    >>> msg == matrix_to_pose(np.eye(4))
+    True
+    """
     p = target.position
-    p.x, p.y, p.z = r0[3], r1[3], r2[3]
-    o = target.orientation
-    o.w, o.x, o.y, o.z = _quaternion_of_rows(r0, r1, r2)
+    p.x, p.y, p.z = m[o + 3], m[o + 7], m[o + 11]
+    q = target.orientation
+    q.w, q.x, q.y, q.z = _quaternion_of_rows(m, o)
 
 
 def _fill_six(first: pb.Vec3, second: pb.Vec3, v6: FloatArray) -> None:
     first.x, first.y, first.z, second.x, second.y, second.z = v6.tolist()
+
+
+def fill_six_flat_unchecked(first: pb.Vec3, second: pb.Vec3, m: list[float], o: int) -> None:
+    """Write ``m[o:o + 6]`` (Python floats) into two Vec3s: a wrench [f, τ] or a twist [v, ω]."""
+    first.x, first.y, first.z, second.x, second.y, second.z = m[o], m[o + 1], m[o + 2], m[o + 3], m[o + 4], m[o + 5]
 
 
 def fill_wrench_unchecked(target: pb.Wrench, w6: FloatArray) -> None:
@@ -332,6 +348,16 @@ def pose_to_matrix_unchecked(pose: pb.Pose) -> FloatArray:
     >>> pose_to_matrix_unchecked(p).tolist() == pose_to_matrix(p).tolist()
     True
     """
+    return pose_to_matrix_quaternion_unchecked(pose)[0]
+
+
+def pose_to_matrix_quaternion_unchecked(pose: pb.Pose) -> tuple[FloatArray, tuple[float, float, float, float]]:
+    """:func:`pose_to_matrix_unchecked` and the normalized quaternion (w, x, y, z) it was built from.
+
+    >>> p = pb.Pose(orientation=pb.Quaternion(w=2.0))
+    >>> pose_to_matrix_quaternion_unchecked(p)[1]
+    (1.0, 0.0, 0.0, 0.0)
+    """
     o, p = pose.orientation, pose.position
     w, x, y, z = o.w, o.x, o.y, o.z
     q = np.array((w, x, y, z))
@@ -343,7 +369,7 @@ def pose_to_matrix_unchecked(pose: pb.Pose) -> FloatArray:
         2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y), p.z,
         0.0, 0.0, 0.0, 1.0,
     )  # fmt: skip
-    return np.array(flat).reshape(4, 4)  # a flat tuple converts faster than nested lists
+    return np.array(flat).reshape(4, 4), (w, x, y, z)  # a flat tuple converts faster than nested lists
 
 
 # --- Unity (left-handed, y up) <-> server (right-handed, z up) ---------------
@@ -530,6 +556,9 @@ __all__: Sequence[str] = [
     "fill_wrench_unchecked",
     "fill_twist_unchecked",
     "pose_to_matrix_unchecked",
+    "pose_to_matrix_quaternion_unchecked",
+    "fill_pose_flat_unchecked",
+    "fill_six_flat_unchecked",
     "unity_to_server_vector",
     "server_to_unity_vector",
     "unity_to_server_pseudovector",

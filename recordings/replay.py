@@ -722,10 +722,10 @@ def replay(
         result.issues = [str(i) for i in recording.issues]
         return result
     _compare_builds(recording, result.notes)
-    infos = checkpoints(recording)
     start_tick = _start_tick(recording)
+    infos = checkpoints(recording) if jobs > 1 or start_tick != 0 else []  # a pass over the file: only if needed
     first: int | None = None
-    if start_tick != 0 or (infos and infos[0].inputs_before + infos[0].outputs_before == 0 and infos[0].tick != 0):
+    if start_tick != 0:
         if infos:
             first = infos[0].index
             result.notes.append(f"recording starts at tick {start_tick}: replayed from its first checkpoint (tick {infos[0].tick})")

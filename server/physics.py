@@ -510,24 +510,33 @@ class SessionModel:
     # ---- derived quantities ------------------------------------------------------
     def team_wrench(self, state: PhysicsState) -> np.ndarray:
         """Σ of the trainees' wrenches at the payload CoM, in the payload frame."""
-        return self.mapped_wrenches(state).sum(axis=0)
+        return self.team_and_internal_wrench(state.wrench)[0]
 
     def mapped_wrenches(self, state: PhysicsState) -> np.ndarray:
         """(N, 6): each trainee's wrench at the payload CoM, in the payload frame, Ad(T_{p,lc})ᵀ F_p
         (:func:`TransformWrench` by the proxies' constant maps)."""
-        return np.einsum("kij,kj->ki", self.wrench_to_lc, state.wrench)
+        return self._mapped(state.wrench)
+
+    def _mapped(self, wrench: np.ndarray) -> np.ndarray:
+        return np.einsum("kij,kj->ki", self.wrench_to_lc, wrench)
 
     def internal_wrench(self, state: PhysicsState) -> np.ndarray:
-        """The squeeze: the part of the trainees' wrenches that cancels out at the CoM.
+        """The squeeze: the part of the trainees' wrenches that cancels out at the CoM
+        (see :meth:`team_and_internal_wrench`)."""
+        return self.team_and_internal_wrench(state.wrench)[1]
 
-        Each mapped wrench W_i = Ad(T_{p_i,lc})ᵀ F_i splits into an equal share of
-        the net, W/N, and a remainder; the internal wrench is half the sum of the
-        remainders' magnitudes per component (for two trainees pushing against
-        each other with ±F it is F). Signs follow trainee 1's remainder.
+    def team_and_internal_wrench(self, wrench: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(team, internal) of the trainees' wrenches ``wrench`` (N, 6), from one mapping to the CoM.
+
+        Team: Σ of the mapped wrenches W_i = Ad(T_{p_i,lc})ᵀ F_i. Internal, the squeeze:
+        each W_i splits into an equal share of the net, W/N, and a remainder; the
+        internal wrench is half the sum of the remainders' magnitudes per component
+        (for two trainees pushing against each other with ±F it is F). Signs follow
+        trainee 1's remainder.
         """
-        mapped = self.mapped_wrenches(state)
+        mapped = self._mapped(wrench)
         remainder = mapped - mapped.mean(axis=0)
-        return 0.5 * np.abs(remainder).sum(axis=0) * np.where(remainder[0] < 0, -1.0, 1.0)
+        return mapped.sum(axis=0), 0.5 * np.abs(remainder).sum(axis=0) * np.where(remainder[0] < 0, -1.0, 1.0)
 
     def with_config(self, cfg: SessionConfig) -> "SessionModel":
         """A model for a changed config (same trainees), keeping robot bases: live parameter changes."""

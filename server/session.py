@@ -71,6 +71,8 @@ from google.protobuf.message import Message
 from cocarry.protocol import codec, frames, keys
 from cocarry.protocol import cocarry_pb2 as pb
 from cocarry.server.config import SessionConfig
+from cocarry.server.kernels import STATE_FIELDS
+from cocarry.server.spatial import RotationVectorBetween
 
 ROLE_OF_CONFIG = {"vr": pb.ROLE_VR_HANDLE, "real": pb.ROLE_REAL_ROBOT}
 SATURATION_BITS = (1, 2, 4, 8, 16, 32)  # SaturationBit values in wrench order [fx fy fz tx ty tz]
@@ -201,9 +203,13 @@ def _rejection_name(code: int) -> str:
     return pb.ErrorCode.Name(code)
 
 
-def _norm(v: np.ndarray) -> float:
-    """``float(np.linalg.norm(v))`` of a 1-D float64 array, without its argument handling (same dot, same bits)."""
-    return math.sqrt(v.dot(v))
+def _state_offsets(n: int) -> dict[str, int]:
+    """Where each PhysicsState field starts in the flat state of ``n`` trainees (:data:`STATE_FIELDS` order)."""
+    offsets, start = {}, 0
+    for name, shape in STATE_FIELDS:
+        offsets[name] = start
+        start += math.prod(n if d == -1 else d for d in shape)
+    return offsets
 
 
 @dataclass
@@ -220,6 +226,7 @@ class _TraineeSlot:
     last_input_tick: int | None = None  # tick of the last accepted fresh input
     # VR pose samples: raw pose (station frame), its time (s) for the velocity estimate
     raw_T: np.ndarray | None = None
+    raw_quat: list[float] | None = None  # its unit quaternion (w, x, y, z), for the rotation rate
     raw_time: float = 0.0
     velocity: np.ndarray = field(default_factory=lambda: np.zeros(3))  # m/s, station frame
     omega: np.ndarray = field(default_factory=lambda: np.zeros(3))  # rad/s, body frame of the handle
@@ -291,9 +298,14 @@ class SessionCore:
         self._error_last_tick: dict[tuple[str, int], int] = {}
         self._error_pending: dict[tuple[str, int], pb.Error] = {}
         self._state_slot = 0  # index of the last SessionState in the 60 Hz schedule
+        self._state_offsets = _state_offsets(len(self.slots))
         self._derive()
         # keys, built once
         self.handle_keys = {s.name: keys.handle_key(session, s.name) for s in self.slots}
+        self._input_keys = {  # what _split_key makes of each trainee's input keys, looked up instead
+            f"{keys.PREFIX}/{session}/{s.name}/{leaf}": (session, s.name, leaf)
+            for s in self.slots for leaf in (keys.HANDLE, keys.MEASURED_WRENCH)
+        }  # fmt: skip
         self.wrench_keys = {s.name: keys.wrench_key(session, s.name) for s in self.slots}
         self.state_key = keys.state_key(session)
         self.error_key = keys.error_key(session)
@@ -412,7 +424,7 @@ class SessionCore:
         return self._record(key, payload, receive_time_ns, code)
 
     def _submit(self, key: str, payload: bytes, receive_time_ns: int) -> int | None:
-        parts = self._split_key(key)
+        parts = self._input_keys.get(key) or self._split_key(key)  # a trainee's own keys are known
         if parts is None or parts[0] != self.session:
             where = parts[0] if parts else key
             return self._reject(
@@ -498,10 +510,14 @@ class SessionCore:
         )
         if isinstance(msg, int):
             return msg
-        T = frames.pose_to_matrix_unchecked(msg.pose)  # validate_handle_pose checked the quaternion
+        T, quat = frames.pose_to_matrix_quaternion_unchecked(msg.pose)  # validate_handle_pose checked the quaternion
+        position = msg.pose.position
         fresh = msg.tracking_valid
+        if slot.raw_T is not None and not slot.needs_anchor:  # displacement from the last accepted pose
+            last = slot.raw_T[:3, 3].tolist()
+            dx, dy, dz = position.x - last[0], position.y - last[1], position.z - last[2]
         if fresh and slot.raw_T is not None and not slot.needs_anchor:
-            jump = _norm(T[:3, 3] - slot.raw_T[:3, 3])
+            jump = math.sqrt(dx * dx + dy * dy + dz * dz)
             if jump > self.params.max_jump_m:
                 return self._reject(
                     slot, slot.name, pb.ERROR_POSE_JUMP,
@@ -520,14 +536,19 @@ class SessionCore:
             if msg.client_time_ns <= 0 or not (1e-4 <= dt_s <= 0.25):
                 dt_s = (self.tick - (slot.last_input_tick or 0)) * self.cfg.dt
             if 1e-4 <= dt_s <= 0.25:
-                v = (T[:3, 3] - slot.raw_T[:3, 3]) / dt_s
-                w = pin.log3(slot.raw_T[:3, :3].T @ T[:3, :3]) / dt_s
-                speed, rate = _norm(v), _norm(w)
+                # in Python floats: a pose a trainee sends is worth ~10 numpy calls otherwise
+                wx, wy, wz = RotationVectorBetween(slot.raw_quat, quat)
+                v = [dx / dt_s, dy / dt_s, dz / dt_s]
+                w = [wx / dt_s, wy / dt_s, wz / dt_s]
+                speed = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+                rate = math.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
                 if speed > self.params.max_extrapolation_speed:
-                    v *= self.params.max_extrapolation_speed / speed
+                    scale = self.params.max_extrapolation_speed / speed
+                    v = [c * scale for c in v]
                 if rate > self.params.max_extrapolation_rate:
-                    w *= self.params.max_extrapolation_rate / rate
-                slot.velocity, slot.omega = v, w
+                    scale = self.params.max_extrapolation_rate / rate
+                    w = [c * scale for c in w]
+                slot.velocity, slot.omega = np.array(v), np.array(w)
             else:
                 slot.velocity, slot.omega = np.zeros(3), np.zeros(3)
         else:
@@ -539,7 +560,7 @@ class SessionCore:
             else:
                 slot.anchor = np.eye(4)
             slot.needs_anchor = False
-        slot.raw_T = T
+        slot.raw_T, slot.raw_quat = T, list(quat)
         slot.raw_time = sample_time
         self._mark_fresh(slot)
         return None
@@ -602,11 +623,16 @@ class SessionCore:
     def command(self, cmd_bytes: bytes, receive_time_ns: int) -> tuple[pb.CommandReply, pb.RecordedInput]:
         """Apply an instructor Command (pause/resume/reset/set_parameter/kick/start|stop_recording)."""
         payload = bytes(cmd_bytes)
+        ok, message, code = self._apply_command(payload)
+        reply = pb.CommandReply(schema_version=SCHEMA_VERSION, ok=ok, message=message)
+        return reply, self._record(self.control_key, payload, receive_time_ns, None if ok else (code or pb.ERROR_BAD_COMMAND))
+
+    def _apply_command(self, payload: bytes) -> tuple[bool, str, int | None]:
+        """:meth:`_command`, a refusal counted and announced."""
         ok, message, code = self._command(payload)
         if not ok and code is not None:
             self._reject(None, "", code, message)
-        reply = pb.CommandReply(schema_version=SCHEMA_VERSION, ok=ok, message=message)
-        return reply, self._record(self.control_key, payload, receive_time_ns, None if ok else (code or pb.ERROR_BAD_COMMAND))
+        return ok, message, code
 
     def _command(self, payload: bytes) -> tuple[bool, str, int | None]:
         cmd = codec.decode(pb.Command, payload)
@@ -657,7 +683,7 @@ class SessionCore:
         for s in self.slots:
             # keep seq/counters (the clients keep running); the next pose re-anchors on the new hold pose
             s.needs_anchor = True
-            s.raw_T = None
+            s.raw_T = s.raw_quat = None
             s.velocity, s.omega = np.zeros(3), np.zeros(3)
             s.measured = np.zeros(6)
             s.last_input_tick = None
@@ -698,15 +724,16 @@ class SessionCore:
         return True, f"kick for {kick.duration:g} s from tick {self.tick}", None
 
     def apply_recorded(self, rec: pb.RecordedInput) -> None:
-        """Re-apply a recorded input at the current tick (replay: advance to ``rec.apply_tick`` first)."""
+        """Re-apply a recorded input at the current tick (replay: advance to ``rec.apply_tick`` first);
+        as :meth:`submit`, :meth:`command` or :meth:`join`, without the record and reply they return."""
         if rec.apply_tick != self.tick:
             raise ValueError(f"recorded input for tick {rec.apply_tick} applied at tick {self.tick}; advance first")
         if rec.key == self.control_key:
-            self.command(rec.payload, rec.receive_time_ns)
+            self._apply_command(rec.payload)
         elif rec.key.endswith("/" + keys.JOIN):
-            self.join(rec.key, rec.payload, rec.receive_time_ns)
+            self._join(rec.key, rec.payload)
         else:
-            self.submit(rec.key, rec.payload, rec.receive_time_ns)
+            self._submit(rec.key, rec.payload, rec.receive_time_ns)
 
     # ---- checkpoints ----------------------------------------------------------------
     # Everything the core's future outputs depend on, as canonical JSON: Python's float repr
@@ -890,12 +917,15 @@ class SessionCore:
             self._physics_refused(out, f"physics steps {self.tick}..{self.tick + k - 1} failed ({exc})")
             self._advance_one(out)  # paused now: the tick goes on without physics
             return 1
-        phys0 = self._physics_tick
+        phys0, tick0 = self._physics_tick, self.tick
         self._flat, self._state, self._physics_tick = flat, None, phys0 + k
-        dt = self.cfg.dt
-        for j in range(k):
-            self.tick += 1
+        dt, every = self.cfg.dt, self.params.wrench_every_ticks
+        # WrenchOuts fall on the first tick (prompt answers) and on the periodic ticks; visit only those
+        first_periodic = every - 1 - tick0 % every  # the j with tick0 + j + 1 a multiple of every
+        for j in (0, *range(first_periodic or every, k, every)):
+            self.tick = tick0 + j + 1
             self._wrench_outputs(out, wrenches[j], saturated[j], (phys0 + j + 1) * dt)
+        self.tick = tick0 + k
         return k
 
     def _wrench_outputs(self, out: list[tuple[str, Message]], wrench: np.ndarray, saturated: np.ndarray, sim_time: float) -> None:
@@ -1012,32 +1042,45 @@ class SessionCore:
 
     def session_state(self) -> pb.SessionState:
         """The SessionState of the current tick (server_time_ns 0)."""
-        st = self.state
+        # from one list of Python floats of the whole state (the fields at _state_offsets):
+        # a 2-trainee session sends 60 of these a second, and per-array conversions cost more
+        if self.model.fused:
+            values, sim_time = self._flat.tolist(), self._physics_tick * self.model.dt
+        else:
+            st = self.state
+            values = np.concatenate([np.ravel(getattr(st, name)) for name, _ in STATE_FIELDS]).astype(float).tolist()
+            sim_time = float(st.time)
+        at = self._state_offsets
         msg = pb.SessionState(
             schema_version=SCHEMA_VERSION,
             session=self.session,
             tick=self.tick,
-            sim_time=float(st.time),
+            sim_time=sim_time,
             paused=self.paused,
             recording=self.recording,
         )
-        frames.fill_pose_unchecked(msg.payload_pose, st.payload_T)
-        frames.fill_twist_unchecked(msg.payload_twist, st.payload_V)
-        frames.fill_wrench_unchecked(msg.team_wrench, self.model.team_wrench(st))
-        frames.fill_wrench_unchecked(msg.internal_wrench, self.model.internal_wrench(st))
+        n = len(self.slots)
+        wrench = np.array(values[at["wrench"] : at["wrench"] + 6 * n]).reshape(n, 6)
+        team, internal = self.model.team_and_internal_wrench(wrench)
+        frames.fill_pose_flat_unchecked(msg.payload_pose, values, at["payload_T"])
+        frames.fill_twist_unchecked(msg.payload_twist, np.array(values[at["payload_V"] : at["payload_V"] + 6]))
+        frames.fill_wrench_unchecked(msg.team_wrench, team)
+        frames.fill_wrench_unchecked(msg.internal_wrench, internal)
         for s in self.slots:
             i = s.index
+            flags = values[at["saturated"] + 6 * i : at["saturated"] + 6 * i + 6]
             trainee = msg.trainees.add(
                 trainee=s.name,
                 role=ROLE_OF_CONFIG[s.role],
                 status=s.status,
-                saturation=self._saturation_mask(st.saturated[i]),
+                saturation=sum(bit for bit, flag in zip(SATURATION_BITS, flags) if flag),
                 last_seq=s.last_seq or 0,
             )
-            frames.fill_pose_unchecked(trainee.proxy, st.proxy_T[i])
-            frames.fill_pose_unchecked(trainee.end_effector, st.ee_T[i])
-            frames.fill_pose_unchecked(trainee.handle, st.handle_T[i])
-            frames.fill_wrench_unchecked(trainee.wrench, st.wrench[i])
+            frames.fill_pose_flat_unchecked(trainee.proxy, values, at["proxy_T"] + 16 * i)
+            frames.fill_pose_flat_unchecked(trainee.end_effector, values, at["ee_T"] + 16 * i)
+            frames.fill_pose_flat_unchecked(trainee.handle, values, at["handle_T"] + 16 * i)
+            w = trainee.wrench
+            frames.fill_six_flat_unchecked(w.force, w.torque, values, at["wrench"] + 6 * i)
         return msg
 
     def status(self) -> pb.Status:

@@ -259,6 +259,35 @@ def RotToQuat(R: np.ndarray) -> np.ndarray:
     return out / np.linalg.norm(out)
 
 
+def RotationVectorBetween(
+    qa_wxyz: tuple[float, float, float, float], qb_wxyz: tuple[float, float, float, float]
+) -> tuple[float, float, float]:
+    """ω with exp([ω]) = R(qa)ᵀ R(qb) (the rotation from a to b, in a's frame), from unit quaternions.
+
+    The log of the relative quaternion conj(qa) ⊗ qb, taken on the short way round: equal
+    to ``so3ToVec(MatrixLog3(R(qa).T @ R(qb)))`` and well conditioned near θ = π too. Python
+    floats in and out: the server runs it on every accepted pose (its velocity estimate).
+
+    >>> import math
+    >>> w = RotationVectorBetween((1.0, 0.0, 0.0, 0.0), (math.cos(0.25), 0.0, 0.0, math.sin(0.25)))
+    >>> [round(c, 12) for c in w]  # 0.5 rad about z
+    [0.0, 0.0, 0.5]
+    """
+    wa, xa, ya, za = qa_wxyz
+    wb, xb, yb, zb = qb_wxyz
+    w = wa * wb + xa * xb + ya * yb + za * zb
+    x = wa * xb - xa * wb - ya * zb + za * yb
+    y = wa * yb + xa * zb - ya * wb - za * xb
+    z = wa * zb - xa * yb + ya * xb - za * wb
+    if w < 0.0:  # q and -q are one rotation: take the one with angle <= π
+        w, x, y, z = -w, -x, -y, -z
+    s = math.sqrt(x * x + y * y + z * z)
+    if s == 0.0:
+        return 0.0, 0.0, 0.0
+    k = 2.0 * math.atan2(s, w) / s
+    return k * x, k * y, k * z
+
+
 def PoseToTrans(position: np.ndarray, q_wxyz: np.ndarray) -> Matrix4:
     """Homogeneous transform from a position and a quaternion ``(w, x, y, z)``.
 

@@ -121,3 +121,29 @@ def test_euler_refuses_the_wrist_singularity():
 
     with pytest.raises(S.SingularPoseError, match="θ2"):
         S.EulerZYXFromRot(S.RotZYX(0.3, np.pi / 2 - 1e-4, 0.2), None, 1e-3)
+
+
+@settings(max_examples=200, deadline=None)
+@given(vec3, vec3, vec3, st.one_of(near_identity, near_pi, generic), st.booleans())
+def test_rotation_vector_between_is_the_log_of_the_relative_rotation(axis_a, angle_a, axis, theta, flip):
+    """RotationVectorBetween(qa, qb) = log(R(qa)ᵀ R(qb)), near identity, near π, and for -q (same rotation)."""
+    import pinocchio as pin
+
+    Ra = rodrigues(unit(axis_a), float(np.linalg.norm(angle_a)))
+    omega = unit(axis) * theta
+    Rb = Ra @ rodrigues(unit(axis), theta)
+    qa, qb = S.RotToQuat(Ra), S.RotToQuat(Rb)
+    if flip:
+        qb = -qb
+    w = np.array(S.RotationVectorBetween(tuple(qa.tolist()), tuple(qb.tolist())))
+    if theta < np.pi - 1e-6:
+        np.testing.assert_allclose(w, omega, atol=1e-9)
+    else:  # at π, ω and −ω are the same rotation
+        assert min(np.abs(w - omega).max(), np.abs(w + omega).max()) < 1e-6
+    np.testing.assert_allclose(pin.exp3(w), Ra.T @ Rb, atol=1e-12)
+
+
+def test_rotation_vector_between_equal_rotations_is_zero():
+    q = (0.5, 0.5, -0.5, 0.5)
+    assert S.RotationVectorBetween(q, q) == (0.0, 0.0, 0.0)
+    assert S.RotationVectorBetween(q, tuple(-c for c in q)) == (0.0, 0.0, 0.0)
