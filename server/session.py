@@ -299,6 +299,7 @@ class SessionCore:
         self._error_pending: dict[tuple[str, int], pb.Error] = {}
         self._state_slot = 0  # index of the last SessionState in the 60 Hz schedule
         self._state_offsets = _state_offsets(len(self.slots))
+        self._next_state_memo: tuple[tuple, int] = ((), 0)  # (slot, dt, rate) -> the tick _next_state_tick found
         self._derive()
         # keys, built once
         self.handle_keys = {s.name: keys.handle_key(session, s.name) for s in self.slots}
@@ -948,6 +949,21 @@ class SessionCore:
         """Index of the SessionState schedule slot ``tick`` falls in (one is due when it grows)."""
         return math.floor(tick * self.cfg.dt * self.params.state_rate_hz + 1e-9)
 
+    def _next_state_tick(self) -> int:
+        """The first tick after the current one whose schedule slot is past the last SessionState's
+        (found from the rate, then checked with :meth:`_state_slot_at` itself: the same rounding)."""
+        key = (self._state_slot, self.cfg.dt, self.params.state_rate_hz)
+        if self._next_state_memo[0] == key and self._next_state_memo[1] > self.tick:
+            return self._next_state_memo[1]  # still the first such tick after now
+        slot = self._state_slot
+        t = max(self.tick + 1, math.ceil((slot + 1) / (self.cfg.dt * self.params.state_rate_hz)))
+        while t > self.tick + 1 and self._state_slot_at(t - 1) > slot:
+            t -= 1
+        while self._state_slot_at(t) <= slot:
+            t += 1
+        self._next_state_memo = (key, t)
+        return t
+
     def _quiet_ticks(self, limit: int) -> int:
         """How many ticks from now (at most ``limit``) run with nothing but WrenchOuts in between:
         no trainee changes status before the last, and the next SessionState or Error flush is
@@ -961,10 +977,9 @@ class SessionCore:
                 k = min(k, self._stale_ticks + 1 - age)
             elif age <= self._release_ticks:
                 k = min(k, self._release_ticks + 1 - age)
-        for j in range(1, k):  # the next SessionState (60 Hz: within 17 ticks)
-            if self._state_slot_at(tick + j) > self._state_slot:
-                k = j
-                break
+        due = self._next_state_tick() - tick  # the next SessionState (60 Hz: within 17 ticks)
+        if 1 <= due < k:
+            k = due
         if self._error_pending:
             k = min(k, self._error_ticks - tick % self._error_ticks)
         return max(1, k)

@@ -91,3 +91,31 @@ def test_a_checkpoint_differs_when_the_state_does():
     assert a.checkpoint_json() == b.checkpoint_json()
     b.advance(1)
     assert a.checkpoint_json() != b.checkpoint_json()
+
+
+def test_the_per_tick_path_restores_too():
+    """A session with a real robot runs the readable per-tick physics (no flat state): same contract."""
+    from pathlib import Path
+
+    from cocarry.protocol import frames
+
+    toml = (Path(__file__).parent.parent / "server" / "scenarios" / "real_robot.toml").read_text()
+
+    def drive(core: SessionCore, ticks: range) -> list[bytes]:
+        out = []
+        for tick in ticks:
+            if tick % 4 == 0:
+                m = pb.MeasuredWrench(schema_version=1, session="lab", trainee="robot1", seq=tick + 1,
+                                      wrench=frames.wrench_to_msg([5.0 * (tick % 9), 0, 1, 0, 0.1, 0]))  # fmt: skip
+                core.submit(keys.measured_wrench_key("lab", "robot1"), m.SerializeToString(), tick * 1_000_000)
+            out += [k.encode() + m.SerializeToString() for k, m in core.advance(1)]
+        return out
+
+    straight = SessionCore.from_toml(toml, "lab")
+    assert not straight.model.fused
+    expected = drive(straight, range(120))
+    first = SessionCore.from_toml(toml, "lab")
+    head = drive(first, range(60))
+    restored = SessionCore.from_checkpoint(first.config_toml(), "lab", first.checkpoint_json())
+    assert head + drive(restored, range(60, 120)) == expected
+    assert restored.checkpoint_json() == straight.checkpoint_json()

@@ -77,3 +77,14 @@ def test_the_state_schedule_is_the_same_in_chunks_at_an_awkward_rate():
     ticks_one = [m.tick for _ in range(400) for _k, m in one.advance(1) if isinstance(m, pb.SessionState)]
     ticks_many = [m.tick for _k, m in many.advance(400) if isinstance(m, pb.SessionState)]
     assert len(ticks_one) == 73 and ticks_one == ticks_many
+
+
+def test_next_state_tick_is_the_first_tick_whose_slot_grows():
+    """The stretch end found from the rate equals a tick-by-tick search, at rates that round awkwardly."""
+    for rate in (60.0, 7.3, 1000.0 / 3.0, 59.99, 1000.0, 0.5):
+        core = SessionCore(default_config(2), S, CoreParams(state_rate_hz=rate))
+        for tick in range(0, 2500, 7):
+            core.tick = tick
+            core._state_slot = core._state_slot_at(tick)
+            expected = next(t for t in range(tick + 1, tick + 10_000) if core._state_slot_at(t) > core._state_slot)
+            assert core._next_state_tick() == expected, (rate, tick)
