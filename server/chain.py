@@ -13,21 +13,21 @@ Algorithms (Featherstone, *Rigid Body Dynamics Algorithms*, ch. 5; motion vector
 * :func:`InverseDynamics` — RNEA, ``τ = M(q) q̈ + c(q, q̇) + g(q)`` with the armature
   (reflected rotor inertia) on the diagonal, as Pinocchio's ``rnea``.
 * :func:`InverseDynamicsRate` — ``τ`` and its time derivative along a trajectory,
-  ``τ̇ = ∂τ/∂q q̇ + ∂τ/∂v q̈ + M q⃛``, by one complex-step pass of the same RNEA:
-  ``τ(q + iε q̇, q̇ + iε q̈, q̈ + iε q⃛) = τ + iε τ̇ + O(ε²)`` exactly to rounding
-  (no subtraction, so no cancellation; Martins et al. 2003). This is the one
-  directional derivative the inverse system needs, in place of the two 6×6
-  partials Pinocchio's ``computeRNEADerivatives`` returns.
-* :func:`ForwardDynamics` — ``q̈ = M⁻¹(τ − c − g)``, M column by column from RNEA with
-  zero velocity and gravity, solved by Cholesky (Pinocchio uses ABA: same result
-  to rounding).
+  ``τ̇ = ∂τ/∂q q̇ + ∂τ/∂v q̈ + M q⃛``, in the same RNEA pass: every velocity, acceleration
+  and force is carried beside its time derivative (forward mode, by hand), so ``τ̇`` is
+  exact to rounding with no finite difference. This is the one directional derivative
+  the inverse system needs, in place of the two 6×6 partials Pinocchio's
+  ``computeRNEADerivatives`` returns.
+* :func:`MassMatrix` — CRBA, ``M(q)`` + armature (Pinocchio's ``crba``).
+* :func:`ForwardDynamics` — ``q̈ = M⁻¹(τ − c − g)`` by the Articulated-Body Algorithm
+  (ch. 7), O(n) with no matrix to factorise, armature on ``D_i = Sᵀ I^A S``: Pinocchio's ``aba``.
 * :func:`FrameJacobian` / :func:`FrameJacobianRate` — the body Jacobian of the end
   frame (Pinocchio's ``computeFrameJacobian(..., LOCAL)``) and its time derivative
-  ``dJ/dt`` (``getFrameJacobianTimeVariation(..., LOCAL)``), the latter again by
-  complex step.
+  ``dJ/dt`` (``getFrameJacobianTimeVariation(..., LOCAL)``), analytic.
 
-Every kernel is dtype-generic: numba compiles a float and a complex version of the
-same source, which is what makes the complex step one line.
+The hot kernels keep 3-vectors in tuples (registers, not workspace traffic), compute
+each joint's cos/sin once per pass, and take a turn about a principal axis as the
+two-component rotation it is.
 """
 
 from __future__ import annotations
@@ -38,18 +38,15 @@ import math
 
 import numpy as np
 import pinocchio as pin
-from numba import njit, types
-from numba.extending import overload
+from numba import njit
 
 PRISMATIC, REVOLUTE = 0, 1
-COMPLEX_STEP = 1e-40
-"""ε of the complex step: small enough that ε² terms vanish below any rounding, large
-enough that ε times the smallest rates we meet stays far above the subnormals."""
 
 _JOINT_KINDS = {
     "JointModelPX": (PRISMATIC, 0), "JointModelPY": (PRISMATIC, 1), "JointModelPZ": (PRISMATIC, 2),
     "JointModelRX": (REVOLUTE, 0), "JointModelRY": (REVOLUTE, 1), "JointModelRZ": (REVOLUTE, 2),
 }  # fmt: skip
+
 
 
 @dataclass(frozen=True)
@@ -112,36 +109,244 @@ class ChainArrays:
         return (self.kind, self.axis, self.placement, self.mass, self.com, self.inertia, self.armature, self.ee_offset, self.gravity)
 
 
-def _cos_sin(x):  # noqa: ANN001, ANN202
-    """(cos x, sin x); compiled through the overload below."""
-    raise NotImplementedError
-
-
-@overload(_cos_sin, jit_options={"cache": True})
-def _cos_sin_impl(x):  # noqa: ANN001, ANN202
-    if isinstance(x, types.Complex):
-        # x = a + iε b with ε b far below rounding: cos x = cos a − i ε b sin a, sin x = sin a + i ε b cos a
-        # (cosh and sinh of ε b are exactly 1 and ε b in floating point), without complex libm calls.
-        def complex_step(x):  # noqa: ANN001, ANN202
-            c, s = math.cos(x.real), math.sin(x.real)
-            return complex(c, -s * x.imag), complex(s, c * x.imag)
-
-        return complex_step
-
-    def real(x):  # noqa: ANN001, ANN202
-        return math.cos(x), math.sin(x)
-
-    return real
-
-
-# ---- small 3-vector algebra, any dtype ------------------------------------------------------
+# ---- 3-vectors as tuples (numba keeps them in registers), spatial vectors as (linear, angular) pairs
 
 
 @njit(cache=True, inline="always")
-def _cross(a, b, out):  # noqa: ANN001, ANN202
-    out[0] = a[1] * b[2] - a[2] * b[1]
-    out[1] = a[2] * b[0] - a[0] * b[2]
-    out[2] = a[0] * b[1] - a[1] * b[0]
+def _vec(a):  # noqa: ANN001, ANN202
+    return (a[0], a[1], a[2])
+
+
+@njit(cache=True, inline="always")
+def _add(a, b):  # noqa: ANN001, ANN202
+    return (a[0] + b[0], a[1] + b[1], a[2] + b[2])
+
+
+@njit(cache=True, inline="always")
+def _sub(a, b):  # noqa: ANN001, ANN202
+    return (a[0] - b[0], a[1] - b[1], a[2] - b[2])
+
+
+@njit(cache=True, inline="always")
+def _scale(x, a):  # noqa: ANN001, ANN202
+    return (x * a[0], x * a[1], x * a[2])
+
+
+@njit(cache=True, inline="always")
+def _dot(a, b):  # noqa: ANN001, ANN202
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+@njit(cache=True, inline="always")
+def _cross(a, b):  # noqa: ANN001, ANN202
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+@njit(cache=True, inline="always")
+def _mat_vec(A, x):  # noqa: ANN001, ANN202
+    return (
+        A[0, 0] * x[0] + A[0, 1] * x[1] + A[0, 2] * x[2],
+        A[1, 0] * x[0] + A[1, 1] * x[1] + A[1, 2] * x[2],
+        A[2, 0] * x[0] + A[2, 1] * x[1] + A[2, 2] * x[2],
+    )
+
+
+@njit(cache=True, inline="always")
+def _axis(k, x):  # noqa: ANN001, ANN202
+    """x e_k."""
+    if k == 0:
+        return (x, 0.0, 0.0)
+    if k == 1:
+        return (0.0, x, 0.0)
+    return (0.0, 0.0, x)
+
+
+@njit(cache=True, inline="always")
+def _rot(k, c, s, x):  # noqa: ANN001, ANN202
+    """R x for R the turn (cos, sin) = (c, s) about axis k; (c, −s) gives Rᵀ x."""
+    if k == 0:
+        return (x[0], c * x[1] - s * x[2], s * x[1] + c * x[2])
+    if k == 1:
+        return (c * x[0] + s * x[2], x[1], c * x[2] - s * x[0])
+    return (c * x[0] - s * x[1], s * x[0] + c * x[1], x[2])
+
+
+@njit(cache=True, inline="always")
+def _sadd(x, y):  # noqa: ANN001, ANN202
+    return _add(x[0], y[0]), _add(x[1], y[1])
+
+
+@njit(cache=True, inline="always")
+def _joint(kind, k, placement, q):  # noqa: ANN001, ANN202
+    """(c, s, p): the joint's turn about axis k ((1, 0) if prismatic) and its origin in the parent."""
+    p = _vec(placement)
+    if kind == PRISMATIC:
+        return 1.0, 0.0, _add(p, _axis(k, q))
+    return math.cos(q), math.sin(q), p
+
+
+@njit(cache=True, inline="always")
+def _motion(kind, k, x):  # noqa: ANN001, ANN202
+    """S x: the joint's motion subspace times x."""
+    zero = (0.0, 0.0, 0.0)
+    if kind == PRISMATIC:
+        return _axis(k, x), zero
+    return zero, _axis(k, x)
+
+
+@njit(cache=True, inline="always")
+def _along(kind, k, F):  # noqa: ANN001, ANN202
+    """Sᵀ F: the joint's component of a force (or of a motion, the same index)."""
+    return F[0][k] if kind == PRISMATIC else F[1][k]
+
+
+@njit(cache=True, inline="always")
+def _to_child(k, c, s, p, V):  # noqa: ANN001, ANN202
+    """X V = [Rᵀ (v + ω × p), Rᵀ ω]: a motion in the parent's frame seen in the child's."""
+    return _rot(k, c, -s, _add(V[0], _cross(V[1], p))), _rot(k, c, -s, V[1])
+
+
+@njit(cache=True, inline="always")
+def _to_parent(k, c, s, p, F):  # noqa: ANN001, ANN202
+    """Xᵀ F = [R f, R τ + p × R f]: a force in the child's frame seen in the parent's."""
+    f = _rot(k, c, s, F[0])
+    return f, _add(_rot(k, c, s, F[1]), _cross(p, f))
+
+
+@njit(cache=True, inline="always")
+def _cross_motion(V, X):  # noqa: ANN001, ANN202
+    """[v, ω] ×m [x, y] = [ω × x + v × y, ω × y]."""
+    return _add(_cross(V[1], X[0]), _cross(V[0], X[1])), _cross(V[1], X[1])
+
+
+@njit(cache=True, inline="always")
+def _cross_force(V, F):  # noqa: ANN001, ANN202
+    """[v, ω] ×f [f, τ] = [ω × f, ω × τ + v × f]."""
+    return _cross(V[1], F[0]), _add(_cross(V[1], F[1]), _cross(V[0], F[0]))
+
+
+@njit(cache=True, inline="always")
+def _inertia_times(m, c, I, X):  # noqa: ANN001, ANN202
+    """I X for the body (m, CoM c, I_c about the CoM): [m (x + y × c), I_c y + c × m (x + y × c)]."""
+    h = _scale(m, _add(X[0], _cross(X[1], c)))
+    return h, _add(_mat_vec(I, X[1]), _cross(c, h))
+
+
+@njit(cache=True, inline="always")
+def _put(row, o, x):  # noqa: ANN001, ANN202
+    row[o], row[o + 1], row[o + 2] = x[0], x[1], x[2]
+
+
+@njit(cache=True, inline="always")
+def _get(row, o):  # noqa: ANN001, ANN202
+    return (row[o], row[o + 1], row[o + 2])
+
+
+# per-joint rows of the workspace: the joint (c, s, p), then two spatial vectors and the ABA's U, D, u
+_C, _S, _P, _X1, _X2, _U, _D, _UU = 0, 1, 2, 5, 11, 17, 23, 24
+_ROW = 25
+
+
+@njit(cache=True)
+def Workspace(n, dtype):  # noqa: ANN001, ANN201, N802
+    """Scratch for the ``*_into`` kernels, allocated once and reused across calls and ticks:
+    per-joint rows (n, 25) and 6×6 articulated inertias (n, 6, 6). Real whatever ``dtype``
+    asks (the rate passes once took a complex step; callers may still pass complex128)."""
+    return np.zeros((n, _ROW)), np.zeros((n, 6, 6))
+
+
+# ---- RNEA and its time derivative ----------------------------------------------------------
+
+
+@njit(cache=True)
+def _rnea_rate(kind, axis, placement, mass, com, inertia, armature, gravity, q, qd, qdd, qddd, rows, tau, rate):  # noqa: ANN001, ANN202
+    """RNEA into ``tau`` and, carried beside every quantity, its time derivative into ``rate``.
+
+    Forward: V = X V_p + S q̇, A = X A_p + S q̈ + V × S q̇ (A = dV/dt in body coordinates), and
+    Ȧ = X Ȧ_p + (X A_p + A) × S q̇ + V × S q̈ + S q⃛, from Ẋ = −(S q̇)× X; F = I A + V ×f I V,
+    Ḟ = I Ȧ + A ×f I V + V ×f I A. Backward: F_p += Xᵀ F, Ḟ_p += Xᵀ (Ḟ + S q̇ ×f F).
+    """
+    n = q.shape[0]
+    zero = (0.0, 0.0, 0.0)
+    V = (zero, zero)
+    A = ((-gravity[0], -gravity[1], -gravity[2]), zero)  # gravity as an upward acceleration of the base
+    Ad = (zero, zero)
+    for i in range(n):
+        kd, k = kind[i], axis[i]
+        c, s, p = _joint(kd, k, placement[i], q[i])
+        Sqd = _motion(kd, k, qd[i])
+        XA = _to_child(k, c, s, p, A)
+        V = _sadd(_to_child(k, c, s, p, V), Sqd)
+        A = _sadd(_sadd(XA, _motion(kd, k, qdd[i])), _cross_motion(V, Sqd))
+        Ad = _sadd(
+            _sadd(_to_child(k, c, s, p, Ad), _cross_motion(_sadd(XA, A), Sqd)),
+            _sadd(_cross_motion(V, _motion(kd, k, qdd[i])), _motion(kd, k, qddd[i])),
+        )
+        m, cm, I = mass[i], _vec(com[i]), inertia[i]
+        IV, IA = _inertia_times(m, cm, I, V), _inertia_times(m, cm, I, A)
+        F = _sadd(IA, _cross_force(V, IV))
+        Fd = _sadd(_inertia_times(m, cm, I, Ad), _sadd(_cross_force(A, IV), _cross_force(V, IA)))
+        row = rows[i]
+        row[_C], row[_S] = c, s
+        _put(row, _P, p)
+        _put(row, _X1, F[0])
+        _put(row, _X1 + 3, F[1])
+        _put(row, _X2, Fd[0])
+        _put(row, _X2 + 3, Fd[1])
+    F_child, Fd_child = (zero, zero), (zero, zero)  # the child's force, already in this joint's frame
+    for i in range(n - 1, -1, -1):
+        kd, k, row = kind[i], axis[i], rows[i]
+        F = _sadd((_get(row, _X1), _get(row, _X1 + 3)), F_child)
+        Fd = _sadd((_get(row, _X2), _get(row, _X2 + 3)), Fd_child)
+        tau[i] = _along(kd, k, F) + armature[i] * qdd[i]
+        rate[i] = _along(kd, k, Fd) + armature[i] * qddd[i]
+        c, s, p = row[_C], row[_S], _get(row, _P)
+        F_child = _to_parent(k, c, s, p, F)
+        Fd_child = _to_parent(k, c, s, p, _sadd(Fd, _cross_force(_motion(kd, k, qd[i]), F)))
+
+
+@njit(cache=True)
+def InverseDynamics(kind, axis, placement, mass, com, inertia, armature, ee_offset, gravity, q, qd, qdd):  # noqa: ANN001, ANN201, N802
+    """τ = M(q) q̈ + c(q, q̇) + g(q), armature included (Pinocchio's ``rnea``).
+
+    >>> import numpy as np
+    >>> from cocarry.server.config import RobotConfig
+    >>> from cocarry.server.robot import build_model
+    >>> chain = ChainArrays.from_pinocchio(build_model(RobotConfig()), "ee")
+    >>> InverseDynamics(*chain.args(), np.zeros(6), np.zeros(6), np.eye(6)[0]).round(4).tolist()[:3]  # 21 kg on x
+    [21.0, 0.0, 0.0]
+    """
+    n = q.shape[0]
+    tau, rate = np.empty(n), np.empty(n)
+    _rnea_rate(kind, axis, placement, mass, com, inertia, armature, gravity, q, qd, qdd, np.zeros(n), Workspace(n, np.float64)[0], tau, rate)
+    return tau
+
+
+@njit(cache=True)
+def rnea_rate_into(kind, axis, placement, mass, com, inertia, armature, gravity, q, qd, qdd, qddd, cws, tau, rate):  # noqa: ANN001, ANN201
+    """:func:`InverseDynamicsRate` into ``tau`` and ``rate``, with a :func:`Workspace` ``cws``."""
+    _rnea_rate(kind, axis, placement, mass, com, inertia, armature, gravity, q, qd, qdd, qddd, cws[0], tau, rate)
+
+
+@njit(cache=True)
+def InverseDynamicsRate(kind, axis, placement, mass, com, inertia, armature, ee_offset, gravity, q, qd, qdd, qddd):  # noqa: ANN001, ANN201, N802
+    """(τ, τ̇) along the trajectory through (q, q̇, q̈) with jerk q⃛: τ̇ = ∂τ/∂q q̇ + ∂τ/∂v q̈ + M q⃛.
+
+    >>> import numpy as np
+    >>> from cocarry.server.config import RobotConfig
+    >>> from cocarry.server.robot import build_model
+    >>> chain = ChainArrays.from_pinocchio(build_model(RobotConfig()), "ee")
+    >>> tau, rate = InverseDynamicsRate(*chain.args(), np.zeros(6), np.zeros(6), np.zeros(6), np.eye(6)[1])
+    >>> rate.round(4).tolist()[:3]  # at rest τ̇ = M q⃛: the y stage carries 13 kg
+    [0.0, 13.0, 0.0]
+    """
+    n = q.shape[0]
+    tau, rate = np.empty(n), np.empty(n)
+    rnea_rate_into(kind, axis, placement, mass, com, inertia, armature, gravity, q, qd, qdd, qddd, Workspace(n, np.float64), tau, rate)
+    return tau, rate
+
+
+# ---- CRBA (the mass matrix, a reference; forward dynamics takes the ABA) ----------------------
 
 
 @njit(cache=True)
@@ -157,115 +362,13 @@ def _kinematics(kind, axis, placement, q, R, p):  # noqa: ANN001, ANN202
             R[i, 0, 0] = R[i, 1, 1] = R[i, 2, 2] = 1.0
             p[i, k] += q[i]
             continue
-        c, s = _cos_sin(q[i])
+        c, s = math.cos(q[i]), math.sin(q[i])
         a, b = (k + 1) % 3, (k + 2) % 3  # the plane the joint turns
         R[i, k, k] = 1.0
         R[i, a, a] = c
         R[i, b, b] = c
         R[i, a, b] = -s
         R[i, b, a] = s
-
-
-@njit(cache=True)
-def Workspace(n, dtype):  # noqa: ANN001, ANN201, N802
-    """Scratch for the kernels, allocated once and reused across calls and ticks:
-    (R (n,3,3), p (n,3), 3-vector rows (12 + 2n, 3), 3×3 blocks (n,3,3), n-vector rows (4, n)).
-    A float workspace serves the real passes, a complex one the complex-step passes."""
-    return (
-        np.zeros((n, 3, 3), dtype=dtype), np.zeros((n, 3), dtype=dtype), np.zeros((12 + 2 * n, 3), dtype=dtype),
-        np.zeros((n, 3, 3), dtype=dtype), np.zeros((4, n), dtype=dtype),
-    )
-
-
-# ---- RNEA -----------------------------------------------------------------------------------
-
-
-@njit(cache=True)
-def _rnea(kind, axis, placement, mass, com, inertia, armature, gravity, q, qd, qdd, R, p, ws, tau):  # noqa: ANN001, ANN202
-    """RNEA into ``tau``; R, p and ws from :func:`Workspace` (R, p left holding the kinematics)."""
-    n = q.shape[0]
-    _kinematics(kind, axis, placement, q, R, p)
-    v, w, a, al = ws[0], ws[1], ws[2], ws[3]  # parent's [v, ω] and spatial acceleration [a, α]
-    vc, wc, ac, alc = ws[4], ws[5], ws[6], ws[7]  # the same for the child
-    t1, t2, h_lin, h_ang = ws[8], ws[9], ws[10], ws[11]
-    f_lin, f_ang = ws[12 : 12 + n], ws[12 + n : 12 + 2 * n]
-    for j in range(3):
-        v[j] = w[j] = al[j] = 0.0
-        a[j] = -gravity[j]  # gravity as an upward acceleration of the base
-    for i in range(n):
-        # child = X · parent: ω_c = Rᵀω, v_c = Rᵀ(v + ω × p); the same for accelerations
-        _cross(w, p[i], t1)
-        _cross(al, p[i], t2)
-        if kind[i] == PRISMATIC:  # R = I
-            for r in range(3):
-                vc[r] = v[r] + t1[r]
-                wc[r] = w[r]
-                ac[r] = a[r] + t2[r]
-                alc[r] = al[r]
-        else:
-            for r in range(3):
-                vc[r] = R[i, 0, r] * (v[0] + t1[0]) + R[i, 1, r] * (v[1] + t1[1]) + R[i, 2, r] * (v[2] + t1[2])
-                wc[r] = R[i, 0, r] * w[0] + R[i, 1, r] * w[1] + R[i, 2, r] * w[2]
-                ac[r] = R[i, 0, r] * (a[0] + t2[0]) + R[i, 1, r] * (a[1] + t2[1]) + R[i, 2, r] * (a[2] + t2[2])
-                alc[r] = R[i, 0, r] * al[0] + R[i, 1, r] * al[1] + R[i, 2, r] * al[2]
-        k = axis[i]
-        # + S q̇, and a += S q̈ + v × S q̇ (the motion cross product with the joint velocity)
-        if kind[i] == PRISMATIC:
-            vc[k] += qd[i]
-            ac[k] += qdd[i]
-            # [v, ω] ×m [e q̇, 0] = [ω × e q̇, 0]
-            ac[(k + 1) % 3] += wc[(k + 2) % 3] * qd[i]
-            ac[(k + 2) % 3] -= wc[(k + 1) % 3] * qd[i]
-        else:
-            wc[k] += qd[i]
-            alc[k] += qdd[i]
-            # [v, ω] ×m [0, e q̇] = [v × e q̇, ω × e q̇]
-            ac[(k + 1) % 3] += vc[(k + 2) % 3] * qd[i]
-            ac[(k + 2) % 3] -= vc[(k + 1) % 3] * qd[i]
-            alc[(k + 1) % 3] += wc[(k + 2) % 3] * qd[i]
-            alc[(k + 2) % 3] -= wc[(k + 1) % 3] * qd[i]
-        # f = I a + v ×f (I v), with I [x, y] = [m (x + y × c), I_c y + c × m (x + y × c)]
-        c = com[i]
-        m = mass[i]
-        _cross(alc, c, t1)
-        for r in range(3):
-            t1[r] = m * (ac[r] + t1[r])  # linear part of I a
-        _cross(c, t1, t2)
-        for r in range(3):
-            f_lin[i, r] = t1[r]
-            f_ang[i, r] = t2[r] + inertia[i, r, 0] * alc[0] + inertia[i, r, 1] * alc[1] + inertia[i, r, 2] * alc[2]
-        _cross(wc, c, t1)
-        for r in range(3):
-            h_lin[r] = m * (vc[r] + t1[r])
-        _cross(c, h_lin, t2)
-        for r in range(3):
-            h_ang[r] = t2[r] + inertia[i, r, 0] * wc[0] + inertia[i, r, 1] * wc[1] + inertia[i, r, 2] * wc[2]
-        # [v, ω] ×f [h, L] = [ω × h, ω × L + v × h]
-        _cross(wc, h_lin, t1)
-        for r in range(3):
-            f_lin[i, r] += t1[r]
-        _cross(wc, h_ang, t1)
-        _cross(vc, h_lin, t2)
-        for r in range(3):
-            f_ang[i, r] += t1[r] + t2[r]
-        for r in range(3):
-            v[r], w[r], a[r], al[r] = vc[r], wc[r], ac[r], alc[r]
-    for i in range(n - 1, -1, -1):
-        k = axis[i]
-        tau[i] = (f_lin[i, k] if kind[i] == PRISMATIC else f_ang[i, k]) + armature[i] * qdd[i]
-        if i > 0:  # parent += Xᵀ f: f_p = R f, τ_p = R τ + p × (R f)
-            if kind[i] == PRISMATIC:
-                _cross(p[i], f_lin[i], t2)
-                for r in range(3):
-                    f_lin[i - 1, r] += f_lin[i, r]
-                    f_ang[i - 1, r] += t2[r] + f_ang[i, r]
-                continue
-            for r in range(3):
-                t1[r] = R[i, r, 0] * f_lin[i, 0] + R[i, r, 1] * f_lin[i, 1] + R[i, r, 2] * f_lin[i, 2]
-            _cross(p[i], t1, t2)
-            for r in range(3):
-                f_lin[i - 1, r] += t1[r]
-                f_ang[i - 1, r] += t2[r] + R[i, r, 0] * f_ang[i, 0] + R[i, r, 1] * f_ang[i, 1] + R[i, r, 2] * f_ang[i, 2]
 
 
 @njit(cache=True)
@@ -316,9 +419,9 @@ def _crba(kind, axis, mass, com, inertia, armature, R, p, ws, Ic, M):  # noqa: A
         if kind[i] == PRISMATIC:  # F = I_c S = [m e, h × e]
             for r in range(3):
                 fl[r] = ms[i] * t1[r]
-            _cross(ch[i], t1, fa)
+            _put(fa, 0, _cross(ch[i], t1))
         else:  # F = [e × h, I_o e]
-            _cross(t1, ch[i], fl)
+            _put(fl, 0, _cross(t1, ch[i]))
             for r in range(3):
                 fa[r] = Ic[i, r, k]
         M[i, i] = (fl[k] if kind[i] == PRISMATIC else fa[k]) + armature[i]
@@ -326,64 +429,13 @@ def _crba(kind, axis, mass, com, inertia, armature, R, p, ws, Ic, M):  # noqa: A
             for r in range(3):
                 t1[r] = R[j, r, 0] * fl[0] + R[j, r, 1] * fl[1] + R[j, r, 2] * fl[2]
                 t2[r] = R[j, r, 0] * fa[0] + R[j, r, 1] * fa[1] + R[j, r, 2] * fa[2]
-            _cross(p[j], t1, fa)
+            _put(fa, 0, _cross(p[j], t1))
             for r in range(3):
                 fl[r] = t1[r]
                 fa[r] += t2[r]
             kj = axis[j - 1]
             M[i, j - 1] = M[j - 1, i] = fl[kj] if kind[j - 1] == PRISMATIC else fa[kj]
 
-
-@njit(cache=True)
-def InverseDynamics(kind, axis, placement, mass, com, inertia, armature, ee_offset, gravity, q, qd, qdd):  # noqa: ANN001, ANN201, N802
-    """τ = M(q) q̈ + c(q, q̇) + g(q), armature included (Pinocchio's ``rnea``).
-
-    >>> import numpy as np
-    >>> from cocarry.server.config import RobotConfig
-    >>> from cocarry.server.robot import build_model
-    >>> chain = ChainArrays.from_pinocchio(build_model(RobotConfig()), "ee")
-    >>> InverseDynamics(*chain.args(), np.zeros(6), np.zeros(6), np.eye(6)[0]).round(4).tolist()[:3]  # 21 kg on x
-    [21.0, 0.0, 0.0]
-    """
-    R, p, ws, _, _ = Workspace(q.shape[0], np.float64)
-    tau = np.empty(q.shape[0])
-    _rnea(kind, axis, placement, mass, com, inertia, armature, gravity, q, qd, qdd, R, p, ws, tau)
-    return tau
-
-
-@njit(cache=True)
-def rnea_rate_into(kind, axis, placement, mass, com, inertia, armature, gravity, q, qd, qdd, qddd, cws, tau, rate):  # noqa: ANN001, ANN201
-    """:func:`InverseDynamicsRate` into ``tau`` and ``rate``, with a complex :func:`Workspace` ``cws``."""
-    R, p, ws, _, vec = cws
-    n = q.shape[0]
-    eps = COMPLEX_STEP
-    qc, vc, ac, tc = vec[0], vec[1], vec[2], vec[3]
-    for i in range(n):
-        qc[i] = complex(q[i], eps * qd[i])
-        vc[i] = complex(qd[i], eps * qdd[i])
-        ac[i] = complex(qdd[i], eps * qddd[i])
-    _rnea(kind, axis, placement, mass, com, inertia, armature, gravity, qc, vc, ac, R, p, ws, tc)
-    for i in range(n):
-        tau[i] = tc[i].real
-        rate[i] = tc[i].imag / eps
-
-
-@njit(cache=True)
-def InverseDynamicsRate(kind, axis, placement, mass, com, inertia, armature, ee_offset, gravity, q, qd, qdd, qddd):  # noqa: ANN001, ANN201, N802
-    """(τ, τ̇) along the trajectory through (q, q̇, q̈) with jerk q⃛: τ̇ = ∂τ/∂q q̇ + ∂τ/∂v q̈ + M q⃛.
-
-    >>> import numpy as np
-    >>> from cocarry.server.config import RobotConfig
-    >>> from cocarry.server.robot import build_model
-    >>> chain = ChainArrays.from_pinocchio(build_model(RobotConfig()), "ee")
-    >>> tau, rate = InverseDynamicsRate(*chain.args(), np.zeros(6), np.zeros(6), np.zeros(6), np.eye(6)[1])
-    >>> rate.round(4).tolist()[:3]  # at rest τ̇ = M q⃛: the y stage carries 13 kg
-    [0.0, 13.0, 0.0]
-    """
-    n = q.shape[0]
-    tau, rate = np.empty(n), np.empty(n)
-    rnea_rate_into(kind, axis, placement, mass, com, inertia, armature, gravity, q, qd, qdd, qddd, Workspace(n, np.complex128), tau, rate)
-    return tau, rate
 
 
 @njit(cache=True)
@@ -398,7 +450,7 @@ def MassMatrix(kind, axis, placement, mass, com, inertia, armature, ee_offset, g
     [21.0, 13.0, 7.0]
     """
     n = q.shape[0]
-    R, p, ws, Ic, _ = Workspace(n, np.float64)
+    R, p, ws, Ic = np.zeros((n, 3, 3)), np.zeros((n, 3)), np.zeros((12 + 2 * n, 3)), np.zeros((n, 3, 3))
     _kinematics(kind, axis, placement, q, R, p)
     M = np.empty((n, n))
     _crba(kind, axis, mass, com, inertia, armature, R, p, ws, Ic, M)
@@ -444,20 +496,113 @@ def CholeskySolve(A, b):  # noqa: ANN001, ANN201, N802
     return x
 
 
+# ---- forward dynamics ---------------------------------------------------------------------
+
+
+@njit(cache=True, inline="always")
+def _body_inertia_into(m, c, Ic, I):  # noqa: ANN001, ANN202
+    """The body's 6×6 inertia about its frame origin, [[m 1, −m c×], [m c×, I_c − m c× c×]], into I."""
+    cc = c[0] * c[0] + c[1] * c[1] + c[2] * c[2]
+    cx = ((0.0, -c[2], c[1]), (c[2], 0.0, -c[0]), (-c[1], c[0], 0.0))
+    for r in range(3):
+        for j in range(3):
+            I[r, j] = m if r == j else 0.0
+            I[r, 3 + j] = -m * cx[r][j]
+            I[3 + r, j] = m * cx[r][j]
+            I[3 + r, 3 + j] = Ic[r, j] - m * c[r] * c[j] + (m * cc if r == j else 0.0)
+
+
+@njit(cache=True, inline="always")
+def _add_inertia_to_parent(kind, k, c, s, p, I, parent):  # noqa: ANN001, ANN202
+    """parent += Xᵀ I X for a 6×6 I in the child's frame; I is overwritten. Xᵀ = T R₆ with
+    R₆ = diag(R, R) and T = [[1, 0], [p×, 1]], so Xᵀ I X = T (R₆ I R₆ᵀ) Tᵀ."""
+    if kind != PRISMATIC:  # R₆ I R₆ᵀ: the turn mixes rows and columns a, b of each block
+        a, b = (k + 1) % 3, (k + 2) % 3
+        for o in range(0, 6, 3):
+            ia, ib = o + a, o + b
+            for j in range(6):
+                x, y = I[ia, j], I[ib, j]
+                I[ia, j], I[ib, j] = c * x - s * y, s * x + c * y
+            for j in range(6):
+                x, y = I[j, ia], I[j, ib]
+                I[j, ia], I[j, ib] = c * x - s * y, s * x + c * y
+    for j in range(6):  # T I: angular rows += p × linear rows
+        t = _cross(p, (I[0, j], I[1, j], I[2, j]))
+        I[3, j] += t[0]
+        I[4, j] += t[1]
+        I[5, j] += t[2]
+    for j in range(6):  # (T I) Tᵀ: angular columns += p × linear columns
+        t = _cross(p, (I[j, 0], I[j, 1], I[j, 2]))
+        I[j, 3] += t[0]
+        I[j, 4] += t[1]
+        I[j, 5] += t[2]
+    for r in range(6):
+        for j in range(6):
+            parent[r, j] += I[r, j]
+
+
+@njit(cache=True)
+def _aba(kind, axis, placement, mass, com, inertia, armature, gravity, q, qd, tau, rows, IA, qdd):  # noqa: ANN001, ANN202
+    """q̈ by the Articulated-Body Algorithm (Featherstone ch. 7, Pinocchio's ``aba``) into ``qdd``.
+
+    Forward: V = X V_p + S q̇, bias acceleration c = V × S q̇, bias force p = V ×f I V.
+    Backward: U = I^A S, D = Sᵀ U + armature, u = τ − Sᵀ p^A; the parent takes
+    Xᵀ (I^A − U Uᵀ/D) X and Xᵀ (p^A + I^a c + U u/D). Forward: A = X A_p + c,
+    q̈ = (u − Uᵀ A)/D, A += S q̈.
+    """
+    n = q.shape[0]
+    zero = (0.0, 0.0, 0.0)
+    V = (zero, zero)
+    for i in range(n):
+        kd, k, row = kind[i], axis[i], rows[i]
+        c, s, p = _joint(kd, k, placement[i], q[i])
+        Sqd = _motion(kd, k, qd[i])
+        V = _sadd(_to_child(k, c, s, p, V), Sqd)
+        bias = _cross_force(V, _inertia_times(mass[i], _vec(com[i]), inertia[i], V))
+        row[_C], row[_S] = c, s
+        _put(row, _P, p)
+        cb = _cross_motion(V, Sqd)
+        _put(row, _X1, cb[0])
+        _put(row, _X1 + 3, cb[1])
+        _put(row, _X2, bias[0])
+        _put(row, _X2 + 3, bias[1])
+        _body_inertia_into(mass[i], com[i], inertia[i], IA[i])
+    for i in range(n - 1, -1, -1):
+        kd, k, row, Ia = kind[i], axis[i], rows[i], IA[i]
+        j = k if kd == PRISMATIC else 3 + k
+        for r in range(6):
+            row[_U + r] = Ia[r, j]
+        D = Ia[j, j] + armature[i]
+        u = tau[i] - row[_X2 + j]
+        row[_D], row[_UU] = D, u
+        if i == 0:
+            break
+        for r in range(6):  # I^a = I^A − U Uᵀ/D; p^a = p^A + I^a c + U u/D (kept in the bias row)
+            for l in range(6):
+                Ia[r, l] -= row[_U + r] * row[_U + l] / D
+        for r in range(6):
+            pa = row[_X2 + r] + row[_U + r] * u / D
+            for l in range(6):
+                pa += Ia[r, l] * row[_X1 + l]
+            row[_X2 + r] = pa
+        c, s, p = row[_C], row[_S], _get(row, _P)
+        pa = _to_parent(k, c, s, p, (_get(row, _X2), _get(row, _X2 + 3)))
+        up = rows[i - 1]
+        _put(up, _X2, _add(_get(up, _X2), pa[0]))
+        _put(up, _X2 + 3, _add(_get(up, _X2 + 3), pa[1]))
+        _add_inertia_to_parent(kd, k, c, s, p, Ia, IA[i - 1])
+    A = ((-gravity[0], -gravity[1], -gravity[2]), zero)  # gravity as an upward acceleration of the base
+    for i in range(n):
+        kd, k, row = kind[i], axis[i], rows[i]
+        A = _sadd(_to_child(k, row[_C], row[_S], _get(row, _P), A), (_get(row, _X1), _get(row, _X1 + 3)))
+        qdd[i] = (row[_UU] - _dot(_get(row, _U), A[0]) - _dot(_get(row, _U + 3), A[1])) / row[_D]
+        A = _sadd(A, _motion(kd, k, qdd[i]))
+
+
 @njit(cache=True)
 def forward_dynamics_into(kind, axis, placement, mass, com, inertia, armature, gravity, q, qd, tau, fws, M, L, qdd):  # noqa: ANN001, ANN201
-    """:func:`ForwardDynamics` into ``qdd``, with a float :func:`Workspace` ``fws`` and 6×6 scratch M, L."""
-    R, p, ws, Ic, vec = fws
-    n = q.shape[0]
-    zero, bias = vec[0], vec[1]
-    for i in range(n):
-        zero[i] = 0.0
-    _rnea(kind, axis, placement, mass, com, inertia, armature, gravity, q, qd, zero, R, p, ws, bias)
-    _crba(kind, axis, mass, com, inertia, armature, R, p, ws, Ic, M)  # R, p: the kinematics of q
-    for i in range(n):
-        bias[i] = tau[i] - bias[i]
-    cholesky_solve_into(M, bias, L, qdd)
-
+    """:func:`ForwardDynamics` into ``qdd``, with a :func:`Workspace` ``fws`` (M, L: unused, kept for callers)."""
+    _aba(kind, axis, placement, mass, com, inertia, armature, gravity, q, qd, tau, fws[0], fws[1], qdd)
 
 @njit(cache=True)
 def ForwardDynamics(kind, axis, placement, mass, com, inertia, armature, ee_offset, gravity, q, qd, tau):  # noqa: ANN001, ANN201, N802
@@ -474,48 +619,72 @@ def ForwardDynamics(kind, axis, placement, mass, com, inertia, armature, ee_offs
     """
     n = q.shape[0]
     qdd = np.empty(n)
-    forward_dynamics_into(
-        kind, axis, placement, mass, com, inertia, armature, gravity, q, qd, tau, Workspace(n, np.float64),
-        np.zeros((n, n)), np.zeros((n, n)), qdd,
-    )
+    R, IA = Workspace(n, np.float64)
+    _aba(kind, axis, placement, mass, com, inertia, armature, gravity, q, qd, tau, R, IA, qdd)
     return qdd
 
 
+# ---- the end frame's Jacobian and its rate --------------------------------------------------
+
+
+@njit(cache=True, inline="always")
+def _in_frame(ex, ey, ez, x):  # noqa: ANN001, ANN202
+    """Rᵀ x for the frame R = [ex ey ez]: a base-frame vector in the frame's coordinates."""
+    return _dot(ex, x), _dot(ey, x), _dot(ez, x)
+
+
 @njit(cache=True)
-def _jacobian(kind, axis, placement, ee_offset, q, R, p, oR, ws, J):  # noqa: ANN001, ANN202
-    """Body Jacobian of the end frame into J (6, n); oR (n,3,3) and ws rows are scratch."""
+def _jacobian_rate(kind, axis, placement, ee_offset, q, qd, rows, J, Jdot):  # noqa: ANN001, ANN202
+    """J_b and dJ_b/dt of the end frame into J, Jdot (6, n), through the base frame.
+
+    Column j at the end point p_e: [u × (p_e − o_j); u] (revolute) or [u; 0] (prismatic), u the
+    joint axis; its rate from u̇ = ω_j × u and the points' velocities. J_b = Rᵀ J^w with R the end
+    frame's rotation, so dJ_b/dt = Rᵀ dJ^w/dt − ω_b × J_b (Ṙᵀ = −ω_b× Rᵀ, both halves).
+    """
     n = q.shape[0]
-    _kinematics(kind, axis, placement, q, R, p)
-    op = ws[12 : 12 + n]  # joint origins in the base frame
-    pe, u, d, x = ws[0], ws[1], ws[2], ws[3]
+    zero = (0.0, 0.0, 0.0)
+    ex, ey, ez = (1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)  # the frame's axes in the base
+    o, od, w = zero, zero, zero  # its origin, the origin's velocity, its angular velocity
     for i in range(n):
-        if i == 0:
-            for r in range(3):
-                op[0, r] = p[0, r]
-                for c in range(3):
-                    oR[0, r, c] = R[0, r, c]
-            continue
-        for r in range(3):
-            op[i, r] = op[i - 1, r] + oR[i - 1, r, 0] * p[i, 0] + oR[i - 1, r, 1] * p[i, 1] + oR[i - 1, r, 2] * p[i, 2]
-            for c in range(3):
-                oR[i, r, c] = oR[i - 1, r, 0] * R[i, 0, c] + oR[i - 1, r, 1] * R[i, 1, c] + oR[i - 1, r, 2] * R[i, 2, c]
-    last = n - 1
-    for r in range(3):
-        pe[r] = op[last, r] + oR[last, r, 0] * ee_offset[0] + oR[last, r, 1] * ee_offset[1] + oR[last, r, 2] * ee_offset[2]
-    for j in range(n):
-        for r in range(3):
-            u[r] = oR[j, r, axis[j]]  # joint axis in the base frame
-        if kind[j] == PRISMATIC:
-            for r in range(3):  # [R_eᵀ u; 0]
-                J[r, j] = oR[last, 0, r] * u[0] + oR[last, 1, r] * u[1] + oR[last, 2, r] * u[2]
-                J[3 + r, j] = 0.0
+        kd, k, row = kind[i], axis[i], rows[i]
+        c, s, p = _joint(kd, k, placement[i], q[i])
+        r = _add(_add(_scale(p[0], ex), _scale(p[1], ey)), _scale(p[2], ez))
+        o, od = _add(o, r), _add(od, _cross(w, r))
+        if k == 0:  # R · turn about k: axes a, b → c a + s b, −s a + c b
+            ey, ez = _add(_scale(c, ey), _scale(s, ez)), _sub(_scale(c, ez), _scale(s, ey))
+            u = ex
+        elif k == 1:
+            ez, ex = _add(_scale(c, ez), _scale(s, ex)), _sub(_scale(c, ex), _scale(s, ez))
+            u = ey
         else:
-            for r in range(3):
-                d[r] = pe[r] - op[j, r]
-            _cross(u, d, x)
-            for r in range(3):  # [R_eᵀ (u × (p_e − p_j)); R_eᵀ u]
-                J[r, j] = oR[last, 0, r] * x[0] + oR[last, 1, r] * x[1] + oR[last, 2, r] * x[2]
-                J[3 + r, j] = oR[last, 0, r] * u[0] + oR[last, 1, r] * u[1] + oR[last, 2, r] * u[2]
+            ex, ey = _add(_scale(c, ex), _scale(s, ey)), _sub(_scale(c, ey), _scale(s, ex))
+            u = ez
+        if kd == PRISMATIC:
+            od = _add(od, _scale(qd[i], u))
+        else:
+            w = _add(w, _scale(qd[i], u))
+        _put(row, _X1, u)
+        _put(row, _X1 + 3, _cross(w, u))
+        _put(row, _X2, o)
+        _put(row, _X2 + 3, od)
+    r = _add(_add(_scale(ee_offset[0], ex), _scale(ee_offset[1], ey)), _scale(ee_offset[2], ez))
+    pe, ped = _add(o, r), _add(od, _cross(w, r))
+    wb = _in_frame(ex, ey, ez, w)
+    for j in range(n):
+        row = rows[j]
+        u, ud = _get(row, _X1), _get(row, _X1 + 3)
+        if kind[j] == PRISMATIC:
+            lin, ang, lin_d, ang_d = u, zero, ud, zero
+        else:
+            d = _sub(pe, _get(row, _X2))
+            lin, ang = _cross(u, d), u
+            lin_d, ang_d = _add(_cross(ud, d), _cross(u, _sub(ped, _get(row, _X2 + 3)))), ud
+        Jl, Ja = _in_frame(ex, ey, ez, lin), _in_frame(ex, ey, ez, ang)
+        Jdl = _sub(_in_frame(ex, ey, ez, lin_d), _cross(wb, Jl))
+        Jda = _sub(_in_frame(ex, ey, ez, ang_d), _cross(wb, Ja))
+        for x in range(3):
+            J[x, j], J[3 + x, j] = Jl[x], Ja[x]
+            Jdot[x, j], Jdot[3 + x, j] = Jdl[x], Jda[x]
 
 
 @njit(cache=True)
@@ -529,31 +698,19 @@ def FrameJacobian(kind, axis, placement, mass, com, inertia, armature, ee_offset
     >>> FrameJacobian(*chain.args(), np.zeros(6))[3:].astype(int).tolist()  # ω rows: θ1 about z, θ2 about y, θ3 about x
     [[0, 0, 0, 0, 0, 1], [0, 0, 0, 0, 1, 0], [0, 0, 0, 1, 0, 0]]
     """
-    n = q.shape[0]
-    R, p, ws, oR, _ = Workspace(n, np.float64)
-    J = np.empty((6, n))
-    _jacobian(kind, axis, placement, ee_offset, q, R, p, oR, ws, J)
+    J, Jdot = FrameJacobianRate(kind, axis, placement, mass, com, inertia, armature, ee_offset, gravity, q, np.zeros(q.shape[0]))
     return J
 
 
 @njit(cache=True)
 def jacobian_rate_into(kind, axis, placement, ee_offset, q, qd, cws, Jc, J, Jdot):  # noqa: ANN001, ANN201
-    """:func:`FrameJacobianRate` into J, Jdot, with a complex :func:`Workspace` and (6, n) complex Jc."""
-    R, p, ws, oR, vec = cws
-    n = q.shape[0]
-    qc = vec[0]
-    for i in range(n):
-        qc[i] = complex(q[i], COMPLEX_STEP * qd[i])
-    _jacobian(kind, axis, placement, ee_offset, qc, R, p, oR, ws, Jc)
-    for r in range(6):
-        for c in range(n):
-            J[r, c] = Jc[r, c].real
-            Jdot[r, c] = Jc[r, c].imag / COMPLEX_STEP
+    """:func:`FrameJacobianRate` into J, Jdot, with a :func:`Workspace` ``cws`` (Jc: unused, kept for callers)."""
+    _jacobian_rate(kind, axis, placement, ee_offset, q, qd, cws[0], J, Jdot)
 
 
 @njit(cache=True)
 def FrameJacobianRate(kind, axis, placement, mass, com, inertia, armature, ee_offset, gravity, q, qd):  # noqa: ANN001, ANN201, N802
-    """(J_b(q), dJ_b/dt) for joint velocity q̇, by complex step (Pinocchio's LOCAL time variation).
+    """(J_b(q), dJ_b/dt) for joint velocity q̇ (Pinocchio's LOCAL time variation).
 
     >>> import numpy as np
     >>> from cocarry.server.config import RobotConfig
@@ -565,5 +722,5 @@ def FrameJacobianRate(kind, axis, placement, mass, com, inertia, armature, ee_of
     """
     n = q.shape[0]
     J, Jdot = np.empty((6, n)), np.empty((6, n))
-    jacobian_rate_into(kind, axis, placement, ee_offset, q, qd, Workspace(n, np.complex128), np.empty((6, n), np.complex128), J, Jdot)
+    _jacobian_rate(kind, axis, placement, ee_offset, q, qd, Workspace(n, np.float64)[0], J, Jdot)
     return J, Jdot
