@@ -144,7 +144,8 @@ def decode(
 
 
 def _all_finite(*values: float) -> bool:
-    return all(math.isfinite(v) for v in values)
+    """No NaN or Inf among ``values`` (a finite sum says so at once; huge finite values overflow it)."""
+    return math.isfinite(sum(values)) or all(math.isfinite(v) for v in values)
 
 
 def validate_handle_pose(msg: pb.HandlePose) -> Rejection | None:

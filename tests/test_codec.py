@@ -279,3 +279,16 @@ def test_spec_states_the_numbers_the_code_uses() -> None:
     ]
     missing = [text for text in quoted if " ".join(text.split()) not in " ".join(spec.split())]
     assert not missing, f"SPEC.md no longer says: {missing}"
+
+
+def test_huge_finite_values_are_out_of_range_not_called_infinite():
+    """The finite check sums the values first (fast); a sum that overflows must not turn 1e308 into 'NaN or Inf'."""
+    m = pb.HandlePose(schema_version=1)
+    m.pose.position.x = m.pose.position.y = 1e308
+    m.pose.orientation.w = 1.0
+    assert validate_handle_pose(m).code == pb.ERROR_OUT_OF_RANGE
+    m.pose.position.y = -math.inf
+    assert validate_handle_pose(m).code == pb.ERROR_NOT_FINITE
+    w = pb.MeasuredWrench(schema_version=1)
+    w.wrench.force.x, w.wrench.torque.z = math.inf, -math.inf  # inf - inf = NaN in the sum: still called infinite
+    assert validate_measured_wrench(w).code == pb.ERROR_NOT_FINITE
