@@ -112,9 +112,30 @@ class ChainArrays:
 # ---- 3-vectors as tuples (numba keeps them in registers), spatial vectors as (linear, angular) pairs
 
 
+# (whole-index reads and writes: a row view would cost a reference count per use)
+
+
 @njit(cache=True, inline="always")
-def _vec(a):  # noqa: ANN001, ANN202
-    return (a[0], a[1], a[2])
+def _get(a, i, o):  # noqa: ANN001, ANN202
+    """a[i, o : o + 3] as a tuple."""
+    return (a[i, o], a[i, o + 1], a[i, o + 2])
+
+
+@njit(cache=True, inline="always")
+def _put(a, i, o, x):  # noqa: ANN001, ANN202
+    a[i, o], a[i, o + 1], a[i, o + 2] = x[0], x[1], x[2]
+
+
+@njit(cache=True, inline="always")
+def _sget(a, i, o):  # noqa: ANN001, ANN202
+    """The spatial vector a[i, o : o + 6]."""
+    return _get(a, i, o), _get(a, i, o + 3)
+
+
+@njit(cache=True, inline="always")
+def _sput(a, i, o, X):  # noqa: ANN001, ANN202
+    _put(a, i, o, X[0])
+    _put(a, i, o + 3, X[1])
 
 
 @njit(cache=True, inline="always")
@@ -143,11 +164,12 @@ def _cross(a, b):  # noqa: ANN001, ANN202
 
 
 @njit(cache=True, inline="always")
-def _mat_vec(A, x):  # noqa: ANN001, ANN202
+def _mat_vec(A, i, x):  # noqa: ANN001, ANN202
+    """A[i] x."""
     return (
-        A[0, 0] * x[0] + A[0, 1] * x[1] + A[0, 2] * x[2],
-        A[1, 0] * x[0] + A[1, 1] * x[1] + A[1, 2] * x[2],
-        A[2, 0] * x[0] + A[2, 1] * x[1] + A[2, 2] * x[2],
+        A[i, 0, 0] * x[0] + A[i, 0, 1] * x[1] + A[i, 0, 2] * x[2],
+        A[i, 1, 0] * x[0] + A[i, 1, 1] * x[1] + A[i, 1, 2] * x[2],
+        A[i, 2, 0] * x[0] + A[i, 2, 1] * x[1] + A[i, 2, 2] * x[2],
     )
 
 
@@ -159,6 +181,16 @@ def _axis(k, x):  # noqa: ANN001, ANN202
     if k == 1:
         return (0.0, x, 0.0)
     return (0.0, 0.0, x)
+
+
+@njit(cache=True, inline="always")
+def _component(x, k):  # noqa: ANN001, ANN202
+    """x[k], without a run-time tuple index (and its bounds check)."""
+    if k == 0:
+        return x[0]
+    if k == 1:
+        return x[1]
+    return x[2]
 
 
 @njit(cache=True, inline="always")
@@ -177,9 +209,9 @@ def _sadd(x, y):  # noqa: ANN001, ANN202
 
 
 @njit(cache=True, inline="always")
-def _joint(kind, k, placement, q):  # noqa: ANN001, ANN202
-    """(c, s, p): the joint's turn about axis k ((1, 0) if prismatic) and its origin in the parent."""
-    p = _vec(placement)
+def _joint(kind, k, placement, i, q):  # noqa: ANN001, ANN202
+    """(c, s, p): joint i's turn about axis k ((1, 0) if prismatic) and its origin in the parent."""
+    p = _get(placement, i, 0)
     if kind == PRISMATIC:
         return 1.0, 0.0, _add(p, _axis(k, q))
     return math.cos(q), math.sin(q), p
@@ -197,18 +229,23 @@ def _motion(kind, k, x):  # noqa: ANN001, ANN202
 @njit(cache=True, inline="always")
 def _along(kind, k, F):  # noqa: ANN001, ANN202
     """Sᵀ F: the joint's component of a force (or of a motion, the same index)."""
-    return F[0][k] if kind == PRISMATIC else F[1][k]
+    return _component(F[0] if kind == PRISMATIC else F[1], k)
 
 
 @njit(cache=True, inline="always")
-def _to_child(k, c, s, p, V):  # noqa: ANN001, ANN202
+def _to_child(kind, k, c, s, p, V):  # noqa: ANN001, ANN202
     """X V = [Rᵀ (v + ω × p), Rᵀ ω]: a motion in the parent's frame seen in the child's."""
-    return _rot(k, c, -s, _add(V[0], _cross(V[1], p))), _rot(k, c, -s, V[1])
+    v = _add(V[0], _cross(V[1], p))
+    if kind == PRISMATIC:  # R = 1
+        return v, V[1]
+    return _rot(k, c, -s, v), _rot(k, c, -s, V[1])
 
 
 @njit(cache=True, inline="always")
-def _to_parent(k, c, s, p, F):  # noqa: ANN001, ANN202
+def _to_parent(kind, k, c, s, p, F):  # noqa: ANN001, ANN202
     """Xᵀ F = [R f, R τ + p × R f]: a force in the child's frame seen in the parent's."""
+    if kind == PRISMATIC:
+        return F[0], _add(F[1], _cross(p, F[0]))
     f = _rot(k, c, s, F[0])
     return f, _add(_rot(k, c, s, F[1]), _cross(p, f))
 
@@ -226,20 +263,36 @@ def _cross_force(V, F):  # noqa: ANN001, ANN202
 
 
 @njit(cache=True, inline="always")
-def _inertia_times(m, c, I, X):  # noqa: ANN001, ANN202
-    """I X for the body (m, CoM c, I_c about the CoM): [m (x + y × c), I_c y + c × m (x + y × c)]."""
+def _cross_axis(x, k, a):  # noqa: ANN001, ANN202
+    """x × (a e_k), without the multiplications by zero."""
+    if k == 0:
+        return (0.0, x[2] * a, -x[1] * a)
+    if k == 1:
+        return (-x[2] * a, 0.0, x[0] * a)
+    return (x[1] * a, -x[0] * a, 0.0)
+
+
+@njit(cache=True, inline="always")
+def _cross_motion_joint(kind, k, V, x):  # noqa: ANN001, ANN202
+    """V ×m S x: [ω × e_k x, 0] (prismatic) or [v × e_k x, ω × e_k x] (revolute)."""
+    if kind == PRISMATIC:
+        return _cross_axis(V[1], k, x), (0.0, 0.0, 0.0)
+    return _cross_axis(V[0], k, x), _cross_axis(V[1], k, x)
+
+
+@njit(cache=True, inline="always")
+def _joint_cross_force(kind, k, x, F):  # noqa: ANN001, ANN202
+    """S x ×f F: [0, e_k x × f] (prismatic) or [e_k x × f, e_k x × τ] (revolute)."""
+    if kind == PRISMATIC:
+        return (0.0, 0.0, 0.0), _cross_axis(F[0], k, -x)
+    return _cross_axis(F[0], k, -x), _cross_axis(F[1], k, -x)
+
+
+@njit(cache=True, inline="always")
+def _inertia_times(m, c, inertia, i, X):  # noqa: ANN001, ANN202
+    """I X for body i (m, CoM c, I_c = inertia[i] about the CoM): [m (x + y × c), I_c y + c × m (x + y × c)]."""
     h = _scale(m, _add(X[0], _cross(X[1], c)))
-    return h, _add(_mat_vec(I, X[1]), _cross(c, h))
-
-
-@njit(cache=True, inline="always")
-def _put(row, o, x):  # noqa: ANN001, ANN202
-    row[o], row[o + 1], row[o + 2] = x[0], x[1], x[2]
-
-
-@njit(cache=True, inline="always")
-def _get(row, o):  # noqa: ANN001, ANN202
-    return (row[o], row[o + 1], row[o + 2])
+    return h, _add(_mat_vec(inertia, i, X[1]), _cross(c, h))
 
 
 # per-joint rows of the workspace: the joint (c, s, p), then two spatial vectors and the ABA's U, D, u
@@ -249,10 +302,10 @@ _ROW = 25
 
 @njit(cache=True)
 def Workspace(n, dtype):  # noqa: ANN001, ANN201, N802
-    """Scratch for the ``*_into`` kernels, allocated once and reused across calls and ticks:
-    per-joint rows (n, 25) and 6×6 articulated inertias (n, 6, 6). Real whatever ``dtype``
-    asks (the rate passes once took a complex step; callers may still pass complex128)."""
-    return np.zeros((n, _ROW)), np.zeros((n, 6, 6))
+    """Scratch for the ``*_into`` kernels, allocated once and reused across calls and ticks: one
+    row of 25 per joint. Real whatever ``dtype`` asks (the rate passes once took a complex step,
+    and callers may still ask for complex128)."""
+    return np.zeros((n, _ROW))
 
 
 # ---- RNEA and its time derivative ----------------------------------------------------------
@@ -273,36 +326,32 @@ def _rnea_rate(kind, axis, placement, mass, com, inertia, armature, gravity, q, 
     Ad = (zero, zero)
     for i in range(n):
         kd, k = kind[i], axis[i]
-        c, s, p = _joint(kd, k, placement[i], q[i])
-        Sqd = _motion(kd, k, qd[i])
-        XA = _to_child(k, c, s, p, A)
-        V = _sadd(_to_child(k, c, s, p, V), Sqd)
-        A = _sadd(_sadd(XA, _motion(kd, k, qdd[i])), _cross_motion(V, Sqd))
+        c, s, p = _joint(kd, k, placement, i, q[i])
+        XA = _to_child(kd, k, c, s, p, A)
+        V = _sadd(_to_child(kd, k, c, s, p, V), _motion(kd, k, qd[i]))
+        A = _sadd(_sadd(XA, _motion(kd, k, qdd[i])), _cross_motion_joint(kd, k, V, qd[i]))
         Ad = _sadd(
-            _sadd(_to_child(k, c, s, p, Ad), _cross_motion(_sadd(XA, A), Sqd)),
-            _sadd(_cross_motion(V, _motion(kd, k, qdd[i])), _motion(kd, k, qddd[i])),
+            _sadd(_to_child(kd, k, c, s, p, Ad), _cross_motion_joint(kd, k, _sadd(XA, A), qd[i])),
+            _sadd(_cross_motion_joint(kd, k, V, qdd[i]), _motion(kd, k, qddd[i])),
         )
-        m, cm, I = mass[i], _vec(com[i]), inertia[i]
-        IV, IA = _inertia_times(m, cm, I, V), _inertia_times(m, cm, I, A)
+        m, cm = mass[i], _get(com, i, 0)
+        IV, IA = _inertia_times(m, cm, inertia, i, V), _inertia_times(m, cm, inertia, i, A)
         F = _sadd(IA, _cross_force(V, IV))
-        Fd = _sadd(_inertia_times(m, cm, I, Ad), _sadd(_cross_force(A, IV), _cross_force(V, IA)))
-        row = rows[i]
-        row[_C], row[_S] = c, s
-        _put(row, _P, p)
-        _put(row, _X1, F[0])
-        _put(row, _X1 + 3, F[1])
-        _put(row, _X2, Fd[0])
-        _put(row, _X2 + 3, Fd[1])
+        Fd = _sadd(_inertia_times(m, cm, inertia, i, Ad), _sadd(_cross_force(A, IV), _cross_force(V, IA)))
+        rows[i, _C], rows[i, _S] = c, s
+        _put(rows, i, _P, p)
+        _sput(rows, i, _X1, F)
+        _sput(rows, i, _X2, Fd)
     F_child, Fd_child = (zero, zero), (zero, zero)  # the child's force, already in this joint's frame
     for i in range(n - 1, -1, -1):
-        kd, k, row = kind[i], axis[i], rows[i]
-        F = _sadd((_get(row, _X1), _get(row, _X1 + 3)), F_child)
-        Fd = _sadd((_get(row, _X2), _get(row, _X2 + 3)), Fd_child)
+        kd, k = kind[i], axis[i]
+        F = _sadd(_sget(rows, i, _X1), F_child)
+        Fd = _sadd(_sget(rows, i, _X2), Fd_child)
         tau[i] = _along(kd, k, F) + armature[i] * qdd[i]
         rate[i] = _along(kd, k, Fd) + armature[i] * qddd[i]
-        c, s, p = row[_C], row[_S], _get(row, _P)
-        F_child = _to_parent(k, c, s, p, F)
-        Fd_child = _to_parent(k, c, s, p, _sadd(Fd, _cross_force(_motion(kd, k, qd[i]), F)))
+        c, s, p = rows[i, _C], rows[i, _S], _get(rows, i, _P)
+        F_child = _to_parent(kd, k, c, s, p, F)
+        Fd_child = _to_parent(kd, k, c, s, p, _sadd(Fd, _joint_cross_force(kd, k, qd[i], F)))
 
 
 @njit(cache=True)
@@ -318,14 +367,14 @@ def InverseDynamics(kind, axis, placement, mass, com, inertia, armature, ee_offs
     """
     n = q.shape[0]
     tau, rate = np.empty(n), np.empty(n)
-    _rnea_rate(kind, axis, placement, mass, com, inertia, armature, gravity, q, qd, qdd, np.zeros(n), Workspace(n, np.float64)[0], tau, rate)
+    _rnea_rate(kind, axis, placement, mass, com, inertia, armature, gravity, q, qd, qdd, np.zeros(n), Workspace(n, np.float64), tau, rate)
     return tau
 
 
 @njit(cache=True)
 def rnea_rate_into(kind, axis, placement, mass, com, inertia, armature, gravity, q, qd, qdd, qddd, cws, tau, rate):  # noqa: ANN001, ANN201
     """:func:`InverseDynamicsRate` into ``tau`` and ``rate``, with a :func:`Workspace` ``cws``."""
-    _rnea_rate(kind, axis, placement, mass, com, inertia, armature, gravity, q, qd, qdd, qddd, cws[0], tau, rate)
+    _rnea_rate(kind, axis, placement, mass, com, inertia, armature, gravity, q, qd, qdd, qddd, cws, tau, rate)
 
 
 @njit(cache=True)
@@ -419,9 +468,9 @@ def _crba(kind, axis, mass, com, inertia, armature, R, p, ws, Ic, M):  # noqa: A
         if kind[i] == PRISMATIC:  # F = I_c S = [m e, h × e]
             for r in range(3):
                 fl[r] = ms[i] * t1[r]
-            _put(fa, 0, _cross(ch[i], t1))
+            fa[0], fa[1], fa[2] = _cross(ch[i], t1)
         else:  # F = [e × h, I_o e]
-            _put(fl, 0, _cross(t1, ch[i]))
+            fl[0], fl[1], fl[2] = _cross(t1, ch[i])
             for r in range(3):
                 fa[r] = Ic[i, r, k]
         M[i, i] = (fl[k] if kind[i] == PRISMATIC else fa[k]) + armature[i]
@@ -429,7 +478,7 @@ def _crba(kind, axis, mass, com, inertia, armature, R, p, ws, Ic, M):  # noqa: A
             for r in range(3):
                 t1[r] = R[j, r, 0] * fl[0] + R[j, r, 1] * fl[1] + R[j, r, 2] * fl[2]
                 t2[r] = R[j, r, 0] * fa[0] + R[j, r, 1] * fa[1] + R[j, r, 2] * fa[2]
-            _put(fa, 0, _cross(p[j], t1))
+            fa[0], fa[1], fa[2] = _cross(p[j], t1)
             for r in range(3):
                 fl[r] = t1[r]
                 fa[r] += t2[r]
@@ -499,110 +548,128 @@ def CholeskySolve(A, b):  # noqa: ANN001, ANN201, N802
 # ---- forward dynamics ---------------------------------------------------------------------
 
 
-@njit(cache=True, inline="always")
-def _body_inertia_into(m, c, Ic, I):  # noqa: ANN001, ANN202
-    """The body's 6×6 inertia about its frame origin, [[m 1, −m c×], [m c×, I_c − m c× c×]], into I."""
-    cc = c[0] * c[0] + c[1] * c[1] + c[2] * c[2]
-    cx = ((0.0, -c[2], c[1]), (c[2], 0.0, -c[0]), (-c[1], c[0], 0.0))
-    for r in range(3):
-        for j in range(3):
-            I[r, j] = m if r == j else 0.0
-            I[r, 3 + j] = -m * cx[r][j]
-            I[3 + r, j] = m * cx[r][j]
-            I[3 + r, 3 + j] = Ic[r, j] - m * c[r] * c[j] + (m * cc if r == j else 0.0)
+# 3×3 matrices as tuples of rows; a 6×6 inertia as its blocks [[A, B], [Bᵀ, C]] ([linear, angular])
 
 
 @njit(cache=True, inline="always")
-def _add_inertia_to_parent(kind, k, c, s, p, I, parent):  # noqa: ANN001, ANN202
-    """parent += Xᵀ I X for a 6×6 I in the child's frame; I is overwritten. Xᵀ = T R₆ with
-    R₆ = diag(R, R) and T = [[1, 0], [p×, 1]], so Xᵀ I X = T (R₆ I R₆ᵀ) Tᵀ."""
-    if kind != PRISMATIC:  # R₆ I R₆ᵀ: the turn mixes rows and columns a, b of each block
-        a, b = (k + 1) % 3, (k + 2) % 3
-        for o in range(0, 6, 3):
-            ia, ib = o + a, o + b
-            for j in range(6):
-                x, y = I[ia, j], I[ib, j]
-                I[ia, j], I[ib, j] = c * x - s * y, s * x + c * y
-            for j in range(6):
-                x, y = I[j, ia], I[j, ib]
-                I[j, ia], I[j, ib] = c * x - s * y, s * x + c * y
-    for j in range(6):  # T I: angular rows += p × linear rows
-        t = _cross(p, (I[0, j], I[1, j], I[2, j]))
-        I[3, j] += t[0]
-        I[4, j] += t[1]
-        I[5, j] += t[2]
-    for j in range(6):  # (T I) Tᵀ: angular columns += p × linear columns
-        t = _cross(p, (I[j, 0], I[j, 1], I[j, 2]))
-        I[j, 3] += t[0]
-        I[j, 4] += t[1]
-        I[j, 5] += t[2]
-    for r in range(6):
-        for j in range(6):
-            parent[r, j] += I[r, j]
+def _mt(M):  # noqa: ANN001, ANN202
+    return (M[0][0], M[1][0], M[2][0]), (M[0][1], M[1][1], M[2][1]), (M[0][2], M[1][2], M[2][2])
+
+
+@njit(cache=True, inline="always")
+def _madd(M, N):  # noqa: ANN001, ANN202
+    return _add(M[0], N[0]), _add(M[1], N[1]), _add(M[2], N[2])
+
+
+@njit(cache=True, inline="always")
+def _column(M, k):  # noqa: ANN001, ANN202
+    return _component(M[0], k), _component(M[1], k), _component(M[2], k)
+
+
+@njit(cache=True, inline="always")
+def _mv(M, x):  # noqa: ANN001, ANN202
+    return _dot(M[0], x), _dot(M[1], x), _dot(M[2], x)
+
+
+@njit(cache=True, inline="always")
+def _less_outer(M, x, y, a):  # noqa: ANN001, ANN202
+    """M − a x yᵀ."""
+    return _sub(M[0], _scale(a * x[0], y)), _sub(M[1], _scale(a * x[1], y)), _sub(M[2], _scale(a * x[2], y))
+
+
+@njit(cache=True, inline="always")
+def _cross_rows(p, M):  # noqa: ANN001, ANN202
+    """The rows of M each crossed by p: (p × m_r)_r, i.e. −M p× for a symmetric M."""
+    return _cross(p, M[0]), _cross(p, M[1]), _cross(p, M[2])
+
+
+@njit(cache=True, inline="always")
+def _turn(k, c, s, M):  # noqa: ANN001, ANN202
+    """R M Rᵀ: R on every row gives M Rᵀ; transposed, R Mᵀ; again, R Mᵀ Rᵀ = (R M Rᵀ)ᵀ."""
+    RMt = _mt((_rot(k, c, s, M[0]), _rot(k, c, s, M[1]), _rot(k, c, s, M[2])))
+    return _mt((_rot(k, c, s, RMt[0]), _rot(k, c, s, RMt[1]), _rot(k, c, s, RMt[2])))
+
+
+@njit(cache=True, inline="always")
+def _body_inertia(m, c, inertia, i):  # noqa: ANN001, ANN202
+    """Body i's blocks about its frame origin: A = m 1, B = −m c×, C = I_c + m ((c·c) 1 − c cᵀ)."""
+    x, y, z = c
+    A = (m, 0.0, 0.0), (0.0, m, 0.0), (0.0, 0.0, m)
+    B = (0.0, m * z, -m * y), (-m * z, 0.0, m * x), (m * y, -m * x, 0.0)
+    Ic = (inertia[i, 0, 0], inertia[i, 0, 1], inertia[i, 0, 2]), (inertia[i, 1, 0], inertia[i, 1, 1], inertia[i, 1, 2]), (
+        inertia[i, 2, 0], inertia[i, 2, 1], inertia[i, 2, 2])
+    C = _less_outer(Ic, c, c, m)
+    mcc = m * _dot(c, c)
+    C = (C[0][0] + mcc, C[0][1], C[0][2]), (C[1][0], C[1][1] + mcc, C[1][2]), (C[2][0], C[2][1], C[2][2] + mcc)
+    return A, B, C
 
 
 @njit(cache=True)
-def _aba(kind, axis, placement, mass, com, inertia, armature, gravity, q, qd, tau, rows, IA, qdd):  # noqa: ANN001, ANN202
+def _aba(kind, axis, placement, mass, com, inertia, armature, gravity, q, qd, tau, rows, qdd):  # noqa: ANN001, ANN202
     """q̈ by the Articulated-Body Algorithm (Featherstone ch. 7, Pinocchio's ``aba``) into ``qdd``.
 
     Forward: V = X V_p + S q̇, bias acceleration c = V × S q̇, bias force p = V ×f I V.
-    Backward: U = I^A S, D = Sᵀ U + armature, u = τ − Sᵀ p^A; the parent takes
-    Xᵀ (I^A − U Uᵀ/D) X and Xᵀ (p^A + I^a c + U u/D). Forward: A = X A_p + c,
-    q̈ = (u − Uᵀ A)/D, A += S q̈.
+    Backward: I^A = I + the child's share, U = I^A S, D = Sᵀ U + armature, u = τ − Sᵀ p^A;
+    the parent's share is Xᵀ I^a X and Xᵀ (p^A + I^a c + U u/D) with I^a = I^A − U Uᵀ/D.
+    Forward: A = X A_p + c, q̈ = (u − Uᵀ A)/D, A += S q̈. The shares pass between joints as
+    tuples (registers): Xᵀ I X = T (R₆ I R₆ᵀ) Tᵀ with R₆ = diag(R, R), T = [[1, 0], [p×, 1]].
     """
     n = q.shape[0]
     zero = (0.0, 0.0, 0.0)
     V = (zero, zero)
     for i in range(n):
-        kd, k, row = kind[i], axis[i], rows[i]
-        c, s, p = _joint(kd, k, placement[i], q[i])
-        Sqd = _motion(kd, k, qd[i])
-        V = _sadd(_to_child(k, c, s, p, V), Sqd)
-        bias = _cross_force(V, _inertia_times(mass[i], _vec(com[i]), inertia[i], V))
-        row[_C], row[_S] = c, s
-        _put(row, _P, p)
-        cb = _cross_motion(V, Sqd)
-        _put(row, _X1, cb[0])
-        _put(row, _X1 + 3, cb[1])
-        _put(row, _X2, bias[0])
-        _put(row, _X2 + 3, bias[1])
-        _body_inertia_into(mass[i], com[i], inertia[i], IA[i])
+        kd, k = kind[i], axis[i]
+        c, s, p = _joint(kd, k, placement, i, q[i])
+        V = _sadd(_to_child(kd, k, c, s, p, V), _motion(kd, k, qd[i]))
+        rows[i, _C], rows[i, _S] = c, s
+        _put(rows, i, _P, p)
+        _sput(rows, i, _X1, _cross_motion_joint(kd, k, V, qd[i]))
+        _sput(rows, i, _X2, _cross_force(V, _inertia_times(mass[i], _get(com, i, 0), inertia, i, V)))
+    Z = (zero, zero, zero)
+    Ac, Bc, Cc, pc = Z, Z, Z, (zero, zero)  # the child's share, in this joint's frame
     for i in range(n - 1, -1, -1):
-        kd, k, row, Ia = kind[i], axis[i], rows[i], IA[i]
-        j = k if kd == PRISMATIC else 3 + k
-        for r in range(6):
-            row[_U + r] = Ia[r, j]
-        D = Ia[j, j] + armature[i]
-        u = tau[i] - row[_X2 + j]
-        row[_D], row[_UU] = D, u
+        kd, k = kind[i], axis[i]
+        A, B, C = _body_inertia(mass[i], _get(com, i, 0), inertia, i)
+        A, B, C = _madd(A, Ac), _madd(B, Bc), _madd(C, Cc)
+        pA = _sadd(_sget(rows, i, _X2), pc)
+        if kd == PRISMATIC:  # U = I^A S: column k of [[A], [Bᵀ]]
+            U = (_column(A, k), _component(B, k))
+            D = _component(U[0], k) + armature[i]
+        else:  # column k of [[B], [C]]
+            U = (_column(B, k), _column(C, k))
+            D = _component(U[1], k) + armature[i]
+        u = tau[i] - _along(kd, k, pA)
+        _sput(rows, i, _U, U)
+        rows[i, _D], rows[i, _UU] = D, u
         if i == 0:
             break
-        for r in range(6):  # I^a = I^A − U Uᵀ/D; p^a = p^A + I^a c + U u/D (kept in the bias row)
-            for l in range(6):
-                Ia[r, l] -= row[_U + r] * row[_U + l] / D
-        for r in range(6):
-            pa = row[_X2 + r] + row[_U + r] * u / D
-            for l in range(6):
-                pa += Ia[r, l] * row[_X1 + l]
-            row[_X2 + r] = pa
-        c, s, p = row[_C], row[_S], _get(row, _P)
-        pa = _to_parent(k, c, s, p, (_get(row, _X2), _get(row, _X2 + 3)))
-        up = rows[i - 1]
-        _put(up, _X2, _add(_get(up, _X2), pa[0]))
-        _put(up, _X2 + 3, _add(_get(up, _X2 + 3), pa[1]))
-        _add_inertia_to_parent(kd, k, c, s, p, Ia, IA[i - 1])
+        inv_D = 1.0 / D
+        A, B, C = _less_outer(A, U[0], U[0], inv_D), _less_outer(B, U[0], U[1], inv_D), _less_outer(C, U[1], U[1], inv_D)
+        cb = _sget(rows, i, _X1)
+        pa = (
+            _add(_add(_mv(A, cb[0]), _mv(B, cb[1])), _scale(u * inv_D, U[0])),
+            _add(_add(_mv(_mt(B), cb[0]), _mv(C, cb[1])), _scale(u * inv_D, U[1])),
+        )
+        c, s, p = rows[i, _C], rows[i, _S], _get(rows, i, _P)
+        pc = _to_parent(kd, k, c, s, p, _sadd(pA, pa))
+        if kd != PRISMATIC:
+            A, B, C = _turn(k, c, s, A), _turn(k, c, s, B), _turn(k, c, s, C)
+        H = _cross_rows(p, A)  # −A p×
+        G = _cross_rows(p, _mt(B))  # −Bᵀ p×
+        Ac, Bc, Cc = A, _madd(B, H), _madd(_madd(C, _madd(G, _mt(G))), _mt(_cross_rows(p, _mt(H))))
     A = ((-gravity[0], -gravity[1], -gravity[2]), zero)  # gravity as an upward acceleration of the base
     for i in range(n):
-        kd, k, row = kind[i], axis[i], rows[i]
-        A = _sadd(_to_child(k, row[_C], row[_S], _get(row, _P), A), (_get(row, _X1), _get(row, _X1 + 3)))
-        qdd[i] = (row[_UU] - _dot(_get(row, _U), A[0]) - _dot(_get(row, _U + 3), A[1])) / row[_D]
+        kd, k = kind[i], axis[i]
+        A = _sadd(_to_child(kd, k, rows[i, _C], rows[i, _S], _get(rows, i, _P), A), _sget(rows, i, _X1))
+        U = _sget(rows, i, _U)
+        qdd[i] = (rows[i, _UU] - _dot(U[0], A[0]) - _dot(U[1], A[1])) / rows[i, _D]
         A = _sadd(A, _motion(kd, k, qdd[i]))
 
 
 @njit(cache=True)
 def forward_dynamics_into(kind, axis, placement, mass, com, inertia, armature, gravity, q, qd, tau, fws, M, L, qdd):  # noqa: ANN001, ANN201
     """:func:`ForwardDynamics` into ``qdd``, with a :func:`Workspace` ``fws`` (M, L: unused, kept for callers)."""
-    _aba(kind, axis, placement, mass, com, inertia, armature, gravity, q, qd, tau, fws[0], fws[1], qdd)
+    _aba(kind, axis, placement, mass, com, inertia, armature, gravity, q, qd, tau, fws, qdd)
 
 @njit(cache=True)
 def ForwardDynamics(kind, axis, placement, mass, com, inertia, armature, ee_offset, gravity, q, qd, tau):  # noqa: ANN001, ANN201, N802
@@ -619,8 +686,7 @@ def ForwardDynamics(kind, axis, placement, mass, com, inertia, armature, ee_offs
     """
     n = q.shape[0]
     qdd = np.empty(n)
-    R, IA = Workspace(n, np.float64)
-    _aba(kind, axis, placement, mass, com, inertia, armature, gravity, q, qd, tau, R, IA, qdd)
+    _aba(kind, axis, placement, mass, com, inertia, armature, gravity, q, qd, tau, Workspace(n, np.float64), qdd)
     return qdd
 
 
@@ -646,8 +712,8 @@ def _jacobian_rate(kind, axis, placement, ee_offset, q, qd, rows, J, Jdot):  # n
     ex, ey, ez = (1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)  # the frame's axes in the base
     o, od, w = zero, zero, zero  # its origin, the origin's velocity, its angular velocity
     for i in range(n):
-        kd, k, row = kind[i], axis[i], rows[i]
-        c, s, p = _joint(kd, k, placement[i], q[i])
+        kd, k = kind[i], axis[i]
+        c, s, p = _joint(kd, k, placement, i, q[i])
         r = _add(_add(_scale(p[0], ex), _scale(p[1], ey)), _scale(p[2], ez))
         o, od = _add(o, r), _add(od, _cross(w, r))
         if k == 0:  # R · turn about k: axes a, b → c a + s b, −s a + c b
@@ -663,28 +729,24 @@ def _jacobian_rate(kind, axis, placement, ee_offset, q, qd, rows, J, Jdot):  # n
             od = _add(od, _scale(qd[i], u))
         else:
             w = _add(w, _scale(qd[i], u))
-        _put(row, _X1, u)
-        _put(row, _X1 + 3, _cross(w, u))
-        _put(row, _X2, o)
-        _put(row, _X2 + 3, od)
+        _sput(rows, i, _X1, (u, _cross(w, u)))
+        _sput(rows, i, _X2, (o, od))
     r = _add(_add(_scale(ee_offset[0], ex), _scale(ee_offset[1], ey)), _scale(ee_offset[2], ez))
     pe, ped = _add(o, r), _add(od, _cross(w, r))
     wb = _in_frame(ex, ey, ez, w)
     for j in range(n):
-        row = rows[j]
-        u, ud = _get(row, _X1), _get(row, _X1 + 3)
+        u, ud = _sget(rows, j, _X1)
         if kind[j] == PRISMATIC:
             lin, ang, lin_d, ang_d = u, zero, ud, zero
         else:
-            d = _sub(pe, _get(row, _X2))
+            d = _sub(pe, _get(rows, j, _X2))
             lin, ang = _cross(u, d), u
-            lin_d, ang_d = _add(_cross(ud, d), _cross(u, _sub(ped, _get(row, _X2 + 3)))), ud
+            lin_d, ang_d = _add(_cross(ud, d), _cross(u, _sub(ped, _get(rows, j, _X2 + 3)))), ud
         Jl, Ja = _in_frame(ex, ey, ez, lin), _in_frame(ex, ey, ez, ang)
         Jdl = _sub(_in_frame(ex, ey, ez, lin_d), _cross(wb, Jl))
         Jda = _sub(_in_frame(ex, ey, ez, ang_d), _cross(wb, Ja))
-        for x in range(3):
-            J[x, j], J[3 + x, j] = Jl[x], Ja[x]
-            Jdot[x, j], Jdot[3 + x, j] = Jdl[x], Jda[x]
+        J[0, j], J[1, j], J[2, j], J[3, j], J[4, j], J[5, j] = Jl + Ja
+        Jdot[0, j], Jdot[1, j], Jdot[2, j], Jdot[3, j], Jdot[4, j], Jdot[5, j] = Jdl + Jda
 
 
 @njit(cache=True)
@@ -705,7 +767,7 @@ def FrameJacobian(kind, axis, placement, mass, com, inertia, armature, ee_offset
 @njit(cache=True)
 def jacobian_rate_into(kind, axis, placement, ee_offset, q, qd, cws, Jc, J, Jdot):  # noqa: ANN001, ANN201
     """:func:`FrameJacobianRate` into J, Jdot, with a :func:`Workspace` ``cws`` (Jc: unused, kept for callers)."""
-    _jacobian_rate(kind, axis, placement, ee_offset, q, qd, cws[0], J, Jdot)
+    _jacobian_rate(kind, axis, placement, ee_offset, q, qd, cws, J, Jdot)
 
 
 @njit(cache=True)
@@ -722,5 +784,5 @@ def FrameJacobianRate(kind, axis, placement, mass, com, inertia, armature, ee_of
     """
     n = q.shape[0]
     J, Jdot = np.empty((6, n)), np.empty((6, n))
-    _jacobian_rate(kind, axis, placement, ee_offset, q, qd, Workspace(n, np.float64)[0], J, Jdot)
+    _jacobian_rate(kind, axis, placement, ee_offset, q, qd, Workspace(n, np.float64), J, Jdot)
     return J, Jdot
