@@ -26,32 +26,46 @@ from cocarry.server import chain
 
 
 @njit(cache=True)
-def matmul4(A: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """A @ B for two 4×4 homogeneous transforms."""
-    C = np.zeros((4, 4))
+def matmul4_into(A: np.ndarray, B: np.ndarray, C: np.ndarray) -> None:
+    """C = A @ B for two 4×4 homogeneous transforms (C aliases neither)."""
     for i in range(3):
         for j in range(4):
             C[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j]
         C[i, 3] += A[i, 3]
+    C[3, 0] = C[3, 1] = C[3, 2] = 0.0
     C[3, 3] = 1.0
+
+
+@njit(cache=True)
+def matmul4(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """A @ B for two 4×4 homogeneous transforms."""
+    C = np.empty((4, 4))
+    matmul4_into(A, B, C)
     return C
+
+
+@njit(cache=True)
+def trans_inv_into(T: np.ndarray, out: np.ndarray) -> None:
+    """out = T⁻¹ = (Rᵀ, −Rᵀp) (out does not alias T)."""
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = T[j, i]
+        out[i, 3] = -(T[0, i] * T[0, 3] + T[1, i] * T[1, 3] + T[2, i] * T[2, 3])
+    out[3, 0] = out[3, 1] = out[3, 2] = 0.0
+    out[3, 3] = 1.0
 
 
 @njit(cache=True)
 def trans_inv(T: np.ndarray) -> np.ndarray:
     """Inverse of a homogeneous transform (Rᵀ, −Rᵀp)."""
-    out = np.zeros((4, 4))
-    for i in range(3):
-        for j in range(3):
-            out[i, j] = T[j, i]
-        out[i, 3] = -(T[0, i] * T[0, 3] + T[1, i] * T[1, 3] + T[2, i] * T[2, 3])
-    out[3, 3] = 1.0
+    out = np.empty((4, 4))
+    trans_inv_into(T, out)
     return out
 
 
 @njit(cache=True)
-def exp6(V: np.ndarray) -> np.ndarray:
-    """exp([V]) for V = [v, ω] (Modern Robotics eq. 3.88, Taylor series below θ = 1e-2)."""
+def exp6_into(V, T: np.ndarray) -> None:  # noqa: ANN001
+    """T = exp([V]) for V = [v, ω] (an array or a six-tuple; Modern Robotics eq. 3.88, Taylor series below θ = 1e-2)."""
     v0, v1, v2, w0, w1, w2 = V[0], V[1], V[2], V[3], V[4], V[5]
     t2 = w0 * w0 + w1 * w1 + w2 * w2
     theta = math.sqrt(t2)
@@ -66,7 +80,6 @@ def exp6(V: np.ndarray) -> np.ndarray:
     # T = [[I + A W + B W², (I + B W + C W²) v], [0, 1]] with W = [ω], W² = ωωᵀ − θ² I
     w = (w0, w1, w2)
     v = (v0, v1, v2)
-    T = np.zeros((4, 4))
     for i in range(3):
         s = 0.0
         for j in range(3):
@@ -81,13 +94,21 @@ def exp6(V: np.ndarray) -> np.ndarray:
             T[i, j] = eye + A * W + B * W2
             s += (eye + B * W + C * W2) * v[j]
         T[i, 3] = s
+    T[3, 0] = T[3, 1] = T[3, 2] = 0.0
     T[3, 3] = 1.0
+
+
+@njit(cache=True)
+def exp6(V: np.ndarray) -> np.ndarray:
+    """exp([V]) for V = [v, ω] (:func:`exp6_into`)."""
+    T = np.empty((4, 4))
+    exp6_into(V, T)
     return T
 
 
 @njit(cache=True)
-def log6(T: np.ndarray) -> np.ndarray:
-    """The twist V = [v, ω] with exp([V]) = T, |ω| ≤ π; the θ → 0 and θ → π cases handled."""
+def log6_into(T: np.ndarray, out: np.ndarray) -> None:
+    """out = the twist V = [v, ω] with exp([V]) = T, |ω| ≤ π; the θ → 0 and θ → π cases handled."""
     R00, R01, R02 = T[0, 0], T[0, 1], T[0, 2]
     R10, R11, R12 = T[1, 0], T[1, 1], T[1, 2]
     R20, R21, R22 = T[2, 0], T[2, 1], T[2, 2]
@@ -126,37 +147,47 @@ def log6(T: np.ndarray) -> np.ndarray:
     p0, p1, p2 = T[0, 3], T[1, 3], T[2, 3]
     c0, c1, c2 = w1 * p2 - w2 * p1, w2 * p0 - w0 * p2, w0 * p1 - w1 * p0  # ω × p
     d0, d1, d2 = w1 * c2 - w2 * c1, w2 * c0 - w0 * c2, w0 * c1 - w1 * c0  # ω × (ω × p)
-    out = np.empty(6)
     out[0] = p0 - 0.5 * c0 + kappa * d0
     out[1] = p1 - 0.5 * c1 + kappa * d1
     out[2] = p2 - 0.5 * c2 + kappa * d2
     out[3], out[4], out[5] = w0, w1, w2
+
+
+@njit(cache=True)
+def log6(T: np.ndarray) -> np.ndarray:
+    """:func:`log6_into` into a new array."""
+    out = np.empty(6)
+    log6_into(T, out)
     return out
 
 
 @njit(cache=True)
-def _adT(V: np.ndarray, P: np.ndarray) -> np.ndarray:
-    """[ad_V]ᵀ P."""
+def _adT_into(V: np.ndarray, P: np.ndarray, out: np.ndarray) -> None:
+    """out = [ad_V]ᵀ P."""
     v0, v1, v2, w0, w1, w2 = V[0], V[1], V[2], V[3], V[4], V[5]
     f0, f1, f2, t0, t1, t2 = P[0], P[1], P[2], P[3], P[4], P[5]
-    out = np.empty(6)
     out[0] = -(w1 * f2 - w2 * f1)
     out[1] = -(w2 * f0 - w0 * f2)
     out[2] = -(w0 * f1 - w1 * f0)
     out[3] = -(v1 * f2 - v2 * f1) - (w1 * t2 - w2 * t1)
     out[4] = -(v2 * f0 - v0 * f2) - (w2 * t0 - w0 * t2)
     out[5] = -(v0 * f1 - v1 * f0) - (w0 * t1 - w1 * t0)
-    return out
 
 
 @njit(cache=True)
-def _mv6(A: np.ndarray, x: np.ndarray) -> np.ndarray:
-    out = np.zeros(6)
+def _mv6_into(A: np.ndarray, x: np.ndarray, out: np.ndarray) -> None:
+    """out = A x (6×6)."""
     for i in range(6):
         s = 0.0
         for j in range(6):
             s += A[i, j] * x[j]
         out[i] = s
+
+
+@njit(cache=True)
+def _mv6(A: np.ndarray, x: np.ndarray) -> np.ndarray:
+    out = np.empty(6)
+    _mv6_into(A, x, out)
     return out
 
 
@@ -176,6 +207,50 @@ def _mtv6(A: np.ndarray, x: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True)
+def sensor_wrenches_into(
+    ee_T: np.ndarray, V_E: np.ndarray, handle_T: np.ndarray, G_p: np.ndarray, limits: np.ndarray,
+    previous: np.ndarray, active: np.ndarray, dt1: float, dt2: float, t4: float, alpha: float, scale: bool,
+    out: np.ndarray, over: np.ndarray, S4: np.ndarray, S6: np.ndarray,
+) -> None:
+    """:func:`sensor_wrenches` into ``out``, ``over`` (M, 6), with scratch S4 (3, 4, 4) and S6 (5, 6)."""
+    E, T_fb_inv, T_ph = S4[0], S4[1], S4[2]
+    V_t, V_dot, GV, adGV, raw = S6[0], S6[1], S6[2], S6[3], S6[4]
+    for k in range(V_E.shape[0]):
+        if not active[k]:  # released: zero wrench, filter restarts from zero
+            for i in range(6):
+                out[k, i] = 0.0
+                over[k, i] = False
+            continue
+        if t4 > 0.0:  # T_fb = T_bE exp(t4 V_E); E holds T_fb before its inverse
+            v = V_E[k]
+            exp6_into((t4 * v[0], t4 * v[1], t4 * v[2], t4 * v[3], t4 * v[4], t4 * v[5]), T_ph)
+            matmul4_into(ee_T[k], T_ph, E)
+            trans_inv_into(E, T_fb_inv)
+        else:
+            trans_inv_into(ee_T[k], T_fb_inv)
+        matmul4_into(T_fb_inv, handle_T[k], T_ph)
+        log6_into(T_ph, V_t)
+        for i in range(6):
+            V_dot[i] = (V_t[i] / dt1 - V_E[k, i]) / (2.0 * dt2)
+        _mv6_into(G_p[k], V_E[k], GV)
+        _adT_into(V_E[k], GV, adGV)
+        _mv6_into(G_p[k], V_dot, raw)
+        factor = 1.0
+        for i in range(6):
+            raw[i] = raw[i] - adGV[i]
+            a = abs(raw[i])
+            over[k, i] = a > limits[k, i]
+            if a > 0.0:
+                factor = min(factor, limits[k, i] / a)
+        for i in range(6):
+            if scale:
+                lim = raw[i] * factor
+            else:
+                lim = min(max(raw[i], -limits[k, i]), limits[k, i])
+            out[k, i] = previous[k, i] + alpha * (lim - previous[k, i])
+
+
+@njit(cache=True)
 def sensor_wrenches(
     ee_T: np.ndarray,
     V_E: np.ndarray,
@@ -192,29 +267,10 @@ def sensor_wrenches(
 ) -> tuple[np.ndarray, np.ndarray]:
     """:class:`cocarry.server.physics.VirtualForceSensors` raw → limit → filter, all trainees."""
     m = V_E.shape[0]
-    out = np.zeros((m, 6))
-    over = np.zeros((m, 6), dtype=np.bool_)
-    for k in range(m):
-        if not active[k]:
-            continue  # released: zero wrench, filter restarts from zero
-        T_fb = matmul4(ee_T[k], exp6(t4 * V_E[k])) if t4 > 0.0 else ee_T[k].copy()
-        V_t = log6(matmul4(trans_inv(T_fb), handle_T[k]))
-        V_dot = np.empty(6)
-        for i in range(6):
-            V_dot[i] = (V_t[i] / dt1 - V_E[k, i]) / (2.0 * dt2)
-        raw = _mv6(G_p[k], V_dot) - _adT(V_E[k], _mv6(G_p[k], V_E[k]))
-        factor = 1.0
-        for i in range(6):
-            a = abs(raw[i])
-            over[k, i] = a > limits[k, i]
-            if a > 0.0:
-                factor = min(factor, limits[k, i] / a)
-        for i in range(6):
-            if scale:
-                lim = raw[i] * factor
-            else:
-                lim = min(max(raw[i], -limits[k, i]), limits[k, i])
-            out[k, i] = previous[k, i] + alpha * (lim - previous[k, i])
+    out = np.empty((m, 6))
+    over = np.empty((m, 6), dtype=np.bool_)
+    sensor_wrenches_into(ee_T, V_E, handle_T, G_p, limits, previous, active, dt1, dt2, t4, alpha, scale,
+                         out, over, np.empty((3, 4, 4)), np.empty((5, 6)))  # fmt: skip
     return out, over
 
 
@@ -270,10 +326,11 @@ def _dxi(xi, V):  # noqa: ANN001, ANN202
 
 
 @njit(cache=True)
-def payload_rkmk4(
-    T: np.ndarray, V: np.ndarray, F: np.ndarray, m: float, Ix: float, Iy: float, Iz: float, dt: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """:meth:`cocarry.server.physics.PayloadDynamics.step` for an inertial station frame."""
+def payload_rkmk4_into(
+    T: np.ndarray, V: np.ndarray, F: np.ndarray, m: float, Ix: float, Iy: float, Iz: float, dt: float,
+    T_out: np.ndarray, V_out: np.ndarray, E: np.ndarray, xi: np.ndarray,
+) -> None:
+    """:func:`payload_rkmk4` into T_out (aliasing not T), V_out, with scratch E (4, 4) and xi (6,)."""
     h = 0.5 * dt
     Vt = (V[0], V[1], V[2], V[3], V[4], V[5])
     k1x, k1v = Vt, _accel(Vt, F, m, Ix, Iy, Iz)
@@ -283,15 +340,52 @@ def payload_rkmk4(
     k3x, k3v = _dxi(_scale(h, k2x), V3), _accel(V3, F, m, Ix, Iy, Iz)
     V4 = _axpy(dt, k3v, Vt)
     k4x, k4v = _dxi(_scale(dt, k3x), V4), _accel(V4, F, m, Ix, Iy, Iz)
-    xi = np.empty(6)
-    V_new = np.empty(6)
     for i in range(6):
         xi[i] = dt / 6.0 * (k1x[i] + 2.0 * k2x[i] + 2.0 * k3x[i] + k4x[i])
-        V_new[i] = V[i] + dt / 6.0 * (k1v[i] + 2.0 * k2v[i] + 2.0 * k3v[i] + k4v[i])
-    return matmul4(T, exp6(xi)), V_new
+        V_out[i] = Vt[i] + dt / 6.0 * (k1v[i] + 2.0 * k2v[i] + 2.0 * k3v[i] + k4v[i])
+    exp6_into(xi, E)
+    matmul4_into(T, E, T_out)
+
+
+@njit(cache=True)
+def payload_rkmk4(
+    T: np.ndarray, V: np.ndarray, F: np.ndarray, m: float, Ix: float, Iy: float, Iz: float, dt: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """:meth:`cocarry.server.physics.PayloadDynamics.step` for an inertial station frame."""
+    T_new, V_new = np.empty((4, 4)), np.empty(6)
+    payload_rkmk4_into(T, V, F, m, Ix, Iy, Iz, dt, T_new, V_new, np.empty((4, 4)), np.empty(6))
+    return T_new, V_new
 
 
 # ---- robots ------------------------------------------------------------------------------
+
+
+@njit(cache=True)
+def ik_references_into(
+    T_sb: np.ndarray, proxy_T: np.ndarray, hist: np.ndarray, min_cos: float, dt: float,
+    q_ref: np.ndarray, qd: np.ndarray, qdd: np.ndarray, qddd: np.ndarray, singular: np.ndarray, T: np.ndarray,
+) -> None:
+    """:func:`ik_references` into its five outputs, with a 4×4 scratch T."""
+    for k in range(proxy_T.shape[0]):
+        matmul4_into(T_sb[k], proxy_T[k], T)
+        cos_y = math.hypot(T[0, 0], T[1, 0])
+        singular[k] = cos_y < min_cos
+        if singular[k]:
+            for i in range(6):
+                q_ref[k, i] = hist[k, 0, i]
+        else:
+            z = math.atan2(T[1, 0], T[0, 0])
+            y = math.atan2(-T[2, 0], cos_y)
+            x = math.atan2(T[2, 1], T[2, 2])
+            z += 2.0 * math.pi * np.round((hist[k, 0, 3] - z) / (2.0 * math.pi))
+            x += 2.0 * math.pi * np.round((hist[k, 0, 5] - x) / (2.0 * math.pi))
+            q_ref[k, 0], q_ref[k, 1], q_ref[k, 2] = T[0, 3], T[1, 3], T[2, 3]
+            q_ref[k, 3], q_ref[k, 4], q_ref[k, 5] = z, y, x
+        for i in range(6):
+            q, h0, h1, h2 = q_ref[k, i], hist[k, 0, i], hist[k, 1, i], hist[k, 2, i]
+            qd[k, i] = (q - h0) / dt
+            qdd[k, i] = (q - 2.0 * h0 + h1) / (dt * dt)
+            qddd[k, i] = (q - 3.0 * h0 + 3.0 * h1 - h2) / (dt * dt * dt)
 
 
 @njit(cache=True)
@@ -303,26 +397,9 @@ def ik_references(
     Returns (q_ref, q̇_ref, q̈_ref, q⃛_ref, singular); a singular row holds its last reference.
     """
     m = proxy_T.shape[0]
-    q_ref = np.empty((m, 6))
-    singular = np.zeros(m, dtype=np.bool_)
-    for k in range(m):
-        T = matmul4(T_sb[k], proxy_T[k])
-        cos_y = math.hypot(T[0, 0], T[1, 0])
-        if cos_y < min_cos:
-            singular[k] = True
-            q_ref[k] = hist[k, 0]
-            continue
-        z = math.atan2(T[1, 0], T[0, 0])
-        y = math.atan2(-T[2, 0], cos_y)
-        x = math.atan2(T[2, 1], T[2, 2])
-        z += 2.0 * math.pi * np.round((hist[k, 0, 3] - z) / (2.0 * math.pi))
-        x += 2.0 * math.pi * np.round((hist[k, 0, 5] - x) / (2.0 * math.pi))
-        q_ref[k, 0], q_ref[k, 1], q_ref[k, 2] = T[0, 3], T[1, 3], T[2, 3]
-        q_ref[k, 3], q_ref[k, 4], q_ref[k, 5] = z, y, x
-    h0, h1, h2 = hist[:, 0], hist[:, 1], hist[:, 2]
-    qd = (q_ref - h0) / dt
-    qdd = (q_ref - 2.0 * h0 + h1) / (dt * dt)
-    qddd = (q_ref - 3.0 * h0 + 3.0 * h1 - h2) / (dt * dt * dt)
+    q_ref, qd, qdd, qddd = np.empty((m, 6)), np.empty((m, 6)), np.empty((m, 6)), np.empty((m, 6))
+    singular = np.empty(m, dtype=np.bool_)
+    ik_references_into(T_sb, proxy_T, hist, min_cos, dt, q_ref, qd, qdd, qddd, singular, np.empty((4, 4)))
     return q_ref, qd, qdd, qddd, singular
 
 
@@ -395,32 +472,45 @@ def plant_torques(
 
 
 @njit(cache=True)
+def spherical_forward_into(q: np.ndarray, T: np.ndarray) -> None:
+    """T = T_sE(q) of one joint vector for a spherical wrist: R = Rz(θ1) Ry(θ2) Rx(θ3), p = (d1, d2, d3)."""
+    cz, sz = math.cos(q[3]), math.sin(q[3])
+    cy, sy = math.cos(q[4]), math.sin(q[4])
+    cx, sx = math.cos(q[5]), math.sin(q[5])
+    T[0, 0], T[0, 1], T[0, 2] = cz * cy, cz * sy * sx - sz * cx, cz * sy * cx + sz * sx
+    T[1, 0], T[1, 1], T[1, 2] = sz * cy, sz * sy * sx + cz * cx, sz * sy * cx - cz * sx
+    T[2, 0], T[2, 1], T[2, 2] = -sy, cy * sx, cy * cx
+    T[0, 3], T[1, 3], T[2, 3] = q[0], q[1], q[2]
+    T[3, 0] = T[3, 1] = T[3, 2] = 0.0
+    T[3, 3] = 1.0
+
+
+@njit(cache=True)
 def spherical_forward(q: np.ndarray) -> np.ndarray:
-    """T_sE of each row of q for a spherical wrist: R = Rz(θ1) Ry(θ2) Rx(θ3), p = (d1, d2, d3)."""
-    m = q.shape[0]
-    out = np.zeros((m, 4, 4))
-    for k in range(m):
-        cz, sz = math.cos(q[k, 3]), math.sin(q[k, 3])
-        cy, sy = math.cos(q[k, 4]), math.sin(q[k, 4])
-        cx, sx = math.cos(q[k, 5]), math.sin(q[k, 5])
-        out[k, 0, 0], out[k, 0, 1], out[k, 0, 2] = cz * cy, cz * sy * sx - sz * cx, cz * sy * cx + sz * sx
-        out[k, 1, 0], out[k, 1, 1], out[k, 1, 2] = sz * cy, sz * sy * sx + cz * cx, sz * sy * cx - cz * sx
-        out[k, 2, 0], out[k, 2, 1], out[k, 2, 2] = -sy, cy * sx, cy * cx
-        out[k, 0, 3], out[k, 1, 3], out[k, 2, 3] = q[k, 0], q[k, 1], q[k, 2]
-        out[k, 3, 3] = 1.0
+    """T_sE of each row of q (:func:`spherical_forward_into`)."""
+    out = np.empty((q.shape[0], 4, 4))
+    for k in range(q.shape[0]):
+        spherical_forward_into(q[k], out[k])
     return out
+
+
+@njit(cache=True)
+def end_effectors_into(
+    q: np.ndarray, qd: np.ndarray, J: np.ndarray, T_bs: np.ndarray, ee: np.ndarray, V: np.ndarray, T_sE: np.ndarray
+) -> None:
+    """:func:`end_effectors` into ee (M, 4, 4) and V (M, 6), with a 4×4 scratch T_sE."""
+    for k in range(q.shape[0]):
+        spherical_forward_into(q[k], T_sE)
+        matmul4_into(T_bs[k], T_sE, ee[k])
+        _mv6_into(J[k], qd[k], V[k])
 
 
 @njit(cache=True)
 def end_effectors(q: np.ndarray, qd: np.ndarray, J: np.ndarray, T_bs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Spherical-wrist FK in the station frame, T_bE = T_bs T_sE(q), and body twists J_b q̇."""
-    T_sE = spherical_forward(q)
     m = q.shape[0]
-    ee = np.empty((m, 4, 4))
-    V = np.empty((m, 6))
-    for k in range(m):
-        ee[k] = matmul4(T_bs[k], T_sE[k])
-        V[k] = _mv6(J[k], qd[k])
+    ee, V = np.empty((m, 4, 4)), np.empty((m, 6))
+    end_effectors_into(q, qd, J, T_bs, ee, V, np.empty((4, 4)))
     return ee, V
 
 
@@ -458,26 +548,20 @@ def warm_up() -> None:
 @njit(cache=True)
 def stage_references(
     T_sb: np.ndarray, proxy_T: np.ndarray, hist: np.ndarray, wrench: np.ndarray, wrench_prev: np.ndarray,
-    min_cos: float, dt: float, refs: np.ndarray, new_hist: np.ndarray, singular: np.ndarray,
+    min_cos: float, dt: float, refs: np.ndarray, new_hist: np.ndarray, singular: np.ndarray, T: np.ndarray,
 ) -> int:
-    """IK references and their derivatives into ``refs`` (4, M, 6: q, q̇, q̈, q⃛; then Ḟ_tip as refs[4]),
+    """IK references and their derivatives into ``refs`` (≥ 5, M, 6: q, q̇, q̈, q⃛; then Ḟ_tip as refs[4]),
     the new reference history (newest first) into ``new_hist``; returns how many targets were singular.
-    (Outputs are passed in: returning arrays from numba costs more than the work here.)"""
-    q_ref, qd_ref, qdd_ref, qddd_ref, sing = ik_references(T_sb, proxy_T, hist, min_cos, dt)
-    m = proxy_T.shape[0]
+    T: a 4×4 scratch."""
+    ik_references_into(T_sb, proxy_T, hist, min_cos, dt, refs[0], refs[1], refs[2], refs[3], singular, T)
     count = 0
-    for k in range(m):
-        refs[0, k] = q_ref[k]
-        refs[1, k] = qd_ref[k]
-        refs[2, k] = qdd_ref[k]
-        refs[3, k] = qddd_ref[k]
+    for k in range(proxy_T.shape[0]):
         for i in range(6):
             refs[4, k, i] = (wrench[k, i] - wrench_prev[k, i]) / dt
-        new_hist[k, 0] = q_ref[k]
-        new_hist[k, 1] = hist[k, 0]
-        new_hist[k, 2] = hist[k, 1]
-        singular[k] = sing[k]
-        if sing[k]:
+            new_hist[k, 0, i] = refs[0, k, i]
+            new_hist[k, 1, i] = hist[k, 0, i]
+            new_hist[k, 2, i] = hist[k, 1, i]
+        if singular[k]:
             count += 1
     return count
 
@@ -498,33 +582,37 @@ def stage_outputs(
     limits: np.ndarray, previous: np.ndarray, active: np.ndarray, dt1: float, dt2: float, t4: float, alpha: float,
     scale: bool, wrench_to_lc: np.ndarray, kick: np.ndarray, T_blc: np.ndarray, V: np.ndarray, T_lcp: np.ndarray,
     mass: float, Ix: float, Iy: float, Iz: float, dt: float,
-):
-    """End effectors, sensor wrenches, the net wrench at the CoM, the payload step and the new proxies."""
-    ee, V_E = end_effectors(q, qd, J, T_bs)
-    wrench, over = sensor_wrenches(ee, V_E, handle_T, G_p, limits, previous, active, dt1, dt2, t4, alpha, scale)
-    F = kick.copy()
+    ee: np.ndarray, V_E: np.ndarray, wrench: np.ndarray, over: np.ndarray, T_new: np.ndarray, V_new: np.ndarray,
+    proxy: np.ndarray, S4: np.ndarray, S6: np.ndarray,
+) -> None:
+    """End effectors, sensor wrenches, the net wrench at the CoM, the payload step and the new proxies,
+    into ee, V_E, wrench, over, T_new, V_new, proxy (T_new, V_new alias not T_blc, V); scratch S4 (5, 4, 4), S6 (8, 6)."""
+    end_effectors_into(q, qd, J, T_bs, ee, V_E, S4[3])
+    sensor_wrenches_into(ee, V_E, handle_T, G_p, limits, previous, active, dt1, dt2, t4, alpha, scale, wrench, over, S4[:3], S6[:5])
+    F, xi = S6[5], S6[6]
+    for i in range(6):
+        F[i] = kick[i]
     for k in range(wrench.shape[0]):
-        F += _mv6(wrench_to_lc[k], wrench[k])
-    T_new, V_new = payload_rkmk4(T_blc, V, F, mass, Ix, Iy, Iz, dt)
-    proxy = np.empty_like(T_lcp)
+        _mv6_into(wrench_to_lc[k], wrench[k], S6[7])
+        for i in range(6):
+            F[i] += S6[7, i]
+    payload_rkmk4_into(T_blc, V, F, mass, Ix, Iy, Iz, dt, T_new, V_new, S4[4], xi)
     for k in range(T_lcp.shape[0]):
-        proxy[k] = matmul4(T_new, T_lcp[k])
-    return ee, wrench, over, T_new, V_new, proxy
+        matmul4_into(T_new, T_lcp[k], proxy[k])
 
 
 # ---- the whole step of the common session, robots included (no Pinocchio call) -------------------
 
 
 @njit(cache=True)
-def exp3(w: np.ndarray) -> np.ndarray:
-    """Rodrigues: exp([ω]) for a rotation vector ω (Taylor series below θ = 1e-4)."""
+def exp3_into(w, R: np.ndarray) -> None:  # noqa: ANN001
+    """R = exp([ω]) (Rodrigues) for a rotation vector ω, an array or a 3-tuple (Taylor series below θ = 1e-4)."""
     t2 = w[0] * w[0] + w[1] * w[1] + w[2] * w[2]
     theta = math.sqrt(t2)
     if theta < 1e-4:
         A, B = 1.0 - t2 / 6.0, 0.5 - t2 / 24.0
     else:
         A, B = math.sin(theta) / theta, (1.0 - math.cos(theta)) / t2
-    R = np.empty((3, 3))
     for i in range(3):
         for j in range(3):
             R[i, j] = B * w[i] * w[j]
@@ -535,80 +623,74 @@ def exp3(w: np.ndarray) -> np.ndarray:
     R[2, 0] -= A * w[1]
     R[1, 2] -= A * w[0]
     R[2, 1] += A * w[0]
+
+
+@njit(cache=True)
+def exp3(w: np.ndarray) -> np.ndarray:
+    """Rodrigues: exp([ω]) for a rotation vector ω (:func:`exp3_into`)."""
+    R = np.empty((3, 3))
+    exp3_into(w, R)
     return R
 
 
 @njit(cache=True)
 def handle_commands(
     tick: int, dt: float, proxy_T: np.ndarray, active: np.ndarray, anchor: np.ndarray, raw_T: np.ndarray,
-    velocity: np.ndarray, omega: np.ndarray, since_tick: np.ndarray, max_h: float, out: np.ndarray,
+    velocity: np.ndarray, omega: np.ndarray, since_tick: np.ndarray, max_h: float, out: np.ndarray, S4: np.ndarray,
 ) -> None:
     """Each trainee's handle command at ``tick`` into ``out``: ``anchor · raw`` with the raw pose
     extrapolated ``h = min(age, max_h)`` along its velocity (position ``p + v h``, orientation
-    ``R exp([ω] h)``); an inactive trainee's handle is its own proxy (it holds nothing)."""
+    ``R exp([ω] h)``); an inactive trainee's handle is its own proxy (it holds nothing). S4: (2, 4, 4) scratch."""
+    T, E = S4[0], S4[1]
     for k in range(active.shape[0]):
         if not active[k]:
-            out[k] = proxy_T[k]
+            for i in range(4):
+                for j in range(4):
+                    out[k, i, j] = proxy_T[k, i, j]
             continue
         h = min((tick - since_tick[k]) * dt, max_h)
-        T = raw_T[k]
         moving = False
         for i in range(3):
             moving = moving or velocity[k, i] != 0.0 or omega[k, i] != 0.0
         if h > 0.0 and moving:
-            E = exp3(omega[k] * h)
-            T = T.copy()
+            exp3_into((omega[k, 0] * h, omega[k, 1] * h, omega[k, 2] * h), E)
             for i in range(3):
-                T[i, 3] += velocity[k, i] * h
+                T[i, 3] = raw_T[k, i, 3] + velocity[k, i] * h
                 for j in range(3):
                     T[i, j] = raw_T[k, i, 0] * E[0, j] + raw_T[k, i, 1] * E[1, j] + raw_T[k, i, 2] * E[2, j]
-        out[k] = matmul4(anchor[k], T)
+            matmul4_into(anchor[k], T, out[k])  # (matmul4 reads no bottom row)
+        else:
+            matmul4_into(anchor[k], raw_T[k], out[k])
 
 
-@njit(cache=True)
+# numba's reshape costs ~20 ns and every view a reference count: the constants, the state and the
+# scratch are grouped by shape so that a call cuts them with a few reshapes.
+
+
+@njit(cache=True, inline="always")
 def unpack_constants(cf: np.ndarray, n: int, nj: int):  # noqa: ANN201
     """Views of the flat constants of :func:`session_ticks`, in the order
-    ``SessionModel._pack_fused_constants`` writes them: the chains' placement (2, nj, 3), mass (2, nj),
-    com (2, nj, 3), inertia (2, nj, 3, 3), armature (2, nj), ee_offset (2, 3), gravity (2, 3)
-    ([0] estimated, [1] true); motor (2, 6, nj), gains (3, nj), T_sb, T_bs (n, 4, 4), G_p (n, 6, 6),
-    limits (n, 6), wrench_to_lc (n, 6, 6), T_lcp (n, 4, 4), payload (4,) = (mass, Ix, Iy, Iz),
-    then the scalars (6,) = (min_cos, dt1, dt2, t4, alpha, scale)."""
-    o = 0
-    placement = cf[o : o + 6 * nj].reshape((2, nj, 3))
-    o += 6 * nj
-    mass = cf[o : o + 2 * nj].reshape((2, nj))
-    o += 2 * nj
-    com = cf[o : o + 6 * nj].reshape((2, nj, 3))
-    o += 6 * nj
+    ``SessionModel._pack_fused_constants`` writes them: ``rows`` (19, nj) = mass (2), armature (2),
+    motor (2 × 6), gains (3); ``vec3`` (4, nj, 3) = placement (2), com (2); ``inertia`` (2, nj, 3, 3);
+    ``ends`` (4, 3) = ee_offset (2), gravity (2); ``T4`` (3, n, 4, 4) = T_sb, T_bs, T_lcp; ``T6``
+    (2, n, 6, 6) = G_p, wrench_to_lc; limits (n, 6); payload (4,) = (mass, Ix, Iy, Iz); scalars (7,) =
+    (min_cos, dt1, dt2, t4, alpha, scale, dt). Pairs are [0] estimated, [1] true; motor rows damping,
+    La, Ra, i·Cm, Ce·i, current decay; gains kp, kd, ka."""
+    rows = cf[: 19 * nj].reshape((19, nj))
+    o = 19 * nj
+    vec3 = cf[o : o + 12 * nj].reshape((4, nj, 3))
+    o += 12 * nj
     inertia = cf[o : o + 18 * nj].reshape((2, nj, 3, 3))
     o += 18 * nj
-    armature = cf[o : o + 2 * nj].reshape((2, nj))
-    o += 2 * nj
-    ee_offset = cf[o : o + 6].reshape((2, 3))
-    o += 6
-    gravity = cf[o : o + 6].reshape((2, 3))
-    o += 6
-    motor = cf[o : o + 12 * nj].reshape((2, 6, nj))
-    o += 12 * nj
-    gains = cf[o : o + 3 * nj].reshape((3, nj))
-    o += 3 * nj
-    T_sb = cf[o : o + 16 * n].reshape((n, 4, 4))
-    o += 16 * n
-    T_bs = cf[o : o + 16 * n].reshape((n, 4, 4))
-    o += 16 * n
-    G_p = cf[o : o + 36 * n].reshape((n, 6, 6))
-    o += 36 * n
+    ends = cf[o : o + 12].reshape((4, 3))
+    o += 12
+    T4 = cf[o : o + 48 * n].reshape((3, n, 4, 4))
+    o += 48 * n
+    T6 = cf[o : o + 72 * n].reshape((2, n, 6, 6))
+    o += 72 * n
     limits = cf[o : o + 6 * n].reshape((n, 6))
     o += 6 * n
-    wrench_to_lc = cf[o : o + 36 * n].reshape((n, 6, 6))
-    o += 36 * n
-    T_lcp = cf[o : o + 16 * n].reshape((n, 4, 4))
-    o += 16 * n
-    payload = cf[o : o + 4]
-    o += 4
-    scalars = cf[o : o + 6]
-    return (placement, mass, com, inertia, armature, ee_offset, gravity, motor, gains, T_sb, T_bs, G_p, limits,
-            wrench_to_lc, T_lcp, payload, scalars)  # fmt: skip
+    return rows, vec3, inertia, ends, T4, T6, limits, cf[o : o + 4], cf[o + 4 : o + 11]
 
 
 STATE_FIELDS = (
@@ -620,97 +702,132 @@ STATE_FIELDS = (
 (booleans and counts stored as float64)."""
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def unpack_state(s: np.ndarray, n: int):  # noqa: ANN201
-    """Views of a flat state in the :data:`STATE_FIELDS` order (payload_T, payload_V, wrench,
-    wrench_prev, saturated, proxy_T, ee_T, handle_T, q, qd, qdd, current, q_ref_hist, ik_singular)."""
-    o = 0
-    T = s[o : o + 16].reshape((4, 4))
-    o += 16
-    V = s[o : o + 6]
-    o += 6
-    m6, m16 = 6 * n, 16 * n
-    w, wp, sat = s[o : o + m6].reshape((n, 6)), s[o + m6 : o + 2 * m6].reshape((n, 6)), s[o + 2 * m6 : o + 3 * m6].reshape((n, 6))
-    o += 3 * m6
-    prox, ee, handle = (s[o : o + m16].reshape((n, 4, 4)), s[o + m16 : o + 2 * m16].reshape((n, 4, 4)),
-                        s[o + 2 * m16 : o + 3 * m16].reshape((n, 4, 4)))  # fmt: skip
-    o += 3 * m16
-    q, qd = s[o : o + m6].reshape((n, 6)), s[o + m6 : o + 2 * m6].reshape((n, 6))
-    qdd, cur = s[o + 2 * m6 : o + 3 * m6].reshape((n, 6)), s[o + 3 * m6 : o + 4 * m6].reshape((n, 6))
-    o += 4 * m6
-    hist = s[o : o + 18 * n].reshape((n, 3, 6))
-    o += 18 * n
-    ik = s[o : o + n]
-    return T, V, w, wp, sat, prox, ee, handle, q, qd, qdd, cur, hist, ik
+    """Views of a flat state (:data:`STATE_FIELDS`), grouped: payload_T, payload_V, (wrench,
+    wrench_prev, saturated) (3, n, 6), (proxy_T, ee_T, handle_T) (3, n, 4, 4), (q, q̇, q̈, current)
+    (4, n, 6), q_ref_hist, ik_singular."""
+    o = 22 + 18 * n
+    T3 = s[o : o + 48 * n].reshape((3, n, 4, 4))
+    o += 48 * n
+    return (s[:16].reshape((4, 4)), s[16:22], s[22 : 22 + 18 * n].reshape((3, n, 6)), T3,
+            s[o : o + 24 * n].reshape((4, n, 6)), s[o + 24 * n : o + 42 * n].reshape((n, 3, 6)), s[o + 42 * n : o + 43 * n])  # fmt: skip
+
+
+def jacobian_cache(n: int, nj: int) -> np.ndarray:
+    """An empty cache of the last robot Jacobians of :func:`session_ticks`: per trainee a row
+    (valid, q (nj), q̇ (nj), J_b (6, nj), dJ_b/dt (6, nj))."""
+    return np.zeros((n, 1 + 14 * nj))
+
+
+@njit(cache=True, inline="always")
+def _same(a, b):  # noqa: ANN001, ANN202
+    """a and b are the same float (±0 apart; NaN is never the same)."""
+    return a == b and (a != 0.0 or math.copysign(1.0, a) == math.copysign(1.0, b))
+
+
+@njit(cache=True)
+def _cached_jacobian(row: np.ndarray, q: np.ndarray, qd: np.ndarray, J: np.ndarray, Jd: np.ndarray) -> bool:
+    """J, Jd from a :func:`jacobian_cache` row if it holds them for exactly (q, q̇)."""
+    nj = q.shape[0]
+    if row[0] != 1.0:
+        return False
+    for i in range(nj):
+        if not (_same(row[1 + i], q[i]) and _same(row[1 + nj + i], qd[i])):
+            return False
+    o = 1 + 2 * nj
+    for r in range(6):
+        for c in range(nj):
+            J[r, c] = row[o + r * nj + c]
+            Jd[r, c] = row[o + 6 * nj + r * nj + c]
+    return True
+
+
+@njit(cache=True)
+def _store_jacobian(row: np.ndarray, q: np.ndarray, qd: np.ndarray, J: np.ndarray, Jd: np.ndarray) -> None:
+    nj = q.shape[0]
+    row[0] = 1.0
+    o = 1 + 2 * nj
+    for i in range(nj):
+        row[1 + i], row[1 + nj + i] = q[i], qd[i]
+    for r in range(6):
+        for c in range(nj):
+            row[o + r * nj + c] = J[r, c]
+            row[o + 6 * nj + r * nj + c] = Jd[r, c]
 
 
 @njit(cache=True, nogil=True)  # nogil: the server's Zenoh callbacks run while the physics computes
 def session_ticks(
-    n_ticks, tick0, dt, cf, kind, axis,
-    active, anchor, raw_T, velocity, omega, since_tick, max_h, kick, kick_until,
-    s_in, s_out, trace_wrench, trace_saturated,
+    n_ticks, tick0, cf, ints, active, anchor, raw_T, velocity, omega, since_tick, max_h, kick, kick_until,
+    s_in, s_out, trace_wrench, trace_saturated, jcache,
 ):  # noqa: ANN001, ANN201
     """``n_ticks`` steps of :meth:`cocarry.server.physics.SessionModel.step` for the common session
     (every trainee virtual, spherical wrists, inertial frame), the robots' dynamics by
-    :mod:`cocarry.server.chain` — one compiled call, no allocation per robot pass.
+    :mod:`cocarry.server.chain` — one compiled call, one scratch allocation (and chain's workspaces).
 
-    ``cf``: the constants (:func:`unpack_constants`); ``motor[s]`` rows (s = 0 estimated,
-    1 true): damping, La, Ra, i·Cm, Ce·i, current decay; ``gains`` rows kp, kd, ka. ``s_in`` is
-    the flat state (:func:`unpack_state`), read only; the state after the last tick goes to
-    ``s_out``, and each tick's wrenches and saturation flags to ``trace_*[t]``.
+    ``cf``: the constants (:func:`unpack_constants`); ``ints``: the joints' kinds and axes (2, nj).
+    ``s_in`` is the flat state (:func:`unpack_state`), read only; the state after the last tick goes
+    to ``s_out``, and each tick's wrenches and saturation flags to ``trace_*[t]``. ``jcache``
+    (:func:`jacobian_cache`): the start's Jacobians if it holds them, the end's after.
     """
     n = active.shape[0]
+    kind, axis = ints[0], ints[1]
     nj = kind.shape[0]
-    (placement, mass, com, inertia, armature, ee_offset, gravity, motor, gains, T_sb, T_bs, G_p, limits,
-     wrench_to_lc, T_lcp, payload, scalars) = unpack_constants(cf, n, nj)  # fmt: skip
+    rows, vec3, inertia, ends, T4, T6, limits, payload, scalars = unpack_constants(cf, n, nj)
+    T_sb, T_bs, T_lcp, G_p, wrench_to_lc = T4[0], T4[1], T4[2], T6[0], T6[1]
     min_cos, dt1, dt2, t4, alpha, scale = scalars[0], scalars[1], scalars[2], scalars[3], scalars[4], scalars[5] != 0.0
-    (payload_T, payload_V, wrench, wrench_prev, _sat, proxy_T, _ee, _handle, q, qd, qdd, current, q_ref_hist,
-     ik_singular) = unpack_state(s_in, n)  # fmt: skip
+    dt = scalars[6]
+    est_d, est_La, est_Ra, est_kt, est_emf = rows[4], rows[5], rows[6], rows[7], rows[8]
+    tr_d, tr_Ra, tr_kt, tr_emf, decay = rows[10], rows[12], rows[13], rows[14], rows[15]
+    kp, kd, ka = rows[16], rows[17], rows[18]
     fws = chain.Workspace(nj, np.float64)
     cws = chain.Workspace(nj, np.complex128)
     Jc = np.empty((6, nj), np.complex128)
-    M = np.zeros((nj, nj))
-    L = np.zeros((nj, nj))
-    J = np.empty((n, 6, nj))  # J_b and dJ_b/dt at (q, q̇) of the tick's start; the kinematics are
-    Jd = np.empty((n, 6, nj))  # the same in both parameter sets, and the end of a tick computes them
-    J_new = np.empty((n, 6, nj))  # for the next one (V_E needs J at the new q anyway)
-    Jd_new = np.empty((n, 6, nj))
-    tau = np.empty(nj)
-    rate = np.empty(nj)
-    jerk = np.empty(nj)
-    acc = np.empty(nj)
-    refs = np.empty((5, n, 6))
-    handle = np.empty((n, 4, 4))
     singular = np.zeros(n, dtype=np.bool_)
-    q_c, qd_c, qdd_c, cur_c = q.copy(), qd.copy(), qdd.copy(), current.copy()
-    hist = q_ref_hist.copy()
-    new_hist = np.empty_like(hist)
-    w_c, w_prev = wrench.copy(), wrench_prev.copy()
-    T_c, V_c, prox = payload_T.copy(), payload_V.copy(), proxy_T.copy()
-    ik = ik_singular.copy()
-    sat = np.zeros((n, 6), dtype=np.bool_)
-    ee = proxy_T.copy()
-    q_n, qd_n, qdd_n, cur_n = np.empty_like(q), np.empty_like(q), np.empty_like(q), np.empty_like(q)
-    zero_kick = np.zeros(6)
-    est_d, est_La, est_Ra, est_kt, est_emf = motor[0, 0], motor[0, 1], motor[0, 2], motor[0, 3], motor[0, 4]
-    tr_d, tr_Ra, tr_kt, tr_emf, decay = motor[1, 0], motor[1, 2], motor[1, 3], motor[1, 4], motor[1, 5]
-    kp, kd, ka = gains[0], gains[1], gains[2]
+    # One scratch buffer: two flat states (this tick's start and its end, swapped after each tick),
+    # then J, dJ/dt at both, M and its factor, the joint vectors, the references, V_E, 4×4 and 6-vector scratch.
+    size, m6, mJ = s_in.shape[0], 6 * n, 6 * n * nj
+    buf = np.zeros(2 * size + 4 * mJ + 2 * nj * nj + 4 * nj + 6 * m6 + 80 + 48 + 6)
+    for i in range(size):
+        buf[i] = s_in[i]
+    s_c, s_n = buf[:size], buf[size : 2 * size]
+    o = 2 * size
+    Js = buf[o : o + 4 * mJ].reshape((4, n, 6, nj))
+    o += 4 * mJ
+    J, Jd, J_new, Jd_new = Js[0], Js[1], Js[2], Js[3]
+    ML = buf[o : o + 2 * nj * nj].reshape((2, nj, nj))
+    o += 2 * nj * nj
+    M, L = ML[0], ML[1]
+    vj = buf[o : o + 4 * nj].reshape((4, nj))
+    o += 4 * nj
+    tau, rate, jerk, acc = vj[0], vj[1], vj[2], vj[3]
+    refs = buf[o : o + 6 * m6].reshape((6, n, 6))  # q, q̇, q̈, q⃛, Ḟ_tip references; [5] V_E
+    o += 6 * m6
+    V_E = refs[5]
+    S4 = buf[o : o + 80].reshape((5, 4, 4))
+    S6 = buf[o + 80 : o + 128].reshape((8, 6))
+    kick_off = buf[o + 128 : o + 134]  # zeros: the kick once it has ended
+    T_c, V_c, W_c, P_c, Q_c, hist, ik = unpack_state(s_c, n)
+    T_n, V_n, W_n, P_n, Q_n, new_hist, ik_n = unpack_state(s_n, n)
     for k in range(n):
-        chain.jacobian_rate_into(kind, axis, placement[1], ee_offset[1], q_c[k], qd_c[k], cws, Jc, J[k], Jd[k])
+        if not _cached_jacobian(jcache[k], Q_c[0, k], Q_c[1, k], J[k], Jd[k]):
+            chain.jacobian_rate_into(kind, axis, vec3[1], ends[1], Q_c[0, k], Q_c[1, k], cws, Jc, J[k], Jd[k])
     for t in range(n_ticks):
         tick = tick0 + t
-        handle_commands(tick, dt, prox, active, anchor, raw_T, velocity, omega, since_tick, max_h, handle)
+        w_c, w_prev, prox = W_c[0], W_c[1], P_c[0]
+        q_c, qd_c, qdd_c, cur_c = Q_c[0], Q_c[1], Q_c[2], Q_c[3]
+        q_n, qd_n, qdd_n, cur_n = Q_n[0], Q_n[1], Q_n[2], Q_n[3]
+        handle = P_n[2]
+        handle_commands(tick, dt, prox, active, anchor, raw_T, velocity, omega, since_tick, max_h, handle, S4)
         # 1. references from the proxies
-        if stage_references(T_sb, prox, hist, w_c, w_prev, min_cos, dt, refs, new_hist, singular):
-            for k in range(n):
-                if singular[k]:
-                    ik[k] += 1
+        stage_references(T_sb, prox, hist, w_c, w_prev, min_cos, dt, refs, new_hist, singular, S4[0])
         for k in range(n):
+            ik_n[k] = ik[k] + 1 if singular[k] else ik[k]
             # 2. inverse system with the estimated chain (paper eq. 3), then the true motors
             for i in range(nj):
                 jerk[i] = refs[3, k, i] + ka[i] * (refs[2, k, i] - qdd_c[k, i]) + kd[i] * (refs[1, k, i] - qd_c[k, i]) + kp[i] * (refs[0, k, i] - q_c[k, i])
             chain.rnea_rate_into(
-                kind, axis, placement[0], mass[0], com[0], inertia[0], armature[0], gravity[0],
+                kind, axis, vec3[0], rows[0], vec3[2], inertia[0], rows[2], ends[2],
                 q_c[k], qd_c[k], qdd_c[k], jerk, cws, tau, rate,
             )
             F, Fd = w_c[k], refs[4, k]
@@ -728,45 +845,35 @@ def session_ticks(
                 acc[i] = tr_kt[i] * cur_n[k, i] - tr_d[i] * qd_c[k, i] - JF  # joint torque for the plant
             # 3. the true plant: q̈ = M⁻¹(τ − c), semi-implicit Euler
             chain.forward_dynamics_into(
-                kind, axis, placement[1], mass[1], com[1], inertia[1], armature[1], gravity[1],
+                kind, axis, vec3[1], rows[1], vec3[3], inertia[1], rows[3], ends[3],
                 q_c[k], qd_c[k], acc, fws, M, L, qdd_n[k],
             )
             for i in range(nj):
                 qd_n[k, i] = qd_c[k, i] + qdd_n[k, i] * dt
                 q_n[k, i] = q_c[k, i] + qd_n[k, i] * dt
-            chain.jacobian_rate_into(kind, axis, placement[1], ee_offset[1], q_n[k], qd_n[k], cws, Jc, J_new[k], Jd_new[k])
-        # 4. sensors, payload, proxies
-        k_now = kick if tick < kick_until else zero_kick
-        ee, w_new, sat, T_c, V_c, prox = stage_outputs(
+            chain.jacobian_rate_into(kind, axis, vec3[1], ends[1], q_n[k], qd_n[k], cws, Jc, J_new[k], Jd_new[k])
+        # 4. sensors, payload, proxies; the wrenches and flags also to this tick's trace rows
+        F_kick = kick if tick < kick_until else kick_off
+        over = trace_saturated[t]
+        stage_outputs(
             q_n, qd_n, J_new, T_bs, handle, G_p, limits, w_c, active, dt1, dt2, t4, alpha, scale,
-            wrench_to_lc, k_now, T_c, V_c, T_lcp, payload[0], payload[1], payload[2], payload[3], dt,
-        )
-        w_prev, w_c = w_c, w_new
-        trace_wrench[t] = w_new
-        trace_saturated[t] = sat
-        hist, new_hist = new_hist, hist
-        q_c, q_n = q_n, q_c
-        qd_c, qd_n = qd_n, qd_c
-        qdd_c, qdd_n = qdd_n, qdd_c
-        cur_c, cur_n = cur_n, cur_c
+            wrench_to_lc, F_kick, T_c, V_c, T_lcp, payload[0], payload[1], payload[2], payload[3], dt,
+            P_n[1], V_E, W_n[0], over, T_n, V_n, P_n[0], S4, S6,
+        )  # fmt: skip
+        for k in range(n):
+            for i in range(6):
+                trace_wrench[t, k, i] = W_n[0, k, i]
+                W_n[1, k, i] = w_c[k, i]
+                W_n[2, k, i] = over[k, i]
+        s_c, s_n = s_n, s_c
+        T_c, V_c, W_c, P_c, Q_c, hist, ik, T_n, V_n, W_n, P_n, Q_n, new_hist, ik_n = (
+            T_n, V_n, W_n, P_n, Q_n, new_hist, ik_n, T_c, V_c, W_c, P_c, Q_c, hist, ik)  # fmt: skip
         J, J_new = J_new, J
         Jd, Jd_new = Jd_new, Jd
-    (o_T, o_V, o_w, o_wp, o_sat, o_prox, o_ee, o_handle, o_q, o_qd, o_qdd, o_cur, o_hist,
-     o_ik) = unpack_state(s_out, n)  # fmt: skip
-    o_T[:] = T_c
-    o_V[:] = V_c
-    o_w[:] = w_c
-    o_wp[:] = w_prev
-    o_sat[:] = sat
-    o_prox[:] = prox
-    o_ee[:] = ee
-    o_handle[:] = handle
-    o_q[:] = q_c
-    o_qd[:] = qd_c
-    o_qdd[:] = qdd_c
-    o_cur[:] = cur_c
-    o_hist[:] = hist
-    o_ik[:] = ik
+    for k in range(n):
+        _store_jacobian(jcache[k], Q_c[0, k], Q_c[1, k], J[k], Jd[k])
+    for i in range(size):
+        s_out[i] = s_c[i]
 
 
 def drop_stale_cache(cache_dir: Path, source: Path, pattern: str, stamp_name: str) -> bool:

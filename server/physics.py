@@ -435,12 +435,21 @@ class SessionModel:
             [true.damping, true.motor.La, true.motor.Ra, true.motor.torque_per_amp, true.motor.back_emf, self.current_decay],
         ])  # fmt: skip
         g, s = self.gains, self.sensors
-        parts = [np.stack([getattr(c, f) for c in chains]) for f in ("placement", "mass", "com", "inertia", "armature", "ee_offset", "gravity")]
-        parts += [motor, np.array([g.kp, g.kd, g.ka]), self.T_sb, self.T_bs, s.G_p, s.limits, self.wrench_to_lc, self.T_lcp]
-        parts += [np.array([self.payload.mass, *self.payload.principal_inertia]),
-                  np.array([self.kin.min_cos, s.dt1, s.dt2, s.t4, s.alpha, float(s.scale)])]  # fmt: skip
+        pairs = {f: [getattr(c, f) for c in chains] for f in ("mass", "armature", "placement", "com", "inertia", "ee_offset", "gravity")}
+        parts = [*pairs["mass"], *pairs["armature"], motor, np.array([g.kp, g.kd, g.ka]), *pairs["placement"], *pairs["com"],
+                 *pairs["inertia"], *pairs["ee_offset"], *pairs["gravity"], self.T_sb, self.T_bs, self.T_lcp, s.G_p,
+                 self.wrench_to_lc, s.limits, np.array([self.payload.mass, *self.payload.principal_inertia]),
+                 np.array([self.kin.min_cos, s.dt1, s.dt2, s.t4, s.alpha, float(s.scale), self.dt])]  # fmt: skip
         cf = np.concatenate([np.asarray(p, dtype=float).ravel() for p in parts])
-        return cf, chains[0].kind, chains[0].axis
+        import threading  # (only here: the lock of the Jacobian cache)
+
+        kind, axis = chains[0].kind, chains[0].axis
+        self._fused_ints = np.stack([kind, axis])
+        # The robots' Jacobians at the end of the last call: the next call starts where it ended
+        # (the kernel checks q, q̇ bit for bit) and skips recomputing them. One caller at a time.
+        self._jacobians = kernels.jacobian_cache(self.n, kind.shape[0])
+        self._jacobians_lock = threading.Lock()
+        return cf, kind, axis
 
     # ---- the flat state of the compiled step -------------------------------------------
     def flatten(self, state: PhysicsState) -> np.ndarray:
@@ -473,12 +482,17 @@ class SessionModel:
         out = np.empty_like(flat)
         wrenches = np.empty((n_ticks, self.n, 6))
         saturated = np.empty((n_ticks, self.n, 6), dtype=bool)
-        cf, kind, axis = self._fused_constants
-        kernels.session_ticks(
-            int(n_ticks), int(tick), self.dt, cf, kind, axis,
-            c.active, c.anchor, c.raw_T, c.velocity, c.omega, c.since_tick, float(c.max_extrapolation_s), c.kick, int(c.kick_until),
-            flat, out, wrenches, saturated,
-        )  # fmt: skip
+        lock = self._jacobians_lock
+        mine = lock.acquire(False)  # another thread is stepping this model: it keeps the cache, this call goes without
+        try:
+            kernels.session_ticks(
+                int(n_ticks), int(tick), self._fused_constants[0], self._fused_ints,
+                c.active, c.anchor, c.raw_T, c.velocity, c.omega, c.since_tick, float(c.max_extrapolation_s), c.kick, int(c.kick_until),
+                flat, out, wrenches, saturated, self._jacobians if mine else kernels.jacobian_cache(self.n, self._fused_ints.shape[1]),
+            )  # fmt: skip
+        finally:
+            if mine:
+                lock.release()
         return out, wrenches, saturated
 
     def advance(self, state: PhysicsState, commands: HandleCommands, n_ticks: int) -> PhysicsState:

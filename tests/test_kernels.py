@@ -131,3 +131,29 @@ def test_a_change_to_chain_py_drops_the_compiled_steps_cache(tmp_path):
     source.write_text("v2")
     assert K.drop_stale_cache(*args)
     assert not any(f.exists() for f in cached) and other.exists()
+
+
+def test_the_compiled_steps_jacobian_cache_changes_no_result():
+    """session_ticks reuses the robots' Jacobians of the last call's end only for exactly that (q, q̇)."""
+    from cocarry.server.config import default_config
+    from cocarry.server.physics import HandleCommands, SessionModel
+
+    model = SessionModel(default_config(2))
+    state = model.initial_state()
+    rng = np.random.default_rng(3)
+    raw = state.proxy_T.copy()
+    raw[:, :3, 3] += rng.normal(size=(2, 3)) * 0.01
+    commands = HandleCommands(
+        active=np.ones(2, dtype=bool), anchor=np.tile(np.eye(4), (2, 1, 1)), raw_T=raw, velocity=rng.normal(size=(2, 3)) * 0.05,
+        omega=rng.normal(size=(2, 3)) * 0.1, since_tick=np.zeros(2, dtype=np.int64), max_extrapolation_s=0.05, kick=np.zeros(6), kick_until=0,
+    )  # fmt: skip
+    start = model.flatten(state)
+    a = model.advance_flat(start, 0, commands, 30)
+    warm = model.advance_flat(a[0], 30, commands, 30)  # starts where the cache is
+    assert model._jacobians[:, 0].all()
+    model._jacobians[:] = 0.0
+    cold = model.advance_flat(a[0], 30, commands, 30)
+    stale = model.advance_flat(start, 0, commands, 30)  # the cache holds another state's Jacobians
+    for x, y in [(warm, cold), (a, stale)]:
+        for u, v in zip(x, y):
+            np.testing.assert_array_equal(u, v)
