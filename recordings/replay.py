@@ -520,6 +520,7 @@ def _replay_segment(
         core = make_core(recording.config_toml, session)
         out_before = {}
     t_start = time.perf_counter()
+    first_tick = core.tick
 
     def ours(m: RecordedMessage) -> bool:  # outputs before the start belong to an earlier segment
         return m.sequence > out_before.get(m.topic, 0)
@@ -541,7 +542,7 @@ def _replay_segment(
                 if not comparator.feed(key, msg, core.tick):
                     return False
             if progress is not None:
-                progress(core.tick)
+                progress(core.tick - first_tick)  # ticks done in this segment
         return True
 
     def check(cp: pb.Checkpoint, index: int) -> bool:
@@ -766,7 +767,10 @@ def _run_parallel(
     from concurrent.futures import ProcessPoolExecutor, wait
 
     global _PROGRESS
-    ctx = multiprocessing.get_context("fork")
+    try:
+        ctx = multiprocessing.get_context("fork")  # the workers inherit the loaded compiled step
+    except ValueError:  # no fork on this platform: one segment after the other
+        return [_replay_segment(path, seg, keep_going, None, max_extra_ticks) for seg in plan]
     _PROGRESS = ctx.Array("q", len(plan), lock=False)
     try:
         with ProcessPoolExecutor(max_workers=len(plan), mp_context=ctx) as pool:
@@ -775,7 +779,7 @@ def _run_parallel(
             while pending:
                 _done, pending = wait(pending, timeout=0.2)
                 if progress is not None:
-                    progress(max(_PROGRESS), 0)
+                    progress(sum(_PROGRESS), 0)
             return [f.result() for f in futures]
     finally:
         _PROGRESS = None
