@@ -110,6 +110,11 @@ class ChainArrays:
 
 
 # ---- 3-vectors as tuples (numba keeps them in registers), spatial vectors as (linear, angular) pairs
+# A numba call that passes arrays costs two reference counts per array (numba cannot prune them
+# across a call), ~1.5 µs a robot a tick here; so whatever takes arrays, the passes and the
+# ``*_into`` entry points included, is inlined by numba into its caller (``session_ticks``). The
+# pure tuple helpers stay plain functions: LLVM inlines them, and numba-level inlining of them all
+# would triple the compile time.
 
 
 # (whole-index reads and writes: a row view would cost a reference count per use)
@@ -138,27 +143,27 @@ def _sput(a, i, o, X):  # noqa: ANN001, ANN202
     _put(a, i, o + 3, X[1])
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _add(a, b):  # noqa: ANN001, ANN202
     return (a[0] + b[0], a[1] + b[1], a[2] + b[2])
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _sub(a, b):  # noqa: ANN001, ANN202
     return (a[0] - b[0], a[1] - b[1], a[2] - b[2])
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _scale(x, a):  # noqa: ANN001, ANN202
     return (x * a[0], x * a[1], x * a[2])
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _dot(a, b):  # noqa: ANN001, ANN202
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _cross(a, b):  # noqa: ANN001, ANN202
     return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
 
@@ -173,7 +178,7 @@ def _mat_vec(A, i, x):  # noqa: ANN001, ANN202
     )
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _axis(k, x):  # noqa: ANN001, ANN202
     """x e_k."""
     if k == 0:
@@ -183,7 +188,7 @@ def _axis(k, x):  # noqa: ANN001, ANN202
     return (0.0, 0.0, x)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _component(x, k):  # noqa: ANN001, ANN202
     """x[k], without a run-time tuple index (and its bounds check)."""
     if k == 0:
@@ -193,7 +198,7 @@ def _component(x, k):  # noqa: ANN001, ANN202
     return x[2]
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _rot(k, c, s, x):  # noqa: ANN001, ANN202
     """R x for R the turn (cos, sin) = (c, s) about axis k; (c, −s) gives Rᵀ x."""
     if k == 0:
@@ -203,7 +208,7 @@ def _rot(k, c, s, x):  # noqa: ANN001, ANN202
     return (c * x[0] - s * x[1], s * x[0] + c * x[1], x[2])
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _sadd(x, y):  # noqa: ANN001, ANN202
     return _add(x[0], y[0]), _add(x[1], y[1])
 
@@ -217,7 +222,7 @@ def _joint(kind, k, placement, i, q):  # noqa: ANN001, ANN202
     return math.cos(q), math.sin(q), p
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _motion(kind, k, x):  # noqa: ANN001, ANN202
     """S x: the joint's motion subspace times x."""
     zero = (0.0, 0.0, 0.0)
@@ -226,13 +231,13 @@ def _motion(kind, k, x):  # noqa: ANN001, ANN202
     return zero, _axis(k, x)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _along(kind, k, F):  # noqa: ANN001, ANN202
     """Sᵀ F: the joint's component of a force (or of a motion, the same index)."""
     return _component(F[0] if kind == PRISMATIC else F[1], k)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _to_child(kind, k, c, s, p, V):  # noqa: ANN001, ANN202
     """X V = [Rᵀ (v + ω × p), Rᵀ ω]: a motion in the parent's frame seen in the child's."""
     v = _add(V[0], _cross(V[1], p))
@@ -241,7 +246,7 @@ def _to_child(kind, k, c, s, p, V):  # noqa: ANN001, ANN202
     return _rot(k, c, -s, v), _rot(k, c, -s, V[1])
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _to_parent(kind, k, c, s, p, F):  # noqa: ANN001, ANN202
     """Xᵀ F = [R f, R τ + p × R f]: a force in the child's frame seen in the parent's."""
     if kind == PRISMATIC:
@@ -250,19 +255,19 @@ def _to_parent(kind, k, c, s, p, F):  # noqa: ANN001, ANN202
     return f, _add(_rot(k, c, s, F[1]), _cross(p, f))
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _cross_motion(V, X):  # noqa: ANN001, ANN202
     """[v, ω] ×m [x, y] = [ω × x + v × y, ω × y]."""
     return _add(_cross(V[1], X[0]), _cross(V[0], X[1])), _cross(V[1], X[1])
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _cross_force(V, F):  # noqa: ANN001, ANN202
     """[v, ω] ×f [f, τ] = [ω × f, ω × τ + v × f]."""
     return _cross(V[1], F[0]), _add(_cross(V[1], F[1]), _cross(V[0], F[0]))
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _cross_axis(x, k, a):  # noqa: ANN001, ANN202
     """x × (a e_k), without the multiplications by zero."""
     if k == 0:
@@ -272,7 +277,7 @@ def _cross_axis(x, k, a):  # noqa: ANN001, ANN202
     return (x[1] * a, -x[0] * a, 0.0)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _cross_motion_joint(kind, k, V, x):  # noqa: ANN001, ANN202
     """V ×m S x: [ω × e_k x, 0] (prismatic) or [v × e_k x, ω × e_k x] (revolute)."""
     if kind == PRISMATIC:
@@ -280,7 +285,7 @@ def _cross_motion_joint(kind, k, V, x):  # noqa: ANN001, ANN202
     return _cross_axis(V[0], k, x), _cross_axis(V[1], k, x)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _joint_cross_force(kind, k, x, F):  # noqa: ANN001, ANN202
     """S x ×f F: [0, e_k x × f] (prismatic) or [e_k x × f, e_k x × τ] (revolute)."""
     if kind == PRISMATIC:
@@ -311,7 +316,7 @@ def Workspace(n, dtype):  # noqa: ANN001, ANN201, N802
 # ---- RNEA and its time derivative ----------------------------------------------------------
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _rnea_rate(kind, axis, placement, mass, com, inertia, armature, gravity, q, qd, qdd, qddd, rows, tau, rate):  # noqa: ANN001, ANN202
     """RNEA into ``tau`` and, carried beside every quantity, its time derivative into ``rate``.
 
@@ -371,7 +376,7 @@ def InverseDynamics(kind, axis, placement, mass, com, inertia, armature, ee_offs
     return tau
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def rnea_rate_into(kind, axis, placement, mass, com, inertia, armature, gravity, q, qd, qdd, qddd, cws, tau, rate):  # noqa: ANN001, ANN201
     """:func:`InverseDynamicsRate` into ``tau`` and ``rate``, with a :func:`Workspace` ``cws``."""
     _rnea_rate(kind, axis, placement, mass, com, inertia, armature, gravity, q, qd, qdd, qddd, cws, tau, rate)
@@ -551,39 +556,39 @@ def CholeskySolve(A, b):  # noqa: ANN001, ANN201, N802
 # 3×3 matrices as tuples of rows; a 6×6 inertia as its blocks [[A, B], [Bᵀ, C]] ([linear, angular])
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _mt(M):  # noqa: ANN001, ANN202
     return (M[0][0], M[1][0], M[2][0]), (M[0][1], M[1][1], M[2][1]), (M[0][2], M[1][2], M[2][2])
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _madd(M, N):  # noqa: ANN001, ANN202
     return _add(M[0], N[0]), _add(M[1], N[1]), _add(M[2], N[2])
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _column(M, k):  # noqa: ANN001, ANN202
     return _component(M[0], k), _component(M[1], k), _component(M[2], k)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _mv(M, x):  # noqa: ANN001, ANN202
     return _dot(M[0], x), _dot(M[1], x), _dot(M[2], x)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _less_outer(M, x, y, a):  # noqa: ANN001, ANN202
     """M − a x yᵀ."""
     return _sub(M[0], _scale(a * x[0], y)), _sub(M[1], _scale(a * x[1], y)), _sub(M[2], _scale(a * x[2], y))
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _cross_rows(p, M):  # noqa: ANN001, ANN202
     """The rows of M each crossed by p: (p × m_r)_r, i.e. −M p× for a symmetric M."""
     return _cross(p, M[0]), _cross(p, M[1]), _cross(p, M[2])
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _turn(k, c, s, M):  # noqa: ANN001, ANN202
     """R M Rᵀ: R on every row gives M Rᵀ; transposed, R Mᵀ; again, R Mᵀ Rᵀ = (R M Rᵀ)ᵀ."""
     RMt = _mt((_rot(k, c, s, M[0]), _rot(k, c, s, M[1]), _rot(k, c, s, M[2])))
@@ -604,7 +609,7 @@ def _body_inertia(m, c, inertia, i):  # noqa: ANN001, ANN202
     return A, B, C
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _aba(kind, axis, placement, mass, com, inertia, armature, gravity, q, qd, tau, rows, qdd):  # noqa: ANN001, ANN202
     """q̈ by the Articulated-Body Algorithm (Featherstone ch. 7, Pinocchio's ``aba``) into ``qdd``.
 
@@ -666,7 +671,7 @@ def _aba(kind, axis, placement, mass, com, inertia, armature, gravity, q, qd, ta
         A = _sadd(A, _motion(kd, k, qdd[i]))
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def forward_dynamics_into(kind, axis, placement, mass, com, inertia, armature, gravity, q, qd, tau, fws, M, L, qdd):  # noqa: ANN001, ANN201
     """:func:`ForwardDynamics` into ``qdd``, with a :func:`Workspace` ``fws`` (M, L: unused, kept for callers)."""
     _aba(kind, axis, placement, mass, com, inertia, armature, gravity, q, qd, tau, fws, qdd)
@@ -693,13 +698,13 @@ def ForwardDynamics(kind, axis, placement, mass, com, inertia, armature, ee_offs
 # ---- the end frame's Jacobian and its rate --------------------------------------------------
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _in_frame(ex, ey, ez, x):  # noqa: ANN001, ANN202
     """Rᵀ x for the frame R = [ex ey ez]: a base-frame vector in the frame's coordinates."""
     return _dot(ex, x), _dot(ey, x), _dot(ez, x)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _jacobian_rate(kind, axis, placement, ee_offset, q, qd, rows, J, Jdot):  # noqa: ANN001, ANN202
     """J_b and dJ_b/dt of the end frame into J, Jdot (6, n), through the base frame.
 
@@ -764,7 +769,7 @@ def FrameJacobian(kind, axis, placement, mass, com, inertia, armature, ee_offset
     return J
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def jacobian_rate_into(kind, axis, placement, ee_offset, q, qd, cws, Jc, J, Jdot):  # noqa: ANN001, ANN201
     """:func:`FrameJacobianRate` into J, Jdot, with a :func:`Workspace` ``cws`` (Jc: unused, kept for callers)."""
     _jacobian_rate(kind, axis, placement, ee_offset, q, qd, cws, J, Jdot)
