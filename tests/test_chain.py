@@ -17,9 +17,28 @@ from cocarry.server.robot import MotorArrays, build_model
 
 # the default robot, plus one with wrist offsets, gravity and an armature: the kernels are general
 _OFFSET = RobotConfig(wrist_offsets=((0.1, 0.0, 0.05), (0.0, 0.08, 0.0), (0.0, 0.0, 0.12)), gravity=(0.3, -0.2, -9.81))
+
+
+def _mixed_chain() -> pin.Model:
+    """Turns and slides interleaved (RZ PX RY PY RX PZ), every joint offset, random bodies, armature and
+    gravity: slides in turned frames and turns about every axis, which the 3P3R robot never has."""
+    rng = np.random.default_rng(7)
+    model = pin.Model()
+    model.gravity.linear = np.array([0.4, -0.7, -9.81])
+    parent = 0
+    for i, joint in enumerate([pin.JointModelRZ(), pin.JointModelPX(), pin.JointModelRY(), pin.JointModelPY(), pin.JointModelRX(), pin.JointModelPZ()]):
+        parent = model.addJoint(parent, joint, pin.SE3(np.eye(3), rng.normal(size=3) * 0.2), f"j{i}")
+        A = rng.normal(size=(3, 3))
+        model.appendBodyToJoint(parent, pin.Inertia(rng.uniform(0.5, 3.0), rng.normal(size=3) * 0.1, A @ A.T + 0.1 * np.eye(3)), pin.SE3.Identity())
+    model.addFrame(pin.Frame("ee", parent, 0, pin.SE3(np.eye(3), np.array([0.05, -0.1, 0.2])), pin.FrameType.OP_FRAME))
+    model.armature = rng.uniform(0.0, 0.5, size=6)
+    return model
+
+
 MODELS = {
     "default": build_model(RobotConfig(), 1.0, MotorArrays.from_config(RobotConfig().motor)),
     "offsets+gravity": build_model(_OFFSET, 1.1, MotorArrays.from_config(_OFFSET.motor)),
+    "mixed": _mixed_chain(),
 }
 finite = st.floats(-3.0, 3.0, allow_nan=False)
 vec6 = arrays(np.float64, 6, elements=finite)
@@ -66,6 +85,40 @@ def test_frame_jacobian_and_its_rate_equal_pinocchio(name, q, v):
     J2, Jdot = chain.FrameJacobianRate(*args, q, v)
     np.testing.assert_allclose(J2, J, atol=1e-13)
     np.testing.assert_allclose(Jdot, pin.getFrameJacobianTimeVariation(model, data, ee, pin.LOCAL), atol=1e-12)
+
+
+@pytest.mark.parametrize("name", MODELS)
+@settings(max_examples=30, deadline=None)
+@given(q=vec6, v=vec6, tau=vec6)
+def test_forward_dynamics_inverts_inverse_dynamics(name, q, v, tau):
+    """ABA and RNEA are separate algorithms: RNEA of ABA's q̈ gives τ back."""
+    _, _, _, args = _setup(name)
+    qdd = chain.ForwardDynamics(*args, q, v, tau * 10.0)
+    np.testing.assert_allclose(chain.InverseDynamics(*args, q, v, qdd), tau * 10.0, rtol=1e-10, atol=1e-10)
+
+
+def test_the_into_kernels_share_one_workspace_across_chains():
+    """session_ticks passes one workspace (asked for as complex) to every kernel and both parameter sets:
+    nothing may leak from one call into the next."""
+    rng = np.random.default_rng(3)
+    chains = [_setup(name)[3] for name in MODELS]
+    ws = chain.Workspace(6, np.complex128)
+    tau, rate, qdd = np.empty(6), np.empty(6), np.empty(6)
+    J, Jdot = np.empty((6, 6)), np.empty((6, 6))
+    for _ in range(3):
+        for kind, axis, placement, mass, com, inertia, armature, ee, gravity in chains:
+            args = (kind, axis, placement, mass, com, inertia, armature, ee, gravity)
+            q, v, a, jerk = (rng.normal(size=6) for _ in range(4))
+            chain.rnea_rate_into(kind, axis, placement, mass, com, inertia, armature, gravity, q, v, a, jerk, ws, tau, rate)
+            expected = chain.InverseDynamicsRate(*args, q, v, a, jerk)
+            np.testing.assert_array_equal(tau, expected[0])
+            np.testing.assert_array_equal(rate, expected[1])
+            chain.forward_dynamics_into(kind, axis, placement, mass, com, inertia, armature, gravity, q, v, tau, ws, None, None, qdd)
+            np.testing.assert_array_equal(qdd, chain.ForwardDynamics(*args, q, v, tau))
+            chain.jacobian_rate_into(kind, axis, placement, ee, q, v, ws, None, J, Jdot)
+            expected = chain.FrameJacobianRate(*args, q, v)
+            np.testing.assert_array_equal(J, expected[0])
+            np.testing.assert_array_equal(Jdot, expected[1])
 
 
 def test_chain_arrays_refuse_a_model_they_cannot_run():
