@@ -23,9 +23,11 @@ from numba import njit
 from cocarry.server import chain
 
 # ---- SE(3) ------------------------------------------------------------------------
+# The *_into kernels write into their caller's arrays (an allocation costs more than their work) and
+# are inlined (numba's calls with array arguments cost about as much again).
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def matmul4_into(A: np.ndarray, B: np.ndarray, C: np.ndarray) -> None:
     """C = A @ B for two 4×4 homogeneous transforms (C aliases neither)."""
     for i in range(3):
@@ -44,7 +46,7 @@ def matmul4(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     return C
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def trans_inv_into(T: np.ndarray, out: np.ndarray) -> None:
     """out = T⁻¹ = (Rᵀ, −Rᵀp) (out does not alias T)."""
     for i in range(3):
@@ -63,7 +65,7 @@ def trans_inv(T: np.ndarray) -> np.ndarray:
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def exp6_into(V, T: np.ndarray) -> None:  # noqa: ANN001
     """T = exp([V]) for V = [v, ω] (an array or a six-tuple; Modern Robotics eq. 3.88, Taylor series below θ = 1e-2)."""
     v0, v1, v2, w0, w1, w2 = V[0], V[1], V[2], V[3], V[4], V[5]
@@ -106,7 +108,7 @@ def exp6(V: np.ndarray) -> np.ndarray:
     return T
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def log6_into(T: np.ndarray, out: np.ndarray) -> None:
     """out = the twist V = [v, ω] with exp([V]) = T, |ω| ≤ π; the θ → 0 and θ → π cases handled."""
     R00, R01, R02 = T[0, 0], T[0, 1], T[0, 2]
@@ -161,7 +163,7 @@ def log6(T: np.ndarray) -> np.ndarray:
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _adT_into(V: np.ndarray, P: np.ndarray, out: np.ndarray) -> None:
     """out = [ad_V]ᵀ P."""
     v0, v1, v2, w0, w1, w2 = V[0], V[1], V[2], V[3], V[4], V[5]
@@ -174,7 +176,7 @@ def _adT_into(V: np.ndarray, P: np.ndarray, out: np.ndarray) -> None:
     out[5] = -(v0 * f1 - v1 * f0) - (w0 * t1 - w1 * t0)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _mv6_into(A: np.ndarray, x: np.ndarray, out: np.ndarray) -> None:
     """out = A x (6×6)."""
     for i in range(6):
@@ -471,7 +473,7 @@ def plant_torques(
     return current_new, tau
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def spherical_forward_into(q: np.ndarray, T: np.ndarray) -> None:
     """T = T_sE(q) of one joint vector for a spherical wrist: R = Rz(θ1) Ry(θ2) Rx(θ3), p = (d1, d2, d3)."""
     cz, sz = math.cos(q[3]), math.sin(q[3])
@@ -604,7 +606,7 @@ def stage_outputs(
 # ---- the whole step of the common session, robots included (no Pinocchio call) -------------------
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def exp3_into(w, R: np.ndarray) -> None:  # noqa: ANN001
     """R = exp([ω]) (Rodrigues) for a rotation vector ω, an array or a 3-tuple (Taylor series below θ = 1e-4)."""
     t2 = w[0] * w[0] + w[1] * w[1] + w[2] * w[2]
@@ -726,7 +728,7 @@ def _same(a, b):  # noqa: ANN001, ANN202
     return a == b and (a != 0.0 or math.copysign(1.0, a) == math.copysign(1.0, b))
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _cached_jacobian(row: np.ndarray, q: np.ndarray, qd: np.ndarray, J: np.ndarray, Jd: np.ndarray) -> bool:
     """J, Jd from a :func:`jacobian_cache` row if it holds them for exactly (q, q̇)."""
     nj = q.shape[0]
@@ -743,7 +745,7 @@ def _cached_jacobian(row: np.ndarray, q: np.ndarray, qd: np.ndarray, J: np.ndarr
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _store_jacobian(row: np.ndarray, q: np.ndarray, qd: np.ndarray, J: np.ndarray, Jd: np.ndarray) -> None:
     nj = q.shape[0]
     row[0] = 1.0
