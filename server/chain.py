@@ -20,7 +20,7 @@ Algorithms (Featherstone, *Rigid Body Dynamics Algorithms*, ch. 5; motion vector
   ``computeRNEADerivatives`` returns.
 * :func:`MassMatrix` — CRBA, ``M(q)`` + armature (Pinocchio's ``crba``).
 * :func:`ForwardDynamics` — ``q̈ = M⁻¹(τ − c − g)`` by the Articulated-Body Algorithm
-  (ch. 7), O(n) with no matrix to factorise, armature on ``D_i = Sᵀ I^A S``: Pinocchio's ``aba``.
+  (ch. 7), O(n) with no matrix to factorise, armature in ``D_i = Sᵀ I^A S + armature``: Pinocchio's ``aba``.
 * :func:`FrameJacobian` / :func:`FrameJacobianRate` — the body Jacobian of the end
   frame (Pinocchio's ``computeFrameJacobian(..., LOCAL)``) and its time derivative
   ``dJ/dt`` (``getFrameJacobianTimeVariation(..., LOCAL)``), analytic.
@@ -584,7 +584,7 @@ def _less_outer(M, x, y, a):  # noqa: ANN001, ANN202
 
 @njit(cache=True)
 def _cross_rows(p, M):  # noqa: ANN001, ANN202
-    """The rows of M each crossed by p: (p × m_r)_r, i.e. −M p× for a symmetric M."""
+    """The rows of M each crossed by p: (p × m_r)_r, i.e. −M p×."""
     return _cross(p, M[0]), _cross(p, M[1]), _cross(p, M[2])
 
 
