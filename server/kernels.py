@@ -24,7 +24,7 @@ from cocarry.server import chain
 
 # ---- SE(3) ------------------------------------------------------------------------
 # The *_into kernels write into their caller's arrays (an allocation costs more than their work) and
-# are inlined (numba's calls with array arguments cost about as much again).
+# are inlined into the fused stages (numba's calls with array arguments cost about as much again).
 
 
 @njit(cache=True, inline="always")
@@ -208,7 +208,7 @@ def _mtv6(A: np.ndarray, x: np.ndarray) -> np.ndarray:
 # ---- virtual force sensors ------------------------------------------------------------
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def sensor_wrenches_into(
     ee_T: np.ndarray, V_E: np.ndarray, handle_T: np.ndarray, G_p: np.ndarray, limits: np.ndarray,
     previous: np.ndarray, active: np.ndarray, dt1: float, dt2: float, t4: float, alpha: float, scale: bool,
@@ -327,7 +327,7 @@ def _dxi(xi, V):  # noqa: ANN001, ANN202
     )
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def payload_rkmk4_into(
     T: np.ndarray, V: np.ndarray, F: np.ndarray, m: float, Ix: float, Iy: float, Iz: float, dt: float,
     T_out: np.ndarray, V_out: np.ndarray, E: np.ndarray, xi: np.ndarray,
@@ -362,7 +362,7 @@ def payload_rkmk4(
 # ---- robots ------------------------------------------------------------------------------
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def ik_references_into(
     T_sb: np.ndarray, proxy_T: np.ndarray, hist: np.ndarray, min_cos: float, dt: float,
     q_ref: np.ndarray, qd: np.ndarray, qdd: np.ndarray, qddd: np.ndarray, singular: np.ndarray, T: np.ndarray,
@@ -496,7 +496,7 @@ def spherical_forward(q: np.ndarray) -> np.ndarray:
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def end_effectors_into(
     q: np.ndarray, qd: np.ndarray, J: np.ndarray, T_bs: np.ndarray, ee: np.ndarray, V: np.ndarray, T_sE: np.ndarray
 ) -> None:
@@ -635,7 +635,7 @@ def exp3(w: np.ndarray) -> np.ndarray:
     return R
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def handle_commands(
     tick: int, dt: float, proxy_T: np.ndarray, active: np.ndarray, anchor: np.ndarray, raw_T: np.ndarray,
     velocity: np.ndarray, omega: np.ndarray, since_tick: np.ndarray, max_h: float, out: np.ndarray, S4: np.ndarray,
