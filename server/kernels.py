@@ -23,9 +23,11 @@ from numba import njit
 from cocarry.server import chain
 
 # ---- SE(3) ------------------------------------------------------------------------
+# The *_into kernels write into their caller's arrays (an allocation costs more than their work) and
+# are inlined into the fused stages (numba's calls with array arguments cost about as much again).
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def matmul4_into(A: np.ndarray, B: np.ndarray, C: np.ndarray) -> None:
     """C = A @ B for two 4×4 homogeneous transforms (C aliases neither)."""
     for i in range(3):
@@ -44,7 +46,7 @@ def matmul4(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     return C
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def trans_inv_into(T: np.ndarray, out: np.ndarray) -> None:
     """out = T⁻¹ = (Rᵀ, −Rᵀp) (out does not alias T)."""
     for i in range(3):
@@ -63,7 +65,7 @@ def trans_inv(T: np.ndarray) -> np.ndarray:
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def exp6_into(V, T: np.ndarray) -> None:  # noqa: ANN001
     """T = exp([V]) for V = [v, ω] (an array or a six-tuple; Modern Robotics eq. 3.88, Taylor series below θ = 1e-2)."""
     v0, v1, v2, w0, w1, w2 = V[0], V[1], V[2], V[3], V[4], V[5]
@@ -106,7 +108,7 @@ def exp6(V: np.ndarray) -> np.ndarray:
     return T
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def log6_into(T: np.ndarray, out: np.ndarray) -> None:
     """out = the twist V = [v, ω] with exp([V]) = T, |ω| ≤ π; the θ → 0 and θ → π cases handled."""
     R00, R01, R02 = T[0, 0], T[0, 1], T[0, 2]
@@ -161,7 +163,7 @@ def log6(T: np.ndarray) -> np.ndarray:
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _adT_into(V: np.ndarray, P: np.ndarray, out: np.ndarray) -> None:
     """out = [ad_V]ᵀ P."""
     v0, v1, v2, w0, w1, w2 = V[0], V[1], V[2], V[3], V[4], V[5]
@@ -174,7 +176,7 @@ def _adT_into(V: np.ndarray, P: np.ndarray, out: np.ndarray) -> None:
     out[5] = -(v0 * f1 - v1 * f0) - (w0 * t1 - w1 * t0)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _mv6_into(A: np.ndarray, x: np.ndarray, out: np.ndarray) -> None:
     """out = A x (6×6)."""
     for i in range(6):
@@ -206,7 +208,7 @@ def _mtv6(A: np.ndarray, x: np.ndarray) -> np.ndarray:
 # ---- virtual force sensors ------------------------------------------------------------
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def sensor_wrenches_into(
     ee_T: np.ndarray, V_E: np.ndarray, handle_T: np.ndarray, G_p: np.ndarray, limits: np.ndarray,
     previous: np.ndarray, active: np.ndarray, dt1: float, dt2: float, t4: float, alpha: float, scale: bool,
@@ -325,7 +327,7 @@ def _dxi(xi, V):  # noqa: ANN001, ANN202
     )
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def payload_rkmk4_into(
     T: np.ndarray, V: np.ndarray, F: np.ndarray, m: float, Ix: float, Iy: float, Iz: float, dt: float,
     T_out: np.ndarray, V_out: np.ndarray, E: np.ndarray, xi: np.ndarray,
@@ -360,7 +362,7 @@ def payload_rkmk4(
 # ---- robots ------------------------------------------------------------------------------
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def ik_references_into(
     T_sb: np.ndarray, proxy_T: np.ndarray, hist: np.ndarray, min_cos: float, dt: float,
     q_ref: np.ndarray, qd: np.ndarray, qdd: np.ndarray, qddd: np.ndarray, singular: np.ndarray, T: np.ndarray,
@@ -471,7 +473,7 @@ def plant_torques(
     return current_new, tau
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def spherical_forward_into(q: np.ndarray, T: np.ndarray) -> None:
     """T = T_sE(q) of one joint vector for a spherical wrist: R = Rz(θ1) Ry(θ2) Rx(θ3), p = (d1, d2, d3)."""
     cz, sz = math.cos(q[3]), math.sin(q[3])
@@ -494,7 +496,7 @@ def spherical_forward(q: np.ndarray) -> np.ndarray:
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def end_effectors_into(
     q: np.ndarray, qd: np.ndarray, J: np.ndarray, T_bs: np.ndarray, ee: np.ndarray, V: np.ndarray, T_sE: np.ndarray
 ) -> None:
@@ -604,7 +606,7 @@ def stage_outputs(
 # ---- the whole step of the common session, robots included (no Pinocchio call) -------------------
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def exp3_into(w, R: np.ndarray) -> None:  # noqa: ANN001
     """R = exp([ω]) (Rodrigues) for a rotation vector ω, an array or a 3-tuple (Taylor series below θ = 1e-4)."""
     t2 = w[0] * w[0] + w[1] * w[1] + w[2] * w[2]
@@ -633,7 +635,7 @@ def exp3(w: np.ndarray) -> np.ndarray:
     return R
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def handle_commands(
     tick: int, dt: float, proxy_T: np.ndarray, active: np.ndarray, anchor: np.ndarray, raw_T: np.ndarray,
     velocity: np.ndarray, omega: np.ndarray, since_tick: np.ndarray, max_h: float, out: np.ndarray, S4: np.ndarray,
@@ -726,7 +728,7 @@ def _same(a, b):  # noqa: ANN001, ANN202
     return a == b and (a != 0.0 or math.copysign(1.0, a) == math.copysign(1.0, b))
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _cached_jacobian(row: np.ndarray, q: np.ndarray, qd: np.ndarray, J: np.ndarray, Jd: np.ndarray) -> bool:
     """J, Jd from a :func:`jacobian_cache` row if it holds them for exactly (q, q̇)."""
     nj = q.shape[0]
@@ -743,7 +745,7 @@ def _cached_jacobian(row: np.ndarray, q: np.ndarray, qd: np.ndarray, J: np.ndarr
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _store_jacobian(row: np.ndarray, q: np.ndarray, qd: np.ndarray, J: np.ndarray, Jd: np.ndarray) -> None:
     nj = q.shape[0]
     row[0] = 1.0
