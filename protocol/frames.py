@@ -68,6 +68,12 @@ def _vec(v: ArrayLike, n: int, what: str) -> FloatArray:
 # --- quaternions and rotation matrices (server convention, w first) ----------
 
 
+def _norm4(w: float, x: float, y: float, z: float) -> float:
+    """|(w, x, y, z)| in Python floats: the one norm every quaternion conversion here uses
+    (the checked and the unchecked ones give the same bits)."""
+    return math.sqrt(w * w + x * x + y * y + z * z)
+
+
 def quaternion_to_matrix(q_wxyz: ArrayLike) -> FloatArray:
     """Rotation matrix of a quaternion (w, x, y, z); the quaternion is normalized first.
 
@@ -75,10 +81,11 @@ def quaternion_to_matrix(q_wxyz: ArrayLike) -> FloatArray:
     True
     """
     q = _vec(q_wxyz, 4, "quaternion (w, x, y, z)")
-    norm = float(np.linalg.norm(q))
-    if not np.isfinite(norm) or norm < 1e-12:
+    w, x, y, z = q.tolist()
+    norm = _norm4(w, x, y, z)
+    if not math.isfinite(norm) or norm < 1e-12:
         raise ValueError(f"quaternion {q.tolist()} has no direction (norm {norm}); send a unit quaternion")
-    w, x, y, z = q / norm
+    w, x, y, z = w / norm, x / norm, y / norm, z / norm
     return np.array(
         [
             [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
@@ -115,8 +122,8 @@ def matrix_to_quaternion(R: ArrayLike) -> FloatArray:
     else:
         s = 2.0 * np.sqrt(max(1.0 + m[2, 2] - m[0, 0] - m[1, 1], 0.0))
         q = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
-    out = np.array(q, dtype=np.float64)
-    out /= np.linalg.norm(out)
+    norm = _norm4(*(float(c) for c in q))
+    out = np.array([float(c) / norm for c in q], dtype=np.float64)
     if out[0] < 0.0:
         out = -out
     return out + 0.0  # + 0.0 turns -0.0 into 0.0 so printed examples stay clean
@@ -255,10 +262,8 @@ def msg_to_twist(m: pb.Twist) -> FloatArray:
 def _quaternion_of_rows(m: list[float], o: int) -> tuple[float, float, float, float]:
     """:func:`matrix_to_quaternion` of the rotation in the row-major 4x4 ``m[o:o + 16]``, in Python floats.
 
-    Same operations in the same order; the norm is taken with the same
-    ``ndarray.dot`` as ``np.linalg.norm`` (BLAS may fuse its multiply-adds, so
-    a plain Python sum would differ in the last bit). Anything non-finite or
-    degenerate goes to :func:`matrix_to_quaternion` itself.
+    Same operations in the same order, the same :func:`_norm4`. Anything non-finite
+    or degenerate goes to :func:`matrix_to_quaternion` itself.
     """
     m00, m01, m02 = m[o], m[o + 1], m[o + 2]
     m10, m11, m12 = m[o + 4], m[o + 5], m[o + 6]
@@ -278,10 +283,8 @@ def _quaternion_of_rows(m: list[float], o: int) -> tuple[float, float, float, fl
         s = 2.0 * math.sqrt(max(1.0 + m22 - m00 - m11, 0.0))
         q = ((m10 - m01) / s, (m02 + m20) / s, (m12 + m21) / s, 0.25 * s) if s > 0.0 else None
     if q is not None:
-        a = np.array(q)
-        squared_norm = float(a.dot(a))
-        if 0.0 < squared_norm < math.inf:  # also false for NaN
-            norm = math.sqrt(squared_norm)
+        norm = _norm4(*q)
+        if 0.0 < norm < math.inf:  # also false for NaN
             w, x, y, z = q[0] / norm, q[1] / norm, q[2] / norm, q[3] / norm
             if w < 0.0:
                 w, x, y, z = -w, -x, -y, -z
@@ -360,8 +363,7 @@ def pose_to_matrix_quaternion_unchecked(pose: pb.Pose) -> tuple[FloatArray, tupl
     """
     o, p = pose.orientation, pose.position
     w, x, y, z = o.w, o.x, o.y, o.z
-    q = np.array((w, x, y, z))
-    norm = math.sqrt(q.dot(q))  # np.linalg.norm's own dot, see _quaternion_of_rows
+    norm = _norm4(w, x, y, z)
     w, x, y, z = w / norm, x / norm, y / norm, z / norm
     flat = (
         1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y), p.x,

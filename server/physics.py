@@ -24,6 +24,7 @@ from __future__ import annotations
 from dataclasses import dataclass, fields
 
 import numpy as np
+from numba import njit
 
 from cocarry.server import kernels
 from cocarry.server.chain import ChainArrays
@@ -548,9 +549,7 @@ class SessionModel:
         (for two trainees pushing against each other with ±F it is F). Signs follow
         trainee 1's remainder.
         """
-        mapped = self._mapped(wrench)
-        remainder = mapped - mapped.mean(axis=0)
-        return mapped.sum(axis=0), 0.5 * np.abs(remainder).sum(axis=0) * np.where(remainder[0] < 0, -1.0, 1.0)
+        return _team_and_internal(self.wrench_to_lc, np.ascontiguousarray(wrench, dtype=np.float64))
 
     def with_config(self, cfg: SessionConfig) -> "SessionModel":
         """A model for a changed config (same trainees), keeping robot bases: live parameter changes."""
@@ -563,13 +562,38 @@ class SessionModel:
         return model
 
 
+@njit(cache=True)
+def _team_and_internal(wrench_to_lc: np.ndarray, wrench: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:meth:`SessionModel.team_and_internal_wrench` (compiled: a SessionState needs it 60 times a
+    second, and the numpy version is eight small-array calls)."""
+    n = wrench.shape[0]
+    mapped = np.empty((n, 6))
+    team = np.zeros(6)
+    for k in range(n):
+        for i in range(6):
+            acc = 0.0
+            for j in range(6):
+                acc += wrench_to_lc[k, i, j] * wrench[k, j]
+            mapped[k, i] = acc
+            team[i] += acc
+    internal = np.empty(6)
+    for i in range(6):
+        mean = team[i] / n
+        total = 0.0
+        for k in range(n):
+            total += abs(mapped[k, i] - mean)
+        internal[i] = 0.5 * total * (-1.0 if mapped[0, i] - mean < 0 else 1.0)
+    return team, internal
+
+
 def warm_up() -> None:
     """Compile (or load from numba's cache) everything a session step runs, with the compiled
     step's exact call signature: build one default session model, which takes one step (set-up
     and the test suite call this, so no server start-up deadline pays for compilation)."""
     from cocarry.server.config import default_config
 
-    SessionModel(default_config(2))
+    model = SessionModel(default_config(2))
+    model.team_and_internal_wrench(np.zeros((2, 6)))
 
 
 __all__ = ["HandleCommands", "PayloadDynamics", "PhysicsState", "SessionModel", "StepInputs", "VirtualForceSensors"]

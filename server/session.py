@@ -442,7 +442,10 @@ class SessionCore:
             )
         if leaf not in (keys.HANDLE, keys.MEASURED_WRENCH):
             return self._reject(slot, trainee, pb.ERROR_BAD_COMMAND, f"key {key!r}: clients publish only handle or measured_wrench")
-        slot.receive_times.append(receive_time_ns)
+        times = slot.receive_times
+        times.append(receive_time_ns)
+        while receive_time_ns - times[0] > 1_000_000_000:  # keep the last second (the rate's window, and small checkpoints)
+            times.popleft()
         if not self._take_token(slot, receive_time_ns):
             nominal = self.params.nominal_rate_hz if slot.role == "vr" else self.params.real_nominal_rate_hz
             return self._reject(

@@ -434,3 +434,26 @@ def test_hands_moved_during_a_pause_are_regrabbed_on_resume():
     out = core.advance(20)
     peak = max(float(np.abs(frames.msg_to_wrench(m.wrench)).max()) for m in wrenches(out, "trainee1"))
     assert peak < 5.0, peak
+
+
+def test_team_and_internal_wrench_equal_their_definition():
+    """The compiled team / internal wrench against the definition in numpy: Σ Ad(T_p,lc)ᵀ F_p, and half
+    the summed magnitudes of each trainee's remainder from an equal share, signed like trainee 1's."""
+    from cocarry.server.config import default_config
+    from cocarry.server.physics import SessionModel
+
+    rng = np.random.default_rng(11)
+    for n in (1, 2, 3, 4):
+        model = SessionModel(default_config(n))
+        for _ in range(20):
+            wrench = rng.normal(size=(n, 6)) * rng.choice([1e-6, 1.0, 300.0])
+            mapped = np.einsum("kij,kj->ki", model.wrench_to_lc, wrench)
+            remainder = mapped - mapped.mean(axis=0)
+            team, internal = model.team_and_internal_wrench(wrench)
+            np.testing.assert_allclose(team, mapped.sum(axis=0), rtol=1e-12, atol=1e-9)
+            expected = 0.5 * np.abs(remainder).sum(axis=0) * np.where(remainder[0] < 0, -1.0, 1.0)
+            np.testing.assert_allclose(internal, expected, rtol=1e-12, atol=1e-9)
+    two = SessionModel(default_config(2))
+    pushes = np.array([[50.0, 0, 0, 0, 0, 0], [-50.0, 0, 0, 0, 0, 0]])  # at the CoM: a pure squeeze along x
+    team, internal = two.team_and_internal_wrench(np.linalg.solve(two.wrench_to_lc, pushes[:, :, None])[:, :, 0])
+    assert np.allclose(team, 0.0, atol=1e-9) and np.isclose(internal[0], 50.0)
