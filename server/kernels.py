@@ -547,7 +547,7 @@ def warm_up() -> None:
 # ---- fused stages of the common step (all trainees virtual, spherical wrists, inertial frame) ----
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def stage_references(
     T_sb: np.ndarray, proxy_T: np.ndarray, hist: np.ndarray, wrench: np.ndarray, wrench_prev: np.ndarray,
     min_cos: float, dt: float, refs: np.ndarray, new_hist: np.ndarray, singular: np.ndarray, T: np.ndarray,
@@ -578,17 +578,19 @@ def integrate_joints(q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, dt: float, 
             q_out[k, i] = q[k, i] + v * dt
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def stage_outputs(
     q: np.ndarray, qd: np.ndarray, J: np.ndarray, T_bs: np.ndarray, handle_T: np.ndarray, G_p: np.ndarray,
-    limits: np.ndarray, previous: np.ndarray, active: np.ndarray, dt1: float, dt2: float, t4: float, alpha: float,
-    scale: bool, wrench_to_lc: np.ndarray, kick: np.ndarray, T_blc: np.ndarray, V: np.ndarray, T_lcp: np.ndarray,
-    mass: float, Ix: float, Iy: float, Iz: float, dt: float,
+    limits: np.ndarray, previous: np.ndarray, active: np.ndarray, scalars: np.ndarray, wrench_to_lc: np.ndarray,
+    kick: np.ndarray, T_blc: np.ndarray, V: np.ndarray, T_lcp: np.ndarray, payload: np.ndarray,
     ee: np.ndarray, V_E: np.ndarray, wrench: np.ndarray, over: np.ndarray, T_new: np.ndarray, V_new: np.ndarray,
     proxy: np.ndarray, S4: np.ndarray, S6: np.ndarray,
 ) -> None:
     """End effectors, sensor wrenches, the net wrench at the CoM, the payload step and the new proxies,
-    into ee, V_E, wrench, over, T_new, V_new, proxy (T_new, V_new alias not T_blc, V); scratch S4 (5, 4, 4), S6 (8, 6)."""
+    into ee, V_E, wrench, over, T_new, V_new, proxy (T_new, V_new alias not T_blc, V); scratch S4 (5, 4, 4), S6 (8, 6).
+    ``scalars`` and ``payload`` as in :func:`unpack_constants` (fewer than 30 arguments: numba inlines
+    no call that Python passes as a tuple)."""
+    dt1, dt2, t4, alpha, scale, dt = scalars[1], scalars[2], scalars[3], scalars[4], scalars[5] != 0.0, scalars[6]
     end_effectors_into(q, qd, J, T_bs, ee, V_E, S4[3])
     sensor_wrenches_into(ee, V_E, handle_T, G_p, limits, previous, active, dt1, dt2, t4, alpha, scale, wrench, over, S4[:3], S6[:5])
     F, xi = S6[5], S6[6]
@@ -598,7 +600,7 @@ def stage_outputs(
         _mv6_into(wrench_to_lc[k], wrench[k], S6[7])
         for i in range(6):
             F[i] += S6[7, i]
-    payload_rkmk4_into(T_blc, V, F, mass, Ix, Iy, Iz, dt, T_new, V_new, S4[4], xi)
+    payload_rkmk4_into(T_blc, V, F, payload[0], payload[1], payload[2], payload[3], dt, T_new, V_new, S4[4], xi)
     for k in range(T_lcp.shape[0]):
         matmul4_into(T_new, T_lcp[k], proxy[k])
 
@@ -777,8 +779,7 @@ def session_ticks(
     nj = kind.shape[0]
     rows, vec3, inertia, ends, T4, T6, limits, payload, scalars = unpack_constants(cf, n, nj)
     T_sb, T_bs, T_lcp, G_p, wrench_to_lc = T4[0], T4[1], T4[2], T6[0], T6[1]
-    min_cos, dt1, dt2, t4, alpha, scale = scalars[0], scalars[1], scalars[2], scalars[3], scalars[4], scalars[5] != 0.0
-    dt = scalars[6]
+    min_cos, dt = scalars[0], scalars[6]
     est_d, est_La, est_Ra, est_kt, est_emf = rows[4], rows[5], rows[6], rows[7], rows[8]
     tr_d, tr_Ra, tr_kt, tr_emf, decay = rows[10], rows[12], rows[13], rows[14], rows[15]
     kp, kd, ka = rows[16], rows[17], rows[18]
@@ -858,9 +859,8 @@ def session_ticks(
         F_kick = kick if tick < kick_until else kick_off
         over = trace_saturated[t]
         stage_outputs(
-            q_n, qd_n, J_new, T_bs, handle, G_p, limits, w_c, active, dt1, dt2, t4, alpha, scale,
-            wrench_to_lc, F_kick, T_c, V_c, T_lcp, payload[0], payload[1], payload[2], payload[3], dt,
-            P_n[1], V_E, W_n[0], over, T_n, V_n, P_n[0], S4, S6,
+            q_n, qd_n, J_new, T_bs, handle, G_p, limits, w_c, active, scalars, wrench_to_lc, F_kick, T_c, V_c, T_lcp,
+            payload, P_n[1], V_E, W_n[0], over, T_n, V_n, P_n[0], S4, S6,
         )  # fmt: skip
         for k in range(n):
             for i in range(6):
