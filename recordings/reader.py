@@ -388,6 +388,7 @@ class Recording:
         want_messages: bool,
         progress: Callable[[int], None] | None = None,
         wanted: Callable[[str], bool] | None = None,
+        skip: list | None = None,
     ) -> Iterator[Any]:
         """With ``want_messages`` the RecordedMessages (on topics ``wanted`` accepts,
         default all) of all parts, else their metadata records as (part, name, dict)
@@ -405,7 +406,7 @@ class Recording:
                         if op == OP_CHUNK:
                             records = self._chunk(st, offset, body) if want_messages else None
                             if records is not None:
-                                yield from self._walk(st, offset, records, wanted)
+                                yield from self._walk(st, offset, records, wanted, skip)
                         elif op == OP_METADATA:
                             name, data = _parse_metadata(body)
                             if name == "cocarry.channel":
@@ -419,7 +420,7 @@ class Recording:
                             cid, sid, topic, _enc = _parse_channel(body)
                             st.add_channel(cid, topic, sid)
                         elif op == OP_MESSAGE and want_messages:  # outside any chunk: walk the one record
-                            yield from self._walk(st, offset, buf[offset : offset + 9 + len(body)], wanted)
+                            yield from self._walk(st, offset, buf[offset : offset + 9 + len(body)], wanted, skip)
                     except (_Bad, struct.error) as exc:
                         kind = "corrupt_chunk" if op == OP_CHUNK else "corrupt_record"
                         self._issue(path, offset, kind, f"{OPCODE_NAMES.get(op, op)}: {exc}; skipped")
@@ -444,17 +445,52 @@ class Recording:
             self._issue(st.path, offset, "corrupt_chunk", f"{exc}; chunk skipped")
             return None
 
+    def _skip(self, st: _PartState, offset: int, records: bytes | memoryview, skip: list) -> int:
+        """Pass over ``records`` until message number ``skip[1]`` (0-based) on topic ``skip[0]``,
+        keeping only channels and schemas; returns where that message starts (``skip[1]`` set to
+        -1) or the end, with ``skip[1]`` counted down by the ones passed."""
+        unpack_record, unpack_cid = _OPLEN.unpack_from, _U16.unpack_from
+        channels = st.channels
+        pos, size = 0, len(records)
+        while pos < size:
+            if pos + 9 > size:
+                raise _Bad(f"chunk at {offset}: inner record header out of bounds")
+            op, length = unpack_record(records, pos)
+            start = pos + 9
+            end = start + length
+            if end > size:
+                raise _Bad(f"chunk at {offset}: inner record out of bounds")
+            if op == OP_MESSAGE and length >= 2:
+                ch = channels.get(unpack_cid(records, start)[0])
+                if ch is not None and ch[0] == skip[0]:
+                    if skip[1] == 0:
+                        skip[1] = -1
+                        return pos
+                    skip[1] -= 1
+            elif op == OP_CHANNEL:
+                cid, sid, topic, _enc = _parse_channel(memoryview(records)[start:end])
+                st.add_channel(cid, topic, sid)
+            elif op == OP_SCHEMA:
+                sid, name, _enc, sdata = _parse_schema(memoryview(records)[start:end])
+                st.add_schema(sid, name, sdata)
+            pos = end
+        return pos
+
     def _walk(
-        self, st: _PartState, offset: int, records: bytes | memoryview, wanted: Callable[[str], bool] | None
+        self, st: _PartState, offset: int, records: bytes | memoryview, wanted: Callable[[str], bool] | None,
+        skip: list | None = None,
     ) -> Iterator[RecordedMessage]:
         """The wanted messages among ``records`` (a chunk's content, or one top-level Message
-        record); ``offset`` names it in issues.
+        record); ``offset`` names it in issues. With ``skip`` = [topic, n], records before the
+        n-th message on ``topic`` are passed over (see :meth:`_skip`).
 
         The reader's hot loop: one pass per record, message records decoded inline.
         """
         unpack_record, unpack_message = _OPLEN.unpack_from, _MSG_HEAD.unpack_from
         routes, part = st.routes, st.index  # add_channel/add_schema clear routes in place
         pos, size = 0, len(records)
+        if skip is not None and skip[1] >= 0:
+            pos = self._skip(st, offset, records, skip)
         while pos < size:
             if pos + 9 > size:
                 raise _Bad(f"chunk at {offset}: inner record header out of bounds")
@@ -501,9 +537,12 @@ class Recording:
         topics: Iterable[str] | None = None,
         prefixes: Iterable[str] | None = None,
         progress: Callable[[int], None] | None = None,
+        start_at: tuple[str, int] | None = None,
     ) -> Iterator[RecordedMessage]:
         """Messages in file order (= write order), optionally filtered by exact
-        topic and/or topic prefix. ``progress(n_bytes)`` is called as bytes are read."""
+        topic and/or topic prefix. ``progress(n_bytes)`` is called as bytes are read.
+        ``start_at = (topic, n)``: begin with the n-th (0-based) message on ``topic``, passing over
+        what comes before at a fraction of the cost of reading it (nothing if there is none)."""
         topic_set = set(topics) if topics is not None else None
         prefix_tuple = tuple(prefixes) if prefixes is not None else None
 
@@ -513,7 +552,8 @@ class Recording:
             )
 
         everything = topic_set is None and prefix_tuple is None
-        return self._scan(True, progress, None if everything else wanted)
+        skip = None if start_at is None else [start_at[0], int(start_at[1])]
+        return self._scan(True, progress, None if everything else wanted, skip)
 
     def decoded(self, topics: Iterable[str] | None = None, prefixes: Iterable[str] | None = None) -> Iterator[tuple[RecordedMessage, Message]]:
         """(envelope, decoded protobuf) pairs; see :meth:`messages`."""

@@ -235,14 +235,15 @@ class _RecordingStreams:
     ahead of them (to find the counterpart of each replayed one); reading the file
     once and buffering whatever the other stream has not taken yet halves the
     reading cost. The buffers stay short because the file holds both in production
-    order. Outputs ``output_wanted`` refuses (another segment's) are dropped as read.
+    order. ``from_checkpoint`` = n starts the streams at checkpoint #n: what comes before it is
+    passed over unread (file order is production order, so it is all an earlier segment's).
     """
 
-    def __init__(self, recording: Recording, output_wanted: Callable[[RecordedMessage], bool] | None = None) -> None:
-        self._messages = recording.messages(prefixes=[INPUT_PREFIX, OUTPUT_PREFIX, CHECKPOINT_TOPIC])
+    def __init__(self, recording: Recording, from_checkpoint: int | None = None) -> None:
+        start_at = None if from_checkpoint is None else (CHECKPOINT_TOPIC, from_checkpoint)
+        self._messages = recording.messages(prefixes=[INPUT_PREFIX, OUTPUT_PREFIX, CHECKPOINT_TOPIC], start_at=start_at)
         self._events: deque[RecordedMessage] = deque()
         self._outputs: deque[RecordedMessage] = deque()
-        self._wanted = output_wanted
 
     def next_output(self) -> RecordedMessage | None:
         """The next recorded output, None at the end of the recording."""
@@ -250,8 +251,7 @@ class _RecordingStreams:
             return self._outputs.popleft()
         for m in self._messages:
             if m.topic.startswith(OUTPUT_PREFIX):
-                if self._wanted is None or self._wanted(m):
-                    return m
+                return m
             else:
                 self._events.append(m)
         return None
@@ -267,7 +267,7 @@ class _RecordingStreams:
                 return
             if not m.topic.startswith(OUTPUT_PREFIX):
                 yield m
-            elif self._wanted is None or self._wanted(m):
+            else:
                 self._outputs.append(m)
 
 
@@ -506,14 +506,16 @@ def _replay_segment(
     result = ReplayResult(ok=False, file=str(path))
     session = recording.session
     start_cp: pb.Checkpoint | None = None
-    if segment.start is not None:  # the starting state, and where in the streams it stood
-        for i, m in enumerate(recording.messages(topics=[CHECKPOINT_TOPIC])):
-            if i == segment.start:
-                start_cp = pb.Checkpoint.FromString(m.data)
-                break
-        if start_cp is None:
-            result.notes.append(f"checkpoint #{segment.start} is missing")
+    streams = _RecordingStreams(recording, segment.start)
+    events = streams.events()
+    cp_index = -1
+    if segment.start is not None:  # the starting state; the streams go on from where it stood
+        m = next(events, None)
+        if m is None or m.topic != CHECKPOINT_TOPIC:
+            result.notes.append(f"checkpoint #{segment.start} not found in the recording")
             return result
+        start_cp = pb.Checkpoint.FromString(m.data)
+        cp_index = segment.start
         core = SessionCore.from_checkpoint(start_cp.config_toml, session, start_cp.core_json)
         out_before = dict(start_cp.output_sequences)
     else:
@@ -521,11 +523,6 @@ def _replay_segment(
         out_before = {}
     t_start = time.perf_counter()
     first_tick = core.tick
-
-    def ours(m: RecordedMessage) -> bool:  # outputs before the start belong to an earlier segment
-        return m.sequence > out_before.get(m.topic, 0)
-
-    streams = _RecordingStreams(recording, ours if out_before else None)
     comparator = _Comparator(streams.next_output, result, keep_going, out_before)
     apply = _input_applier(core)
     physics_s = 0.0
@@ -565,14 +562,9 @@ def _replay_segment(
 
     stopped = False  # at a mismatch (keep_going False) or an out-of-order input
     reached_stop = False
-    cp_index = -1
-    started = segment.start is None
-    for m in streams.events():
+    for m in events:
         if m.topic == CHECKPOINT_TOPIC:
             cp_index += 1
-            if not started:
-                started = cp_index == segment.start
-                continue
             try:
                 cp = pb.Checkpoint.FromString(m.data)
             except Exception as exc:  # noqa: BLE001 - a bad record is reported, not crashed on
@@ -585,8 +577,6 @@ def _replay_segment(
                 reached_stop = True
                 break
             continue
-        if not started:
-            continue  # before the starting checkpoint: its state has these inputs in it
         prev = last_seq.get(m.topic, 0)
         if m.sequence != prev + 1:
             result.inputs_missing += max(0, m.sequence - prev - 1)
@@ -612,9 +602,7 @@ def _replay_segment(
         t0 = time.perf_counter()
         apply(rec)
         physics_s += time.perf_counter() - t0
-    if not started:
-        result.notes.append(f"checkpoint #{segment.start} not found in the recording")
-    elif not stopped and not reached_stop:
+    if not stopped and not reached_stop:
         # run on until every recorded output has a counterpart (the session ran
         # past its last input), but not forever
         comparator.drain_recorded()
@@ -639,39 +627,44 @@ def _replay_segment(
     result.sim_seconds = (result.ticks - result.first_tick) * core.cfg.dt
     result.physics_seconds = physics_s
     result.wall_seconds = time.perf_counter() - t_start
-    result.ok = started and result.first_mismatch is None and result.inputs_missing == 0 and result.inputs_out_of_order == 0
+    result.ok = result.first_mismatch is None and result.inputs_missing == 0 and result.inputs_out_of_order == 0
     return result
 
 
-def _plan_segments(infos: list[CheckpointInfo], first: int | None, jobs: int) -> list[_Segment]:
-    """Split the replay at up to ``jobs - 1`` checkpoints after ``first``, balancing the inputs and
-    outputs each segment re-does (their count tracks the work better than ticks do)."""
-    later = [c for c in infos if first is None or c.index > first]
-    if jobs <= 1 or not later:
+def _plan_segments(n_checkpoints: int, first: int | None, jobs: int) -> list[_Segment]:
+    """Cut the replay at up to ``jobs - 1`` of the ``n_checkpoints`` checkpoints after ``first``
+    (None: from the session start, where checkpoint #0 stands), evenly: the recorder takes them
+    at a fixed interval, so equal counts are equal stretches of simulated time."""
+    start = 0 if first is None else first
+    if jobs <= 1 or n_checkpoints - start < 2:
         return [_Segment(first, None)]
-    start_work = next((c.inputs_before + c.outputs_before for c in infos if c.index == first), 0)
-    last = later[-1]
-    # the part after the last checkpoint: assume as long as the mean gap between checkpoints
-    span = (last.inputs_before + last.outputs_before - start_work) * (1 + 1 / max(1, len(later)))
-    cuts: list[int] = []
-    for j in range(1, jobs):
-        target = start_work + span * j / jobs
-        best = min(later, key=lambda c: abs(c.inputs_before + c.outputs_before - target))
-        if best.index not in cuts:
-            cuts.append(best.index)
-    cuts.sort()
+    span = n_checkpoints - 1 - start + 0.5  # intervals between them, and half a one after the last
+    cuts = sorted({min(n_checkpoints - 1, max(start + 1, start + round(span * j / jobs))) for j in range(1, jobs)})
     bounds = [first, *cuts]
     return [_Segment(a, b) for a, b in zip(bounds, [*cuts, None])]
 
 
-_PROGRESS: Any = None  # per-segment ticks done, shared with forked workers (multiprocessing.Array)
+def _checkpoint_count(recording: Recording) -> int:
+    """How many checkpoints the recording holds: its final stats say so without reading the chunks;
+    a recording that was not closed (a crash) is counted by reading them."""
+    stats = recording.last_stats
+    if stats is not None and stats["final"] and not recording.issues:
+        entry = stats["topics"].get(CHECKPOINT_TOPIC)
+        return int(entry["recorded"]) if entry else 0
+    return len(checkpoints(recording))
 
 
-def _segment_worker(path: str, segment: _Segment, slot: int, keep_going: bool, max_extra_ticks: int) -> ReplayResult:
-    def report(tick: int) -> None:
-        _PROGRESS[slot] = tick
+def _segment_child(path: str, segment: _Segment, slot: int, keep_going: bool, max_extra_ticks: int, send: Any, done: Any) -> None:
+    """A forked worker: replay one segment, send its result (or the exception) back."""
+    def report(ticks: int) -> None:
+        done[slot] = ticks
 
-    return _replay_segment(path, segment, keep_going, report if _PROGRESS is not None else None, max_extra_ticks)
+    try:
+        send.send(_replay_segment(path, segment, keep_going, report, max_extra_ticks))
+    except BaseException as exc:  # noqa: BLE001 - the parent re-raises it
+        send.send(exc)
+    finally:
+        send.close()
 
 
 def _merge(plan: list[_Segment], parts: list[ReplayResult], into: ReplayResult) -> None:
@@ -724,17 +717,16 @@ def replay(
         return result
     _compare_builds(recording, result.notes)
     start_tick = _start_tick(recording)
-    infos = checkpoints(recording) if jobs > 1 or start_tick != 0 else []  # a pass over the file: only if needed
+    n_checkpoints = _checkpoint_count(recording) if jobs > 1 or start_tick != 0 else 0
     first: int | None = None
     if start_tick != 0:
-        if infos:
-            first = infos[0].index
-            result.notes.append(f"recording starts at tick {start_tick}: replayed from its first checkpoint (tick {infos[0].tick})")
+        if n_checkpoints:
+            first = 0
         else:
             result.notes.append(
                 f"recording starts at tick {start_tick}, not at the session start, and has no checkpoint: exact replay needs the whole session"
             )
-    plan = _plan_segments(infos, first, max(1, int(jobs)))
+    plan = _plan_segments(n_checkpoints, first, max(1, int(jobs)))
     if len(plan) == 1:
         done = [_replay_segment(path, plan[0], keep_going, (lambda t: progress(t, 0)) if progress else None, max_extra_ticks)]
         result.setup_seconds = time.perf_counter() - t_wall - done[0].wall_seconds
@@ -743,6 +735,8 @@ def replay(
         result.setup_seconds = time.perf_counter() - t_wall
         done = _run_parallel(str(path), plan, keep_going, max_extra_ticks, progress)
     _merge(plan, done, result)
+    if first is not None:
+        result.notes.append(f"recording starts at tick {start_tick}: replayed from its first checkpoint (tick {result.first_tick})")
     result.wall_seconds = time.perf_counter() - t_wall
     result.speed_x_real_time = result.sim_seconds / result.wall_seconds if result.wall_seconds > 0 else math.inf
     result.issues = [str(i) for i in recording.issues]
@@ -762,27 +756,40 @@ def replay(
 def _run_parallel(
     path: str, plan: list[_Segment], keep_going: bool, max_extra_ticks: int, progress: Callable[[int, int], None] | None
 ) -> list[ReplayResult]:
-    """The segments of ``plan`` in forked worker processes (they inherit the loaded compiled step)."""
+    """Segment 0 in this process, the others in forked children (which inherit the loaded
+    compiled step); results in plan order."""
     import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor, wait
 
-    global _PROGRESS
     try:
-        ctx = multiprocessing.get_context("fork")  # the workers inherit the loaded compiled step
+        ctx = multiprocessing.get_context("fork")
     except ValueError:  # no fork on this platform: one segment after the other
         return [_replay_segment(path, seg, keep_going, None, max_extra_ticks) for seg in plan]
-    _PROGRESS = ctx.Array("q", len(plan), lock=False)
-    try:
-        with ProcessPoolExecutor(max_workers=len(plan), mp_context=ctx) as pool:
-            futures = [pool.submit(_segment_worker, path, seg, i, keep_going, max_extra_ticks) for i, seg in enumerate(plan)]
-            pending = set(futures)
-            while pending:
-                _done, pending = wait(pending, timeout=0.2)
-                if progress is not None:
-                    progress(sum(_PROGRESS), 0)
-            return [f.result() for f in futures]
-    finally:
-        _PROGRESS = None
+    done = ctx.Array("q", len(plan), lock=False)  # ticks replayed per segment, for the progress bar
+    children = []
+    for slot, seg in enumerate(plan[1:], start=1):
+        recv, send = ctx.Pipe(duplex=False)
+        child = ctx.Process(target=_segment_child, args=(path, seg, slot, keep_going, max_extra_ticks, send, done), daemon=True)
+        child.start()
+        send.close()
+        children.append((child, recv))
+
+    def report(ticks: int) -> None:
+        done[0] = ticks
+        if progress is not None:
+            progress(sum(done), 0)
+
+    results = [_replay_segment(path, plan[0], keep_going, report, max_extra_ticks)]
+    for slot, (child, recv) in enumerate(children, start=1):
+        try:
+            answer = recv.recv()
+        except EOFError:
+            child.join()
+            raise RuntimeError(f"the replay worker for segment {slot} died (exit code {child.exitcode})") from None
+        child.join()
+        if isinstance(answer, BaseException):
+            raise answer
+        results.append(answer)
+    return results
 
 
 def _compare_builds(recording: Recording, notes: list[str]) -> None:

@@ -299,10 +299,10 @@ class SessionCore:
         self._error_pending: dict[tuple[str, int], pb.Error] = {}
         self._state_slot = 0  # index of the last SessionState in the 60 Hz schedule
         self._state_offsets = _state_offsets(len(self.slots))
-        self._next_state_memo: tuple[tuple, int] = ((), 0)  # (slot, dt, rate) -> the tick _next_state_tick found
         self._derive()
         # keys, built once
         self.handle_keys = {s.name: keys.handle_key(session, s.name) for s in self.slots}
+        self._proxy_frames = [f"proxy/{s.name}" for s in self.slots]  # WrenchOut.frame
         self._input_keys = {  # what _split_key makes of each trainee's input keys, looked up instead
             f"{keys.PREFIX}/{session}/{s.name}/{leaf}": (session, s.name, leaf)
             for s in self.slots for leaf in (keys.HANDLE, keys.MEASURED_WRENCH)
@@ -344,6 +344,7 @@ class SessionCore:
         """Recompute everything derived from ``cfg``/``params`` (after set_parameter)."""
         dt = self.cfg.dt
         p = self.params
+        self._next_state_memo = (-1, 0)  # (state slot, the tick _next_state_tick found for it)
         self._stale_ticks = max(1, round(p.stale_after_s / dt))
         self._release_ticks = max(1, round(p.release_timeout_s / dt))
         self._error_ticks = max(1, round(p.error_interval_s / dt))
@@ -881,7 +882,8 @@ class SessionCore:
         for tick, as stepping one tick at a time (``tests/test_session_batching.py``).
         """
         out: list[tuple[str, Message]] = []
-        self._flush_errors(out, force_due=False)
+        if self._errors:
+            self._flush_errors(out, force_due=False)
         remaining = int(n_ticks)
         while remaining > 0:
             self._update_status()
@@ -903,7 +905,7 @@ class SessionCore:
                 self._physics_refused(out, f"physics step {self.tick} failed ({exc})")
         self.tick += 1
         st = self.state
-        self._wrench_outputs(out, st.wrench, st.saturated, float(st.time))
+        self._wrench_outputs(out, st.wrench.tolist(), st.saturated.tolist(), float(st.time))
 
     def _physics_refused(self, out: list[tuple[str, Message]], what: str) -> None:
         """The physics refused to step (a bug or an impossible state): keep the last good state,
@@ -928,14 +930,16 @@ class SessionCore:
         first_periodic = every - 1 - tick0 % every  # the j with tick0 + j + 1 a multiple of every
         for j in (0, *range(first_periodic or every, k, every)):
             self.tick = tick0 + j + 1
-            self._wrench_outputs(out, wrenches[j], saturated[j], (phys0 + j + 1) * dt)
+            self._wrench_outputs(out, wrenches[j].tolist(), saturated[j].tolist(), (phys0 + j + 1) * dt)
         self.tick = tick0 + k
         return k
 
-    def _wrench_outputs(self, out: list[tuple[str, Message]], wrench: np.ndarray, saturated: np.ndarray, sim_time: float) -> None:
+    def _wrench_outputs(self, out: list[tuple[str, Message]], wrench: list, saturated: list, sim_time: float) -> None:
+        """The WrenchOuts due at the current tick, from that tick's wrenches and flags (per trainee, as lists)."""
         periodic = self.tick % self.params.wrench_every_ticks == 0
+        promptly = self.params.answer_promptly
         for s in self.slots:
-            if periodic or (self.params.answer_promptly and s.answer_pending):
+            if periodic or (promptly and s.answer_pending):
                 out.append((self.wrench_keys[s.name], self._wrench_out(s, wrench[s.index], saturated[s.index], sim_time)))
                 s.answer_pending = False
 
@@ -955,16 +959,16 @@ class SessionCore:
     def _next_state_tick(self) -> int:
         """The first tick after the current one whose schedule slot is past the last SessionState's
         (found from the rate, then checked with :meth:`_state_slot_at` itself: the same rounding)."""
-        key = (self._state_slot, self.cfg.dt, self.params.state_rate_hz)
-        if self._next_state_memo[0] == key and self._next_state_memo[1] > self.tick:
-            return self._next_state_memo[1]  # still the first such tick after now
+        memo_slot, memo_tick = self._next_state_memo
+        if memo_slot == self._state_slot and memo_tick > self.tick:
+            return memo_tick  # still the first such tick after now (_derive forgets it when the rate changes)
         slot = self._state_slot
         t = max(self.tick + 1, math.ceil((slot + 1) / (self.cfg.dt * self.params.state_rate_hz)))
         while t > self.tick + 1 and self._state_slot_at(t - 1) > slot:
             t -= 1
         while self._state_slot_at(t) <= slot:
             t += 1
-        self._next_state_memo = (key, t)
+        self._next_state_memo = (slot, t)
         return t
 
     def _quiet_ticks(self, limit: int) -> int:
@@ -990,8 +994,11 @@ class SessionCore:
     def _handle_commands(self) -> Any:  # physics.HandleCommands
         """Each slot's hold/extrapolation for the compiled path (rows rebuilt for the slots marked stale:
         a fresh pose, a status change, a re-grab or a reset)."""
-        n = len(self.slots)
         c = self._commands
+        if (not self._commands_stale and c is not None and self._kick is self._kick_source
+                and c.kick_until == self._kick_until and c.max_extrapolation_s == self.params.max_extrapolation_s):
+            return c  # nothing changed since the last stretch (the common case)
+        n = len(self.slots)
         if c is None or c.active.shape[0] != n:
             from cocarry.server.physics import HandleCommands
 
@@ -1031,16 +1038,16 @@ class SessionCore:
     # through the checked frames.* functions: a 2-trainee session builds ~700 of
     # these per simulated second, and the bytes are the same (tests/test_frames.py, tests/test_session_core.py).
     @staticmethod
-    def _saturation_mask(saturated: np.ndarray) -> int:
+    def _saturation_mask(saturated: list) -> int:
         """SATURATION_BITS of one trainee's six flags."""
         mask = 0
-        for bit, flag in zip(SATURATION_BITS, saturated.tolist()):
+        for bit, flag in zip(SATURATION_BITS, saturated):
             if flag:
                 mask |= bit
         return mask
 
-    def _wrench_out(self, s: _TraineeSlot, wrench: np.ndarray, saturated: np.ndarray, sim_time: float) -> pb.WrenchOut:
-        """The trainee's WrenchOut at the current tick, from its wrench and saturation flags then."""
+    def _wrench_out(self, s: _TraineeSlot, wrench: list, saturated: list, sim_time: float) -> pb.WrenchOut:
+        """The trainee's WrenchOut at the current tick, from its wrench [f, τ] and saturation flags then."""
         msg = pb.WrenchOut(
             schema_version=SCHEMA_VERSION,
             session=self.session,
@@ -1049,11 +1056,12 @@ class SessionCore:
             sim_time=sim_time,
             answers_seq=s.last_seq or 0,
             answers_client_time_ns=s.last_client_time_ns,
-            frame=f"proxy/{s.name}",
-            saturation=self._saturation_mask(saturated),
+            frame=self._proxy_frames[s.index],
+            saturation=self._saturation_mask(saturated) if any(saturated) else 0,
             status=s.status,
         )
-        frames.fill_wrench_unchecked(msg.wrench, wrench)
+        f, t = msg.wrench.force, msg.wrench.torque
+        f.x, f.y, f.z, t.x, t.y, t.z = wrench
         if s.role == "real":
             frames.fill_pose_unchecked(msg.proxy_command, self.state.proxy_T[s.index])
         return msg
@@ -1091,7 +1099,7 @@ class SessionCore:
                 trainee=s.name,
                 role=ROLE_OF_CONFIG[s.role],
                 status=s.status,
-                saturation=sum(bit for bit, flag in zip(SATURATION_BITS, flags) if flag),
+                saturation=self._saturation_mask(flags),
                 last_seq=s.last_seq or 0,
             )
             frames.fill_pose_flat_unchecked(trainee.proxy, values, at["proxy_T"] + 16 * i)

@@ -111,3 +111,17 @@ def test_without_checkpoints_a_late_start_is_not_called_exact(recording: Path, t
     result = replay(tail)
     assert not result.ok
     assert any("no checkpoint" in note for note in result.notes)
+
+
+def test_reading_from_a_checkpoint_passes_over_what_comes_before(recording: Path) -> None:
+    """Recording.messages(start_at=(topic, n)) is the full read from the n-th message on that topic,
+    across chunk boundaries; past the last one it is empty."""
+    everything = list(Recording(recording).messages())
+    marks = [i for i, m in enumerate(everything) if m.topic == CHECKPOINT_TOPIC]
+    assert len(marks) == 7
+    for n in (0, 3, 6):
+        tail = list(Recording(recording).messages(start_at=(CHECKPOINT_TOPIC, n)))
+        assert tail == everything[marks[n]:]
+    filtered = list(Recording(recording).messages(prefixes=["/out/", CHECKPOINT_TOPIC], start_at=(CHECKPOINT_TOPIC, 2)))
+    assert filtered == [m for m in everything[marks[2]:] if m.topic.startswith("/out/") or m.topic == CHECKPOINT_TOPIC]
+    assert list(Recording(recording).messages(start_at=(CHECKPOINT_TOPIC, 7))) == []
