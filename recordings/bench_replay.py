@@ -10,6 +10,8 @@ RecorderThread), then replays it and prints:
   including ``replay.setup_seconds`` before the first tick (config, build check, core);
 * ``replay.physics_fraction``: share of the replay spent inside SessionCore
   (the rest is reading, decoding and comparing);
+* ``replay_parallel``: the same replay cut at the recording's checkpoints into ``--jobs``
+  segments (default: one per CPU) replayed side by side, with its speed-up over one process;
 * ``replay_costs_us``: the non-physics work per message, each part timed alone
   (:func:`measure_replay_costs`);
 * ``record.write_us_per_message`` / ``record.flush_ms_max``: recorder cost as
