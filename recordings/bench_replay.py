@@ -247,10 +247,11 @@ def measure_replay_costs(path: str | Path, repeats: int = 3) -> dict[str, float]
 def configure_replay_parser(p: argparse.ArgumentParser) -> None:
     """Arguments of ``cocarry bench replay``."""
     p.add_argument("--file", type=Path, help="replay this recording instead of synthesizing one")
-    p.add_argument("--seconds", type=float, default=5.0, help="length of the synthesized session (s)")
+    p.add_argument("--seconds", type=float, default=30.0, help="length of the synthesized session (s)")
     p.add_argument("--trainees", type=int, default=2, help="trainees in the synthesized session")
     p.add_argument("--keep", type=Path, help="keep the synthesized recording at this path")
     p.add_argument("--jobs", type=int, default=0, help="processes for the parallel replay (default: one per CPU)")
+    p.add_argument("--repeats", type=int, default=3, help="replays of each kind; the fastest is reported")
     try:
         p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     except argparse.ArgumentError:
@@ -289,8 +290,9 @@ def run_replay_bench(args: argparse.Namespace) -> dict[str, Any]:
             from cocarry.server.physics import warm_up
 
             warm_up()  # compile the physics first, as set-up does (synthesizing did it above): replay is timed, not numba
-        print(f"replaying {path} ...", file=sys.stderr)
-        result = replay(path, jobs=1)
+        print(f"replaying {path} (best of {max(1, getattr(args, 'repeats', 3))}) ...", file=sys.stderr)
+        repeats = max(1, getattr(args, "repeats", 3))
+        result = min((replay(path, jobs=1) for _ in range(repeats)), key=lambda r: r.wall_seconds)
         out["replay"] = {
             "file": str(path),
             "ok": result.ok,
@@ -311,8 +313,8 @@ def run_replay_bench(args: argparse.Namespace) -> dict[str, Any]:
             "goal_x_real_time": 100.0,
         }
         jobs = args.jobs if getattr(args, "jobs", 0) > 0 else (os.cpu_count() or 1)
-        print(f"replaying it again in {jobs} processes ...", file=sys.stderr)
-        parallel = replay(path, jobs=jobs)
+        print(f"replaying it in {jobs} processes ...", file=sys.stderr)
+        parallel = min((replay(path, jobs=jobs) for _ in range(repeats)), key=lambda r: r.wall_seconds)
         out["replay_parallel"] = {
             "ok": parallel.ok and parallel.outputs_compared == result.outputs_compared,
             "jobs": jobs,

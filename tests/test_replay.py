@@ -212,3 +212,5 @@ def test_bench_replay_reports_figures(recording: Path) -> None:
     assert 0 < out["replay"]["setup_seconds"] < out["replay"]["wall_seconds"]
     assert set(out["replay_costs_us"]) == {"read", "compare", "submit", "session_state"}
     assert all(us > 0 for us in out["replay_costs_us"].values())
+    parallel = out["replay_parallel"]  # 0.6 s holds one checkpoint (at tick 0): nothing to cut at
+    assert parallel["ok"] is True and parallel["segments"] == 1 and parallel["speed_x_real_time"] > 0

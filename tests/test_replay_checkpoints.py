@@ -125,3 +125,15 @@ def test_reading_from_a_checkpoint_passes_over_what_comes_before(recording: Path
     filtered = list(Recording(recording).messages(prefixes=["/out/", CHECKPOINT_TOPIC], start_at=(CHECKPOINT_TOPIC, 2)))
     assert filtered == [m for m in everything[marks[2]:] if m.topic.startswith("/out/") or m.topic == CHECKPOINT_TOPIC]
     assert list(Recording(recording).messages(start_at=(CHECKPOINT_TOPIC, 7))) == []
+
+
+def test_bench_replay_prints_the_parallel_figure(capsys: pytest.CaptureFixture[str]) -> None:
+    from cocarry.server.cli import main as cocarry_main
+
+    assert cocarry_main(["bench", "replay", "--seconds", "2.5", "--jobs", "2", "--repeats", "1", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)  # one JSON object on stdout
+    one, two = doc["replay"], doc["replay_parallel"]
+    assert one["ok"] and one["checkpoints_verified"] == 3  # ticks 0, 1000, 2000
+    assert two["ok"] and two["jobs"] == 2 and two["segments"] == 2
+    assert two["speed_x_real_time"] > 0 and two["speedup_over_one_process"] > 0
+    assert two["goal_x_real_time"] == one["goal_x_real_time"] == 100.0
