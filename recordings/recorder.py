@@ -9,7 +9,9 @@ Layout of a recording (one MCAP file, or several "parts" when rotating):
   pb.WrenchOut, ``/out/<session>/state`` pb.SessionState,
   ``/out/<session>/error`` pb.Error, and for Foxglove ``/tf``
   (foxglove.FrameTransforms) and ``/scene`` (foxglove.SceneUpdate) derived from
-  each SessionState. The MCAP ``sequence`` of a message is its per-topic
+  each SessionState; ``/checkpoint`` pb.Checkpoint, the whole session core (at
+  the recording's start and every ``checkpoint_interval_s``; replay reproduces
+  each and can start from one). The MCAP ``sequence`` of a message is its per-topic
   publication count (1-based) stamped by the producer, so gaps = drops.
 * metadata records: ``cocarry.session`` (session, part, schema version, start
   time), ``cocarry.config`` (the session config TOML), ``cocarry.build`` (build
