@@ -154,6 +154,7 @@ class ReplayResult:
     checkpoints_verified: int = 0  # recorded core states reproduced exactly
     first_tick: int = 0  # where the replay started (a checkpoint's tick, or 0)
     segments: list[dict[str, Any]] = field(default_factory=list)  # one per process with jobs > 1
+    start_failed: bool = False  # the segment's starting checkpoint could not be restored
     inputs_out_of_order: int = 0
     mismatches: int = 0
     first_mismatch: Mismatch | None = None
@@ -427,6 +428,24 @@ class _Comparator:
         return self.keep_going
 
 
+def _inputs_absent(recording: Recording) -> int:
+    """Inputs the recorder counted as published but the file does not hold (its final stats)."""
+    stats = recording.last_stats
+    if stats is None or not stats["final"]:
+        return 0
+    return sum(max(0, int(v.get("published", 0)) - int(v.get("recorded", 0)))
+               for t, v in stats["topics"].items() if t.startswith(INPUT_PREFIX))  # fmt: skip
+
+
+def _first_part(recording: Recording) -> int:
+    """The part number of the first file read (1 unless the recording's earlier parts are missing)."""
+    found = recording.metadata_named("cocarry.session")
+    try:
+        return int(found[0].get("part", "1")) if found else 1
+    except ValueError:
+        return 1
+
+
 def _start_tick(recording: Recording) -> int:
     try:
         return int(recording.user_metadata.get("start_tick", "0"))
@@ -514,9 +533,14 @@ def _replay_segment(
         if m is None or m.topic != CHECKPOINT_TOPIC:
             result.notes.append(f"checkpoint #{segment.start} not found in the recording")
             return result
-        start_cp = pb.Checkpoint.FromString(m.data)
+        try:
+            start_cp = pb.Checkpoint.FromString(m.data)
+            core = SessionCore.from_checkpoint(start_cp.config_toml, session, start_cp.core_json)
+        except Exception as exc:  # noqa: BLE001 - an unusable checkpoint is reported, never crashed on
+            result.notes.append(f"checkpoint #{segment.start} cannot be replayed from ({type(exc).__name__}: {exc})")
+            result.start_failed = True
+            return result
         cp_index = segment.start
-        core = SessionCore.from_checkpoint(start_cp.config_toml, session, start_cp.core_json)
         out_before = dict(start_cp.output_sequences)
     else:
         core = make_core(recording.config_toml, session)
@@ -543,11 +567,26 @@ def _replay_segment(
         return True
 
     def check(cp: pb.Checkpoint, index: int) -> bool:
-        """The core at a recorded checkpoint: same state, same outputs so far."""
-        if not run_to(cp.tick):
-            return False
-        result.checkpoints_verified += 1
-        produced, recorded = comparator.produced(), dict(cp.output_sequences)
+        """The core at a recorded checkpoint: same state, same outputs and inputs so far."""
+        recorded = dict(cp.output_sequences)
+        if cp.tick < core.tick:
+            return comparator._mismatch(Mismatch(int(cp.tick), CHECKPOINT_TOPIC, index + 1, "tick", str(cp.tick), str(core.tick),
+                                                 f"checkpoint #{index} is for a tick the replay has passed"))  # fmt: skip
+        while core.tick < cp.tick:  # in steps, so a checkpoint with a wrong tick is found out, not run to
+            if not run_to(min(int(cp.tick), core.tick + 250)):
+                return False
+            produced = comparator.produced()
+            if any(n > recorded.get(t, 0) for t, n in produced.items()):
+                return comparator._mismatch(Mismatch(core.tick, CHECKPOINT_TOPIC, index + 1, "tick", str(cp.tick), "-",
+                                                     f"the replay produced more outputs than were published before checkpoint #{index} "
+                                                     f"before reaching its tick"))  # fmt: skip
+        for topic, count in cp.input_sequences.items():  # inputs dropped right before it leave no gap after it
+            if last_seq.get(topic, 0) < count:
+                result.inputs_missing += count - last_seq.get(topic, 0)
+                result.notes.append(f"{topic}: inputs {last_seq.get(topic, 0) + 1}..{count} missing from the recording "
+                                    f"(dropped): exact replay impossible")  # fmt: skip
+                last_seq[topic] = count
+        produced = comparator.produced()
         if any(produced.get(t, 0) != recorded.get(t, 0) for t in set(produced) | set(recorded)):
             counts = ", ".join(f"{t} {recorded.get(t, 0)}/{produced.get(t, 0)}" for t in sorted(set(produced) | set(recorded))
                                if produced.get(t, 0) != recorded.get(t, 0))  # fmt: skip
@@ -558,6 +597,7 @@ def _replay_segment(
             where = _first_difference_json(cp.core_json, replayed) if replayed != cp.core_json else "config_toml"
             return comparator._mismatch(Mismatch(int(cp.tick), CHECKPOINT_TOPIC, index + 1, where, "(recorded state)", "(replayed state)",
                                                  f"core state differs at checkpoint #{index}"))  # fmt: skip
+        result.checkpoints_verified += 1
         return True
 
     stopped = False  # at a mismatch (keep_going False) or an out-of-order input
@@ -569,12 +609,19 @@ def _replay_segment(
                 cp = pb.Checkpoint.FromString(m.data)
             except Exception as exc:  # noqa: BLE001 - a bad record is reported, not crashed on
                 result.notes.append(f"checkpoint #{cp_index} does not parse ({exc}); not verified")
+                if cp_index == segment.stop:  # the next segment cannot start from it either: it says so
+                    reached_stop = True
+                    break
                 continue
             if not check(cp, cp_index):
                 stopped = True
                 break
             if cp_index == segment.stop:
                 reached_stop = True
+                # outputs read ahead past the checkpoint are the next segment's: not counted here
+                stop_counts = dict(cp.output_sequences)
+                result.outputs_recorded -= sum(1 for q in comparator.pending_queues() for o in q
+                                               if o.sequence > stop_counts.get(o.topic, 0))  # fmt: skip
                 break
             continue
         prev = last_seq.get(m.topic, 0)
@@ -700,7 +747,10 @@ def replay(
     mid-session replays from its first checkpoint. With ``jobs`` > 1 the replay
     is cut at checkpoints into segments replayed side by side in forked
     processes; each segment ends by reproducing the checkpoint the next starts
-    from, so the verdict is that of one straight replay.
+    from, so the verdict is that of one straight replay (and, stopping at the first
+    divergence, its counts; with ``keep_going`` a divergence does not carry across
+    a cut, each segment starting from the recorded state, so later mismatches may
+    count fewer). A checkpoint that cannot be restored makes it one pass again.
 
     ``progress(ticks_done, ticks_hint)`` is called now and then. After the
     last input the core runs on until every recorded output was matched (at
@@ -717,15 +767,17 @@ def replay(
         return result
     _compare_builds(recording, result.notes)
     start_tick = _start_tick(recording)
-    n_checkpoints = _checkpoint_count(recording) if jobs > 1 or start_tick != 0 else 0
+    first_part = _first_part(recording)
+    late = start_tick != 0 or first_part > 1  # begun mid-session, or the earlier parts are missing
+    n_checkpoints = _checkpoint_count(recording) if jobs > 1 or late else 0
     first: int | None = None
-    if start_tick != 0:
+    if late:
+        where = f"starts at tick {start_tick}" if first_part == 1 else f"begins with part {first_part} (earlier parts missing)"
         if n_checkpoints:
             first = 0
+            result.notes.append(f"recording {where}: replayed from its first checkpoint")
         else:
-            result.notes.append(
-                f"recording starts at tick {start_tick}, not at the session start, and has no checkpoint: exact replay needs the whole session"
-            )
+            result.notes.append(f"recording {where}, not at the session start, and has no checkpoint: exact replay needs the whole session")
     plan = _plan_segments(n_checkpoints, first, max(1, int(jobs)))
     if len(plan) == 1:
         done = [_replay_segment(path, plan[0], keep_going, (lambda t: progress(t, 0)) if progress else None, max_extra_ticks)]
@@ -734,9 +786,20 @@ def replay(
         make_core(config_toml, session)  # load the compiled step once, before the fork, for every worker
         result.setup_seconds = time.perf_counter() - t_wall
         done = _run_parallel(str(path), plan, keep_going, max_extra_ticks, progress)
+        if any(r.start_failed for r in done[1:]):  # a cut at a checkpoint that cannot be restored: no cut
+            result.notes.extend(n for r in done[1:] if r.start_failed for n in r.notes)
+            result.notes.append("replayed again in one pass, without cuts")
+            plan = [_Segment(first, None)]
+            done = [_replay_segment(path, plan[0], keep_going, (lambda t: progress(t, 0)) if progress else None, max_extra_ticks)]
+        if not keep_going:  # a straight pass stops at the first divergence: so do the counts
+            stop = next((i for i, r in enumerate(done) if r.first_mismatch is not None or r.inputs_out_of_order), None)
+            if stop is not None:
+                plan, done = plan[: stop + 1], done[: stop + 1]
     _merge(plan, done, result)
-    if first is not None:
-        result.notes.append(f"recording starts at tick {start_tick}: replayed from its first checkpoint (tick {result.first_tick})")
+    absent = _inputs_absent(recording)
+    if absent > result.inputs_missing:  # e.g. dropped right before a divergence the replay stopped at
+        result.notes.append(f"the recording's stats count {absent} published inputs that are not in the file: exact replay impossible")
+        result.inputs_missing = absent
     result.wall_seconds = time.perf_counter() - t_wall
     result.speed_x_real_time = result.sim_seconds / result.wall_seconds if result.wall_seconds > 0 else math.inf
     result.issues = [str(i) for i in recording.issues]
@@ -748,7 +811,7 @@ def replay(
         all(r.ok for r in done)
         and result.first_mismatch is None
         and result.outputs_compared > 0
-        and (start_tick == 0 or first is not None)
+        and (not late or first is not None)
     )
     return result
 
@@ -783,11 +846,13 @@ def _run_parallel(
         try:
             answer = recv.recv()
         except EOFError:
-            child.join()
-            raise RuntimeError(f"the replay worker for segment {slot} died (exit code {child.exitcode})") from None
+            answer = f"the replay worker for segment {slot} died (exit code {child.exitcode})"
         child.join()
-        if isinstance(answer, BaseException):
-            raise answer
+        if not isinstance(answer, ReplayResult):  # reported, like any other reason a replay is not exact
+            failed = ReplayResult(ok=False, file=path)
+            failed.notes.append(answer if isinstance(answer, str) else
+                                f"the replay worker for segment {slot} failed: {type(answer).__name__}: {answer}")  # fmt: skip
+            answer = failed
         results.append(answer)
     return results
 

@@ -90,7 +90,8 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(result.to_dict(), sort_keys=True))
     out = sys.stderr if args.json else sys.stdout
-    verdict = "IDENTICAL" if result.ok else "DIVERGED" if result.first_mismatch else "NOT EXACT"
+    exact_possible = not (result.inputs_missing or result.inputs_out_of_order)
+    verdict = "IDENTICAL" if result.ok else "DIVERGED" if result.first_mismatch and exact_possible else "NOT EXACT"
     print(
         f"{verdict}: {result.outputs_compared} outputs compared over {result.ticks} ticks "
         f"({result.sim_seconds:.3f} s simulated in {result.wall_seconds:.3f} s, {result.speed_x_real_time:.1f}x real time; "

@@ -137,3 +137,134 @@ def test_bench_replay_prints_the_parallel_figure(capsys: pytest.CaptureFixture[s
     assert two["ok"] and two["jobs"] == 2 and two["segments"] == 2
     assert two["speed_x_real_time"] > 0 and two["speedup_over_one_process"] > 0
     assert two["goal_x_real_time"] == one["goal_x_real_time"] == 100.0
+
+
+# ---- bad checkpoints, dropped messages at a cut, dead workers, rotated parts (from a review) ----
+def _edit_checkpoint(index: int, change):  # noqa: ANN001, ANN202
+    def edit(m: RecordedMessage) -> bytes:
+        return change(m.data) if m.topic == CHECKPOINT_TOPIC and m.sequence == index + 1 else m.data
+
+    return edit
+
+
+def _garble(_data: bytes) -> bytes:
+    return b"\xff\xff\xff\xff garbage"
+
+
+def test_an_unparsable_checkpoint_is_noted_and_a_cut_there_falls_back_to_one_pass(recording: Path, tmp_path: Path) -> None:
+    bad = tmp_path / "garbled.mcap"
+    rewrite(recording, bad, _edit_checkpoint(3, _garble))  # #3 is where jobs=2 cuts
+    one, two = replay(bad), replay(bad, jobs=2)
+    assert one.ok and any("does not parse" in n for n in one.notes), one.notes
+    assert two.ok and any("replayed again in one pass" in n for n in two.notes), two.notes
+    assert (two.inputs, two.outputs_compared, two.checkpoints_verified) == (one.inputs, one.outputs_compared, 6)
+    from cocarry.recordings.replay import _replay_segment, _Segment
+
+    first = _replay_segment(bad, _Segment(None, 3), False, None, 2000)
+    assert first.ticks <= 1500  # stopped at #3, unreadable or not: not run on to the end
+
+
+def test_a_checkpoint_that_does_not_restore_is_a_divergence_not_a_crash(recording: Path, tmp_path: Path) -> None:
+    def truncate_json(data: bytes) -> bytes:
+        cp = pb.Checkpoint.FromString(data)
+        cp.core_json = cp.core_json[:-5]
+        return cp.SerializeToString()
+
+    bad = tmp_path / "bad-json.mcap"
+    rewrite(recording, bad, _edit_checkpoint(3, truncate_json))
+    for jobs in (1, 2):
+        result = replay(bad, jobs=jobs)
+        assert not result.ok and result.first_mismatch.topic == CHECKPOINT_TOPIC, result.to_dict()
+
+
+def test_a_checkpoint_with_a_wrong_tick_is_found_out_not_run_to(recording: Path, tmp_path: Path) -> None:
+    def far(data: bytes) -> bytes:
+        cp = pb.Checkpoint.FromString(data)
+        cp.tick = 10**12
+        return cp.SerializeToString()
+
+    bad = tmp_path / "far-tick.mcap"
+    rewrite(recording, bad, _edit_checkpoint(6, far))  # the last one
+    result = replay(bad)
+    assert not result.ok and result.first_mismatch.topic == CHECKPOINT_TOPIC and result.ticks < 4000
+    assert "more outputs than were published" in result.first_mismatch.reason
+
+
+def test_a_differing_checkpoint_is_not_counted_as_reproduced(recording: Path, tmp_path: Path) -> None:
+    def nudge(data: bytes) -> bytes:
+        cp = pb.Checkpoint.FromString(data)
+        state = json.loads(cp.core_json)
+        state["slots"][1]["tokens"] += 1e-9
+        cp.core_json = json.dumps(state, separators=(",", ":"))
+        return cp.SerializeToString()
+
+    bad = tmp_path / "nudged.mcap"
+    rewrite(recording, bad, _edit_checkpoint(2, nudge))
+    assert replay(bad).checkpoints_verified == 2  # #0 and #1
+    assert replay(bad, keep_going=True).checkpoints_verified == 6  # all but #2
+
+
+def _last_before_checkpoint(recording: Path, prefix: str, index: int) -> tuple[str, int]:
+    last, seen = None, -1
+    for m in Recording(recording).messages():
+        if m.topic == CHECKPOINT_TOPIC:
+            seen += 1
+            if seen == index:
+                return last
+        elif m.topic.startswith(prefix):
+            last = (m.topic, m.sequence)
+    raise AssertionError("no such checkpoint")
+
+
+@pytest.mark.parametrize("prefix", ["/out/", "/in/"])
+def test_a_message_dropped_right_before_the_cut_counts_the_same_in_parallel(recording: Path, tmp_path: Path, prefix: str) -> None:
+    gone = _last_before_checkpoint(recording, prefix, 3)
+    bad = tmp_path / "dropped.mcap"
+    rewrite(recording, bad, lambda m: None if (m.topic, m.sequence) == gone else m.data)
+    one, two = replay(bad), replay(bad, jobs=2)
+    fields = ("ok", "inputs", "inputs_missing", "outputs_recorded", "outputs_compared", "outputs_skipped_dropped",
+              "checkpoints_verified", "mismatches")  # fmt: skip
+    assert {f: getattr(one, f) for f in fields} == {f: getattr(two, f) for f in fields}
+    if prefix == "/in/":  # a dropped input makes exact replay impossible, and says which
+        assert one.inputs_missing == 1 and not one.ok
+
+
+def test_a_dead_worker_is_reported_not_raised(recording: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import os
+
+    import cocarry.recordings.replay as rp
+
+    real = rp._replay_segment
+
+    def dying(path, segment, *args, **kwargs):  # noqa: ANN001, ANN202
+        if segment.start is not None:  # in the forked child: as if the OOM killer took it
+            os._exit(9)
+        return real(path, segment, *args, **kwargs)
+
+    monkeypatch.setattr(rp, "_replay_segment", dying)
+    result = rp.replay(recording, jobs=2)
+    assert not result.ok and any("died" in n for n in result.notes)
+
+
+def _rotated(recording: Path, tmp_path: Path) -> list[Path]:
+    src = Recording(recording)
+    with SessionRecorder(tmp_path / "rot.mcap", src.session, src.config_toml, metadata=src.user_metadata, foxglove=False,
+                         rotate_bytes=150_000) as out:  # fmt: skip
+        for m in src.messages():
+            out.write_serialized(m.topic, type(m.decode()), m.data, m.log_time_ns, m.publish_time_ns, m.sequence)
+    assert len(out.paths) >= 3
+    return out.paths
+
+
+def test_a_rotated_recording_replays_whole_and_a_later_part_alone(recording: Path, tmp_path: Path) -> None:
+    parts = _rotated(recording, tmp_path)
+    one = replay(parts[0])
+    assert one.ok, one.to_dict()
+    for jobs in (2, 3):
+        many = replay(parts[0], jobs=jobs)
+        assert many.ok and (many.inputs, many.outputs_compared, many.checkpoints_verified) == (
+            one.inputs, one.outputs_compared, one.checkpoints_verified)  # fmt: skip
+    parts[0].unlink()  # only the later parts kept
+    alone = replay(parts[1])
+    assert alone.ok and alone.first_tick > 0, alone.to_dict()
+    assert any("earlier parts missing" in n for n in alone.notes)
