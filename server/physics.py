@@ -281,17 +281,19 @@ class SessionModel:
         T_E_home = self.kin.forward(np.zeros(6))
         self.T_bs = np.array([T_blc0 @ T @ TransInv(T_E_home) for T in self.T_lcp])
         self.T_sb = np.array([TransInv(T) for T in self.T_bs])
+        self._flat_layout: list[tuple[str, int, int, tuple[int, ...]]] = []  # (field, start, stop, shape)
+        start = 0
+        for name, shape in kernels.STATE_FIELDS:
+            shape = tuple(self.n if d == -1 else d for d in shape)
+            stop = start + int(np.prod(shape))
+            self._flat_layout.append((name, start, stop, shape))
+            start = stop
+        self.flat_offsets = {name: start for name, start, _, _ in self._flat_layout}
+        """Where each field starts in a flat state (:meth:`flatten`)."""
+        self._last_flat: tuple[PhysicsState | None, np.ndarray | None] = (None, None)
         if self.fused:
             self._fused_constants = self._pack_fused_constants()
-            self._flat_layout: list[tuple[str, int, int, tuple[int, ...]]] = []  # (field, start, stop, shape)
-            start = 0
-            for name, shape in kernels.STATE_FIELDS:
-                shape = tuple(self.n if d == -1 else d for d in shape)
-                stop = start + int(np.prod(shape))
-                self._flat_layout.append((name, start, stop, shape))
-                start = stop
             self._handle_field = [f[0] for f in self._flat_layout].index("handle_T")
-            self._last_flat: tuple[PhysicsState | None, np.ndarray | None] = (None, None)
         global _fused_warm
         if self.fused and not _fused_warm:
             # numba compiles per call signature: one throw-away step here, so a server's first

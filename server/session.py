@@ -71,7 +71,6 @@ from google.protobuf.message import Message
 from cocarry.protocol import codec, frames, keys
 from cocarry.protocol import cocarry_pb2 as pb
 from cocarry.server.config import SessionConfig
-from cocarry.server.kernels import STATE_FIELDS
 from cocarry.server.spatial import RotationVectorBetween
 
 ROLE_OF_CONFIG = {"vr": pb.ROLE_VR_HANDLE, "real": pb.ROLE_REAL_ROBOT}
@@ -203,15 +202,6 @@ def _rejection_name(code: int) -> str:
     return pb.ErrorCode.Name(code)
 
 
-def _state_offsets(n: int) -> dict[str, int]:
-    """Where each PhysicsState field starts in the flat state of ``n`` trainees (:data:`STATE_FIELDS` order)."""
-    offsets, start = {}, 0
-    for name, shape in STATE_FIELDS:
-        offsets[name] = start
-        start += math.prod(n if d == -1 else d for d in shape)
-    return offsets
-
-
 @dataclass
 class _TraineeSlot:
     """Mutable per-trainee bookkeeping of a SessionCore (internal)."""
@@ -298,7 +288,6 @@ class SessionCore:
         self._error_last_tick: dict[tuple[str, int], int] = {}
         self._error_pending: dict[tuple[str, int], pb.Error] = {}
         self._state_slot = 0  # index of the last SessionState in the 60 Hz schedule
-        self._state_offsets = _state_offsets(len(self.slots))
         self._derive()
         # keys, built once
         self.handle_keys = {s.name: keys.handle_key(session, s.name) for s in self.slots}
@@ -776,7 +765,8 @@ class SessionCore:
             "errors": [e.SerializeToString().hex() for e in self._errors],
             "error_last_tick": [[n, c, t] for (n, c), t in self._error_last_tick.items()],
             "error_pending": [[n, c, e.SerializeToString().hex()] for (n, c), e in self._error_pending.items()],
-            "robot_bases": self.model.T_bs.tolist(),
+            "robot_bases": self.model.T_bs.tolist(),  # and their inverses, as computed at the session start
+            "robot_bases_inverse": self.model.T_sb.tolist(),
             "physics": {k: v.tolist() for k, v in self.state.to_arrays().items()},
             "slots": slots,
         }
@@ -796,9 +786,9 @@ class SessionCore:
 
         core = cls.from_toml(config_toml, session)
         data = json.loads(core_json)
-        T_bs = np.array(data["robot_bases"], dtype=float)
-        if not np.array_equal(T_bs, core.model.T_bs):  # bases are kept from the session start
-            core.model.T_bs, core.model.T_sb = T_bs, np.array([np.linalg.inv(T) for T in T_bs])
+        T_bs, T_sb = np.array(data["robot_bases"], dtype=float), np.array(data["robot_bases_inverse"], dtype=float)
+        if not (np.array_equal(T_bs, core.model.T_bs) and np.array_equal(T_sb, core.model.T_sb)):
+            core.model.T_bs, core.model.T_sb = T_bs, T_sb  # bases are kept from the session start
             core.model = core.model.with_config(core.cfg)
         core.tick = int(data["tick"])
         core.paused = bool(data["paused"])
@@ -1068,15 +1058,13 @@ class SessionCore:
 
     def session_state(self) -> pb.SessionState:
         """The SessionState of the current tick (server_time_ns 0)."""
-        # from one list of Python floats of the whole state (the fields at _state_offsets):
+        # from one list of Python floats of the whole flat state (the fields at model.flat_offsets):
         # a 2-trainee session sends 60 of these a second, and per-array conversions cost more
         if self.model.fused:
             values, sim_time = self._flat.tolist(), self._physics_tick * self.model.dt
         else:
-            st = self.state
-            values = np.concatenate([np.ravel(getattr(st, name)) for name, _ in STATE_FIELDS]).astype(float).tolist()
-            sim_time = float(st.time)
-        at = self._state_offsets
+            values, sim_time = self.model.flatten(self.state).tolist(), float(self.state.time)
+        at = self.model.flat_offsets
         msg = pb.SessionState(
             schema_version=SCHEMA_VERSION,
             session=self.session,
