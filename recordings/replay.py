@@ -796,7 +796,7 @@ def replay(
             if stop is not None:
                 plan, done = plan[: stop + 1], done[: stop + 1]
     _merge(plan, done, result)
-    absent = _inputs_absent(recording)
+    absent = _inputs_absent(recording) if first is None else 0  # (a late start's file lacks the earlier ones by design)
     if absent > result.inputs_missing:  # e.g. dropped right before a divergence the replay stopped at
         result.notes.append(f"the recording's stats count {absent} published inputs that are not in the file: exact replay impossible")
         result.inputs_missing = absent
@@ -810,6 +810,7 @@ def replay(
     result.ok = (
         all(r.ok for r in done)
         and result.first_mismatch is None
+        and result.inputs_missing == 0
         and result.outputs_compared > 0
         and (not late or first is not None)
     )

@@ -268,3 +268,22 @@ def test_a_rotated_recording_replays_whole_and_a_later_part_alone(recording: Pat
     alone = replay(parts[1])
     assert alone.ok and alone.first_tick > 0, alone.to_dict()
     assert any("earlier parts missing" in n for n in alone.notes)
+
+
+def test_inputs_the_stats_count_but_the_file_lacks_make_replay_not_exact(recording: Path, tmp_path: Path) -> None:
+    """The last input removed, and the checkpoints after it (nothing later shows the gap): the
+    recorder's final stats still count it."""
+    src = Recording(recording)
+    last = max((m.sequence for m in src.messages(topics=["/in/handle"])))
+    stats = dict(src.last_stats["topics"]["/in/handle"])
+    bad = tmp_path / "last-input-gone.mcap"
+    with SessionRecorder(bad, src.session, src.config_toml, metadata=src.user_metadata, foxglove=False) as out:
+        out.set_source_counts(lambda: ({"/in/handle": stats["published"]}, {}))  # the producer's count
+        gone = False
+        for m in src.messages():
+            gone = gone or (m.topic == "/in/handle" and m.sequence == last)
+            if not (gone and (m.topic == CHECKPOINT_TOPIC or m.topic == "/in/handle")):
+                out.write_serialized(m.topic, type(m.decode()), m.data, m.log_time_ns, m.publish_time_ns, m.sequence)
+    result = replay(bad)
+    assert not result.ok and result.inputs_missing == 1
+    assert any("not in the file" in n for n in result.notes)
