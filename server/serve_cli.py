@@ -67,6 +67,10 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     rec = parser.add_mutually_exclusive_group()
     rec.add_argument("--record", type=Path, metavar="DIR", default=DEFAULT_RECORD_DIR, help=f"record every session to DIR (default {DEFAULT_RECORD_DIR})")
     rec.add_argument("--no-record", action="store_true", help="do not record (start_recording commands still can)")
+    parser.add_argument(
+        "--checkpoint-interval", type=float, default=1.0, metavar="S",
+        help="a recording gets a checkpoint of the session state every S seconds, for replay from there (default 1)",
+    )  # fmt: skip
     parser.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until Ctrl-C / SIGTERM)")
     parser.add_argument("--server-id", default=None, help="id in the @servers liveliness token (default <host>-<pid>)")
     parser.add_argument("--batch-ms", type=float, default=4.0, help="pacing period of the physics thread (default 4 ms)")
@@ -88,6 +92,7 @@ def build_server_config(args: argparse.Namespace) -> ServerConfig:
         mode=args.mode,
         server_id=args.server_id or default_server_id(),
         record_dir=None if args.no_record else args.record,
+        checkpoint_interval_s=args.checkpoint_interval,
         batch_ms=args.batch_ms,
         report_unknown_sessions=not args.no_unknown_session_reports,
         echo=args.echo,

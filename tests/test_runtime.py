@@ -332,6 +332,18 @@ def test_serve_refuses_a_bad_session_config(tmp_path):
     assert out.returncode == 2 and "bad.toml" in out.stderr
 
 
+def test_serve_checkpoint_interval_is_checked_where_the_config_loads():
+    import argparse
+
+    from cocarry.server import serve_cli
+
+    parser = argparse.ArgumentParser()
+    serve_cli.configure_parser(parser)
+    assert serve_cli.build_server_config(parser.parse_args(["--checkpoint-interval", "0.25"])).checkpoint_interval_s == 0.25
+    with pytest.raises(ValueError, match="checkpoint_interval_s"):
+        serve_cli.build_server_config(parser.parse_args(["--checkpoint-interval", "0"]))
+
+
 def test_demo_runs_server_and_both_trainees(tmp_path):
     port = free_port()
     out = subprocess.run(
