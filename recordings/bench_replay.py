@@ -112,7 +112,7 @@ def synthesize_recording(
 
     def checkpoint() -> None:
         nonlocal next_checkpoint
-        rt.put_checkpoint(core.checkpoint(), WALL_BASE_NS + int(core.tick * core.cfg.dt * 1e9))
+        rt.put_checkpoint(core.checkpoint_later(), WALL_BASE_NS + int(core.tick * core.cfg.dt * 1e9))
         next_checkpoint = core.tick + checkpoint_ticks
 
     def advance_to(tick: int) -> None:

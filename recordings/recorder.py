@@ -39,6 +39,7 @@ from __future__ import annotations
 import hashlib
 import importlib.util
 import json
+import logging
 import os
 import platform
 import queue
@@ -60,6 +61,8 @@ from mcap_protobuf.schema import build_file_descriptor_set
 from cocarry.protocol import cocarry_pb2 as pb
 from cocarry.protocol.keys import SCHEMA_VERSION
 from cocarry.recordings import foxglove as fg
+
+log = logging.getLogger("cocarry.recorder")
 
 PROFILE = "cocarry"
 LIBRARY = "cocarry-recorder/1"
@@ -535,6 +538,28 @@ class _Item:
 _STOP = object()
 
 
+@dataclass(frozen=True)
+class _LazyCheckpoint:
+    """A checkpoint queued unmade: the physics thread only captured the state."""
+
+    make: Callable[[], pb.Checkpoint]
+    published: dict[str, int]  # per topic, when it was queued
+
+    def build(self) -> pb.Checkpoint:
+        checkpoint = self.make()
+        for topic, count in self.published.items():
+            if topic.startswith(INPUT_PREFIX):
+                checkpoint.input_sequences[topic] = count
+            elif topic.startswith(OUTPUT_PREFIX):
+                checkpoint.output_sequences[topic] = count
+        return checkpoint
+
+
+def _made(message: Any) -> Message:
+    """The message to write for a queued one (a lazy checkpoint is made now)."""
+    return message.build() if isinstance(message, _LazyCheckpoint) else message
+
+
 class RecorderThread:
     """Background writer in front of a :class:`SessionRecorder`.
 
@@ -587,16 +612,13 @@ class RecorderThread:
         self._dropped[topic] = self._dropped.get(topic, 0) + 1
         return False
 
-    def put_checkpoint(self, checkpoint: pb.Checkpoint, log_time_ns: int) -> bool:
-        """Queue a :class:`pb.Checkpoint`, stamped with how many inputs and outputs of each topic were
-        published before it (its place in the streams, which replay starts or stops at)."""
+    def put_checkpoint(self, make: Callable[[], pb.Checkpoint], log_time_ns: int) -> bool:
+        """Queue a :class:`pb.Checkpoint` (``make`` builds it, on this recorder's thread: see
+        ``SessionCore.checkpoint_later``), stamped with how many inputs and outputs of each topic
+        were published before now (its place in the streams, which replay starts or stops at)."""
         with self._lock:
-            for topic, count in self._published.items():
-                if topic.startswith(INPUT_PREFIX):
-                    checkpoint.input_sequences[topic] = count
-                elif topic.startswith(OUTPUT_PREFIX):
-                    checkpoint.output_sequences[topic] = count
-            return self._put_locked(CHECKPOINT_TOPIC, checkpoint, log_time_ns, None)
+            counts = dict(self._published)
+            return self._put_locked(CHECKPOINT_TOPIC, _LazyCheckpoint(make, counts), log_time_ns, None)
 
     def put_input(self, recorded: pb.RecordedInput) -> bool:
         """Queue a RecordedInput. Call in the same order as SessionCore.submit
@@ -626,11 +648,23 @@ class RecorderThread:
                     self._dropped[item.topic] = self._dropped.get(item.topic, 0) + 1
                 continue
             try:
-                rec.write(item.topic, item.message, item.log_time_ns, item.publish_time_ns, item.sequence)
+                self._write(item)
             except BaseException as exc:  # noqa: BLE001 - reported via .error
                 self.error = exc
                 with self._lock:
                     self._dropped[item.topic] = self._dropped.get(item.topic, 0) + 1
+
+    def _write(self, item: _Item) -> None:
+        """Write one queued message; a checkpoint that cannot be made is dropped and counted (the
+        recording goes on without it: replay then just has one fewer place to start from)."""
+        try:
+            message = _made(item.message)
+        except Exception:  # noqa: BLE001 - logged and counted, never the end of the recording
+            log.exception("checkpoint for %s could not be made; dropped", item.topic)
+            with self._lock:
+                self._dropped[item.topic] = self._dropped.get(item.topic, 0) + 1
+            return
+        self.recorder.write(item.topic, message, item.log_time_ns, item.publish_time_ns, item.sequence)
 
     def stop(self, timeout: float | None = 30.0) -> dict[str, Any]:
         """Drain the queue, close the recording, return its stats."""
@@ -651,7 +685,7 @@ class RecorderThread:
                 continue
             if self.error is None:
                 try:
-                    self.recorder.write(item.topic, item.message, item.log_time_ns, item.publish_time_ns, item.sequence)
+                    self._write(item)
                     continue
                 except BaseException as exc:  # noqa: BLE001
                     self.error = exc

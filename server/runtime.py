@@ -966,7 +966,7 @@ class TrainingServer:
 
     def _checkpoint(self, srt: _SessionRuntime) -> None:
         """Record the core's checkpoint (physics thread, between ticks: inputs since go after it)."""
-        srt.recorder.put_checkpoint(srt.core.checkpoint(), time.time_ns())
+        srt.recorder.put_checkpoint(srt.core.checkpoint_later(), time.time_ns())  # the JSON is made on the recorder thread
         srt.next_checkpoint_tick = srt.core.tick + max(1, round(self.config.checkpoint_interval_s / srt.core.cfg.dt))
 
     def _stop_recording(self, srt: _SessionRuntime, wait: bool) -> None:

@@ -62,6 +62,7 @@ import math
 import tomllib
 from collections import Counter, deque
 from dataclasses import dataclass, field
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -200,6 +201,27 @@ def default_session_toml(n_trainees: int = 2) -> str:
 
 def _rejection_name(code: int) -> str:
     return pb.ErrorCode.Name(code)
+
+
+def _checkpoint_text(capture: dict[str, Any]) -> str:
+    """The canonical JSON of a :meth:`SessionCore._checkpoint_capture` (pure: any thread may write it)."""
+    def plain(value: Any) -> Any:
+        if isinstance(value, np.ndarray):
+            return value.tolist()
+        if isinstance(value, Counter):
+            return sorted(value.items())
+        return value
+
+    data = dict(capture)
+    data["slots"] = [{name: plain(value) for name, value in slot.items()} for slot in capture["slots"]]
+    for name in ("kick", "robot_bases", "robot_bases_inverse", "session_rejected"):
+        data[name] = plain(capture[name])
+    # insertion order kept: it is the order pending Errors are flushed in
+    data["errors"] = [e.SerializeToString().hex() for e in capture["errors"]]
+    data["error_last_tick"] = [[n, c, t] for (n, c), t in capture["error_last_tick"].items()]
+    data["error_pending"] = [[n, c, e.SerializeToString().hex()] for (n, c), e in capture["error_pending"].items()]
+    data["physics"] = {k: v.tolist() for k, v in capture["physics"].to_arrays().items()}
+    return json.dumps(data, separators=(",", ":"))
 
 
 @dataclass
@@ -739,45 +761,52 @@ class SessionCore:
         Take it between ticks, with the inputs of the tick to come not yet applied
         (the runtime takes it right after :meth:`advance`).
         """
+        return _checkpoint_text(self._checkpoint_capture())
+
+    def checkpoint(self) -> pb.Checkpoint:
+        """A :class:`pb.Checkpoint` of the core now (the recorder adds the stream positions)."""
+        return self.checkpoint_later()()
+
+    def checkpoint_later(self) -> Callable[[], pb.Checkpoint]:
+        """:meth:`checkpoint` of the core as it is now, made when called: the capture copies what
+        changes in place (tens of µs); the JSON (milliseconds for many trainees) can then be
+        written off the physics thread, by the recorder's."""
+        capture, cfg, params = self._checkpoint_capture(), self.cfg, self.params
+        session, tick = self.session, self.tick
+
+        def make() -> pb.Checkpoint:
+            return pb.Checkpoint(
+                schema_version=SCHEMA_VERSION, session=session, tick=tick,
+                config_toml=session_toml(cfg, params), core_json=_checkpoint_text(capture),
+            )  # fmt: skip
+
+        return make
+
+    def _checkpoint_capture(self) -> dict[str, Any]:
+        """The state :func:`_checkpoint_text` writes, with copies of everything that changes in place
+        (the physics state and the slots' arrays are replaced, never written, so they are shared)."""
         slots = []
         for s in self.slots:
-            entry = {}
-            for f in dataclasses.fields(_TraineeSlot):
-                value = getattr(s, f.name)
-                if isinstance(value, np.ndarray):
-                    value = value.tolist()
-                elif isinstance(value, Counter):
-                    value = sorted(value.items())
-                elif isinstance(value, deque):
-                    value = list(value)
-                entry[f.name] = value
+            entry = dict(vars(s))
+            entry["rejected"], entry["receive_times"] = Counter(s.rejected), list(s.receive_times)
             slots.append(entry)
-        data = {
+        return {
             "tick": self.tick,
             "paused": self.paused,
             "recording": self.recording,
             "commands_applied": self.commands_applied,
-            "kick": self._kick.tolist(),
+            "kick": self._kick,
             "kick_until": self._kick_until,
             "state_slot": self._state_slot,
-            "session_rejected": sorted(self.session_rejected.items()),
-            # insertion order kept: it is the order pending Errors are flushed in
-            "errors": [e.SerializeToString().hex() for e in self._errors],
-            "error_last_tick": [[n, c, t] for (n, c), t in self._error_last_tick.items()],
-            "error_pending": [[n, c, e.SerializeToString().hex()] for (n, c), e in self._error_pending.items()],
-            "robot_bases": self.model.T_bs.tolist(),  # and their inverses, as computed at the session start
-            "robot_bases_inverse": self.model.T_sb.tolist(),
-            "physics": {k: v.tolist() for k, v in self.state.to_arrays().items()},
+            "session_rejected": Counter(self.session_rejected),
+            "errors": list(self._errors),  # Errors are made once and never changed
+            "error_last_tick": dict(self._error_last_tick),
+            "error_pending": dict(self._error_pending),
+            "robot_bases": self.model.T_bs,  # and their inverses, as computed at the session start
+            "robot_bases_inverse": self.model.T_sb,
+            "physics": self.state,
             "slots": slots,
         }
-        return json.dumps(data, separators=(",", ":"))
-
-    def checkpoint(self) -> pb.Checkpoint:
-        """A :class:`pb.Checkpoint` of the core now (the recorder adds the stream positions)."""
-        return pb.Checkpoint(
-            schema_version=SCHEMA_VERSION, session=self.session, tick=self.tick,
-            config_toml=self.config_toml(), core_json=self.checkpoint_json(),
-        )  # fmt: skip
 
     @classmethod
     def from_checkpoint(cls, config_toml: str, session: str, core_json: str) -> "SessionCore":

@@ -287,3 +287,34 @@ def test_inputs_the_stats_count_but_the_file_lacks_make_replay_not_exact(recordi
     result = replay(bad)
     assert not result.ok and result.inputs_missing == 1
     assert any("not in the file" in n for n in result.notes)
+
+
+def test_checkpoints_are_made_on_the_recorder_thread_and_one_that_fails_is_counted(tmp_path: Path) -> None:
+    """The physics thread only captures the state; the recorder thread writes the JSON. A checkpoint that
+    cannot be made is dropped and counted, and the recording goes on."""
+    import threading
+
+    from cocarry.recordings.recorder import RecorderThread
+    from cocarry.server.session import SessionCore, default_session_toml
+
+    core = SessionCore.from_toml(default_session_toml(2), "lazy")
+    made_on: list[str] = []
+    later = core.checkpoint_later()
+    expected = later().core_json
+
+    def make() -> pb.Checkpoint:
+        made_on.append(threading.current_thread().name)
+        return later()
+
+    def broken() -> pb.Checkpoint:
+        raise RuntimeError("a bug")
+
+    core.advance(50)  # the capture is of the state when it was taken, not when it is made
+    rec = SessionRecorder(tmp_path / "lazy.mcap", "lazy", core.config_toml())
+    rt = RecorderThread(rec, name="rec-thread").start()
+    assert rt.put_checkpoint(make, 1) and rt.put_checkpoint(broken, 2) and rt.put_checkpoint(core.checkpoint_later(), 3)
+    stats = rt.stop()
+    assert made_on == ["rec-thread"]
+    written = [pb.Checkpoint.FromString(m.data) for m in Recording(tmp_path / "lazy.mcap").messages(topics=[CHECKPOINT_TOPIC])]
+    assert [c.tick for c in written] == [0, 50] and written[0].core_json == expected
+    assert stats["topics"][CHECKPOINT_TOPIC]["dropped"] == 1 and stats["error"] is None
