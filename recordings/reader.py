@@ -247,6 +247,16 @@ def _chunk_records(body: memoryview) -> tuple[bytes, int, int]:
 
 
 # ------------------------------------------------------------- part scanner
+def _learn(st: "_PartState", op: int, records: bytes | memoryview, start: int, end: int) -> None:
+    """Note the Channel or Schema record ``records[start:end]`` found inside a chunk."""
+    if op == OP_CHANNEL:
+        cid, sid, topic, _enc = _parse_channel(memoryview(records)[start:end])
+        st.add_channel(cid, topic, sid)
+    else:
+        sid, name, _enc, sdata = _parse_schema(memoryview(records)[start:end])
+        st.add_schema(sid, name, sdata)
+
+
 @dataclass
 class _PartState:
     index: int
@@ -467,12 +477,8 @@ class Recording:
                         skip[1] = -1
                         return pos
                     skip[1] -= 1
-            elif op == OP_CHANNEL:
-                cid, sid, topic, _enc = _parse_channel(memoryview(records)[start:end])
-                st.add_channel(cid, topic, sid)
-            elif op == OP_SCHEMA:
-                sid, name, _enc, sdata = _parse_schema(memoryview(records)[start:end])
-                st.add_schema(sid, name, sdata)
+            elif op == OP_CHANNEL or op == OP_SCHEMA:
+                _learn(st, op, records, start, end)
             pos = end
         return pos
 
@@ -509,12 +515,8 @@ class Recording:
                 if route is not None:
                     data = bytes(records[start + _MSG_HEAD.size : end])  # no copy when records is bytes
                     yield RecordedMessage(route[0], route[1], log_t, pub_t, seq, data, part)
-            elif op == OP_CHANNEL:
-                cid, sid, topic, _enc = _parse_channel(memoryview(records)[start:end])
-                st.add_channel(cid, topic, sid)
-            elif op == OP_SCHEMA:
-                sid, name, _enc, sdata = _parse_schema(memoryview(records)[start:end])
-                st.add_schema(sid, name, sdata)
+            elif op == OP_CHANNEL or op == OP_SCHEMA:
+                _learn(st, op, records, start, end)
             pos = end
 
     def _route(self, st: _PartState, offset: int, cid: int, wanted: Callable[[str], bool] | None) -> tuple[str, str] | None:

@@ -676,6 +676,7 @@ def forward_dynamics_into(kind, axis, placement, mass, com, inertia, armature, g
     """:func:`ForwardDynamics` into ``qdd``, with a :func:`Workspace` ``fws`` (M, L: unused, kept for callers)."""
     _aba(kind, axis, placement, mass, com, inertia, armature, gravity, q, qd, tau, fws, qdd)
 
+
 @njit(cache=True)
 def ForwardDynamics(kind, axis, placement, mass, com, inertia, armature, ee_offset, gravity, q, qd, tau):  # noqa: ANN001, ANN201, N802
     """q̈ = M(q)⁻¹ (τ − c(q, q̇) − g(q)), armature included (Pinocchio's ``aba``).
