@@ -517,8 +517,10 @@ def _replay_segment(
     keep_going: bool,
     progress: Callable[[int], None] | None,
     max_extra_ticks: int,
+    fresh_core: Any = None,
 ) -> ReplayResult:
-    """One segment's replay; the counts in its result are its own (see :func:`replay`)."""
+    """One segment's replay; the counts in its result are its own (see :func:`replay`).
+    ``fresh_core``: an unused core of the recording's config, for a segment from the session start."""
     from cocarry.server.session import SessionCore
 
     recording = Recording(path)
@@ -543,7 +545,7 @@ def _replay_segment(
         cp_index = segment.start
         out_before = dict(start_cp.output_sequences)
     else:
-        core = make_core(recording.config_toml, session)
+        core = fresh_core if fresh_core is not None else make_core(recording.config_toml, session)
         out_before = {}
     t_start = time.perf_counter()
     first_tick = core.tick
@@ -783,9 +785,9 @@ def replay(
         done = [_replay_segment(path, plan[0], keep_going, (lambda t: progress(t, 0)) if progress else None, max_extra_ticks)]
         result.setup_seconds = time.perf_counter() - t_wall - done[0].wall_seconds
     else:
-        make_core(config_toml, session)  # load the compiled step once, before the fork, for every worker
+        fresh = make_core(config_toml, session)  # loads the compiled step once, before the fork, for every worker
         result.setup_seconds = time.perf_counter() - t_wall
-        done = _run_parallel(str(path), plan, keep_going, max_extra_ticks, progress)
+        done = _run_parallel(str(path), plan, keep_going, max_extra_ticks, progress, fresh)
         if any(r.start_failed for r in done[1:]):  # a cut at a checkpoint that cannot be restored: no cut
             result.notes.extend(n for r in done[1:] if r.start_failed for n in r.notes)
             result.notes.append("replayed again in one pass, without cuts")
@@ -818,7 +820,8 @@ def replay(
 
 
 def _run_parallel(
-    path: str, plan: list[_Segment], keep_going: bool, max_extra_ticks: int, progress: Callable[[int, int], None] | None
+    path: str, plan: list[_Segment], keep_going: bool, max_extra_ticks: int, progress: Callable[[int, int], None] | None,
+    fresh_core: Any,
 ) -> list[ReplayResult]:
     """Segment 0 in this process, the others in forked children (which inherit the loaded
     compiled step); results in plan order."""
@@ -842,7 +845,7 @@ def _run_parallel(
         if progress is not None:
             progress(sum(done), 0)
 
-    results = [_replay_segment(path, plan[0], keep_going, report, max_extra_ticks)]
+    results = [_replay_segment(path, plan[0], keep_going, report, max_extra_ticks, fresh_core)]
     for slot, (child, recv) in enumerate(children, start=1):
         try:
             answer = recv.recv()

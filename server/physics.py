@@ -529,14 +529,6 @@ class SessionModel:
         """Σ of the trainees' wrenches at the payload CoM, in the payload frame."""
         return self.team_and_internal_wrench(state.wrench)[0]
 
-    def mapped_wrenches(self, state: PhysicsState) -> np.ndarray:
-        """(N, 6): each trainee's wrench at the payload CoM, in the payload frame, Ad(T_{p,lc})ᵀ F_p
-        (:func:`TransformWrench` by the proxies' constant maps)."""
-        return self._mapped(state.wrench)
-
-    def _mapped(self, wrench: np.ndarray) -> np.ndarray:
-        return np.einsum("kij,kj->ki", self.wrench_to_lc, wrench)
-
     def internal_wrench(self, state: PhysicsState) -> np.ndarray:
         """The squeeze: the part of the trainees' wrenches that cancels out at the CoM
         (see :meth:`team_and_internal_wrench`)."""
