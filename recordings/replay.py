@@ -37,6 +37,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from google.protobuf.message import Message
 
 from cocarry.protocol import cocarry_pb2 as pb
@@ -156,6 +157,7 @@ class ReplayResult:
     segments: list[dict[str, Any]] = field(default_factory=list)  # one per process with jobs > 1
     start_failed: bool = False  # the segment's starting checkpoint could not be restored
     inputs_out_of_order: int = 0
+    bulk: bool = False  # the WrenchOuts were compared in bulk (wire_match), not one message at a time
     mismatches: int = 0
     first_mismatch: Mismatch | None = None
     notes: list[str] = field(default_factory=list)
@@ -282,17 +284,24 @@ File order is production order, so a counterpart more than this far ahead means
 the replay produced something the recording does not have."""
 
 
+class _Bail(Exception):
+    """The bulk comparison met something it leaves to the message-by-message one (a difference,
+    a dropped output): the segment is replayed again that way, which decides and names it."""
+
+
 class _Comparator:
     """Pairs replayed outputs with recorded ones, per topic, by sequence number.
 
     ``produced``: outputs per topic published before the replay's start (a checkpoint's
     ``output_sequences``); the replay's first output on a topic is number ``produced + 1``.
+    ``bulk``: raise :class:`_Bail` instead of handling anything but equal outputs.
     """
 
     def __init__(
         self, next_recorded: Callable[[], RecordedMessage | None], result: ReplayResult, keep_going: bool,
-        produced: dict[str, int] | None = None,
+        produced: dict[str, int] | None = None, bulk: bool = False,
     ) -> None:  # fmt: skip
+        self.bulk = bulk
         self._next_recorded = next_recorded  # the next recorded output, None at the end
         self._exhausted = False
         self._pending: dict[str, deque[RecordedMessage]] = {}
@@ -365,6 +374,8 @@ class _Comparator:
             queue.popleft()
             return self._mismatch(Mismatch(core_tick, topic, head.sequence, "", "duplicate", "-", "recorded sequence repeats"))
         if head.sequence > seq:
+            if self.bulk:
+                raise _Bail
             self.result.outputs_skipped_dropped += 1  # this output was dropped by the recorder
             return True
         queue.popleft()
@@ -372,6 +383,37 @@ class _Comparator:
             self.result.outputs_compared += 1
             return True
         return self._compare_canonical(msg, head, topic, seq, core_tick)
+
+    def feed_wrench_rows(self, rows: Any, topics: list[str], fields: Any) -> None:
+        """Compare a run of replayed WrenchOuts (``session.WrenchRows``; ``topics`` per trainee index)
+        with their recorded counterparts in one compiled pass; anything but equal bytes: :class:`_Bail`."""
+        from cocarry.recordings.wire_match import first_unequal
+
+        produced, pending = self._produced, self._pending
+        recorded: list[bytes] = []
+        unanswered: list[int] = []  # rows the recording ended before (as in feed: not a divergence)
+        for i, slot in enumerate(rows.slot.tolist()):
+            topic = topics[slot]
+            seq = produced.get(topic, 0) + 1
+            produced[topic] = seq
+            queue = pending.get(topic)
+            if not queue:
+                found = self._pull_until(topic)
+                if found is None:
+                    raise _Bail
+                if not found:
+                    unanswered.append(i)
+                    continue
+                queue = pending[topic]
+            head = queue.popleft()
+            if head.sequence != seq:
+                raise _Bail
+            recorded.append(head.data)
+        if unanswered:
+            rows = rows.take(np.setdiff1d(np.arange(len(rows)), unanswered))
+        if recorded and first_unequal(rows, recorded, fields) >= 0:
+            raise _Bail
+        self.result.outputs_compared += len(recorded)
 
     def _same_as_recorded(self, msg: Message, head: RecordedMessage) -> bool:
         """Whether ``msg``, given the recorded wall-clock fields (CLEARED_FIELDS), serializes to ``head.data``.
@@ -421,6 +463,8 @@ class _Comparator:
         return self._mismatch(Mismatch(tick, topic, seq, path, va, vb, "value differs"))
 
     def _mismatch(self, mm: Mismatch) -> bool:
+        if self.bulk:
+            raise _Bail
         r = self.result
         r.mismatches += 1
         if r.first_mismatch is None:
@@ -511,6 +555,10 @@ class _Segment:
     stop: int | None
 
 
+BULK_ROWS = 512
+"""WrenchOuts collected before they are compared in bulk (and at every checkpoint and the end)."""
+
+
 def _replay_segment(
     path: str | Path,
     segment: _Segment,
@@ -520,8 +568,28 @@ def _replay_segment(
     fresh_core: Any = None,
 ) -> ReplayResult:
     """One segment's replay; the counts in its result are its own (see :func:`replay`).
-    ``fresh_core``: an unused core of the recording's config, for a segment from the session start."""
-    from cocarry.server.session import SessionCore
+    ``fresh_core``: an unused core of the recording's config, for a segment from the session start.
+
+    Its WrenchOuts are compared in bulk first; whatever that leaves undecided (any difference,
+    a dropped output) replays the segment again message by message, whose result is the one
+    returned: the same verdict, counts and first mismatch either way.
+    """
+    try:
+        return _replay_segment_once(path, segment, keep_going, progress, max_extra_ticks, fresh_core, bulk=True)
+    except _Bail:
+        return _replay_segment_once(path, segment, keep_going, progress, max_extra_ticks, None, bulk=False)
+
+
+def _replay_segment_once(
+    path: str | Path,
+    segment: _Segment,
+    keep_going: bool,
+    progress: Callable[[int], None] | None,
+    max_extra_ticks: int,
+    fresh_core: Any,
+    bulk: bool,
+) -> ReplayResult:
+    from cocarry.server.session import SCHEMA_VERSION, SessionCore
 
     recording = Recording(path)
     result = ReplayResult(ok=False, file=str(path))
@@ -549,10 +617,25 @@ def _replay_segment(
         out_before = {}
     t_start = time.perf_counter()
     first_tick = core.tick
-    comparator = _Comparator(streams.next_output, result, keep_going, out_before)
+    bulk = bulk and all(s.role == "vr" for s in core.slots)
+    comparator = _Comparator(streams.next_output, result, keep_going, out_before, bulk=bulk)
+    if bulk:
+        from cocarry.recordings.wire_match import trainee_fields
+
+        core.collect_wrench_rows()
+        wrench_topics = [output_topic(core.wrench_keys[s.name]) for s in core.slots]
+        wrench_fields = trainee_fields(SCHEMA_VERSION, session, [s.name for s in core.slots], core.proxy_frames)
+        result.bulk = True
     apply = _input_applier(core)
     physics_s = 0.0
     last_seq: dict[str, int] = dict(start_cp.input_sequences) if start_cp is not None else {}
+
+    def compare_rows() -> None:
+        """The WrenchOuts collected so far, compared in bulk (before counts are read)."""
+        if bulk:
+            rows = core.take_wrench_rows()
+            if rows is not None:
+                comparator.feed_wrench_rows(rows, wrench_topics, wrench_fields)
 
     def run_to(tick: int) -> bool:
         nonlocal physics_s
@@ -564,6 +647,8 @@ def _replay_segment(
             for key, msg in outs:
                 if not comparator.feed(key, msg, core.tick):
                     return False
+            if bulk and core.wrench_rows_pending >= BULK_ROWS:
+                compare_rows()
             if progress is not None:
                 progress(core.tick - first_tick)  # ticks done in this segment
         return True
@@ -577,6 +662,7 @@ def _replay_segment(
         while core.tick < cp.tick:  # in steps, so a checkpoint with a wrong tick is found out, not run to
             if not run_to(min(int(cp.tick), core.tick + 250)):
                 return False
+            compare_rows()
             produced = comparator.produced()
             if any(n > recorded.get(t, 0) for t, n in produced.items()):
                 return comparator._mismatch(Mismatch(core.tick, CHECKPOINT_TOPIC, index + 1, "tick", str(cp.tick), "-",
@@ -588,6 +674,7 @@ def _replay_segment(
                 result.notes.append(f"{topic}: inputs {last_seq.get(topic, 0) + 1}..{count} missing from the recording "
                                     f"(dropped): exact replay impossible")  # fmt: skip
                 last_seq[topic] = count
+        compare_rows()
         produced = comparator.produced()
         if any(produced.get(t, 0) != recorded.get(t, 0) for t in set(produced) | set(recorded)):
             counts = ", ".join(f"{t} {recorded.get(t, 0)}/{produced.get(t, 0)}" for t in sorted(set(produced) | set(recorded))
@@ -636,6 +723,8 @@ def _replay_segment(
         rec = pb.RecordedInput.FromString(m.data)
         result.inputs += 1
         if rec.apply_tick < core.tick:
+            if bulk:
+                raise _Bail
             result.inputs_out_of_order += 1
             result.notes.append(
                 f"input #{result.inputs} ({rec.key}) has apply_tick {rec.apply_tick} < current tick {core.tick}: "
@@ -654,16 +743,21 @@ def _replay_segment(
     if not stopped and not reached_stop:
         # run on until every recorded output has a counterpart (the session ran
         # past its last input), but not forever
+        compare_rows()
         comparator.drain_recorded()
         pending_ticks = [_tick_of(m) for q in comparator.pending_queues() for m in q]
         last_tick = max(pending_ticks, default=core.tick)
-        if comparator.pending_count() and not run_to(last_tick):
+        ran = not comparator.pending_count() or run_to(last_tick)
+        compare_rows()
+        if not ran:
             pass  # stopped at a mismatch
         elif comparator.pending_count():
             limit = last_tick + max_extra_ticks  # outputs without a tick field (errors) may come later
             while comparator.pending_count() and core.tick < limit:
                 if not run_to(min(limit, core.tick + 10)):
                     break
+                compare_rows()
+        compare_rows()
         left = comparator.pending_count()
         if left and result.first_mismatch is None:
             head = next(q[0] for q in comparator.pending_queues() if q)
@@ -725,6 +819,7 @@ def _merge(plan: list[_Segment], parts: list[ReplayResult], into: ReplayResult) 
         if into.first_mismatch is None and r.first_mismatch is not None:
             into.first_mismatch = r.first_mismatch
         into.notes.extend(r.notes)
+    into.bulk = all(r.bulk for r in parts)
     into.first_tick = parts[0].first_tick
     into.ticks = max(r.ticks for r in parts)
     into.sim_seconds = sum(r.sim_seconds for r in parts)

@@ -76,6 +76,7 @@ from cocarry.server.spatial import RotationVectorBetween
 
 ROLE_OF_CONFIG = {"vr": pb.ROLE_VR_HANDLE, "real": pb.ROLE_REAL_ROBOT}
 SATURATION_BITS = (1, 2, 4, 8, 16, 32)  # SaturationBit values in wrench order [fx fy fz tx ty tz]
+_SATURATION_BIT_ARRAY = np.array(SATURATION_BITS, dtype=np.int64)
 SCHEMA_VERSION = keys.SCHEMA_VERSION
 _ACTIVE = pb.TRAINEE_STATUS_ACTIVE
 _STALE = pb.TRAINEE_STATUS_STALE
@@ -224,6 +225,66 @@ def _checkpoint_text(capture: dict[str, Any]) -> str:
     return json.dumps(data, separators=(",", ":"))
 
 
+def wrench_out_message(
+    session: str, trainee: str, frame: str, tick: int, sim_time: float, answers_seq: int, answers_client_time_ns: int,
+    saturation: int, status: int, wrench: list[float],
+) -> pb.WrenchOut:  # fmt: skip
+    """A WrenchOut (server_time_ns 0, no proxy_command) from its fields; ``wrench`` = [f, τ].
+
+    >>> wrench_out_message("s", "a", "proxy/a", 7, 0.007, 3, 0, 0, 1, [1.0, 0, 0, 0, 0, 0]).wrench.force.x
+    1.0
+    """
+    msg = pb.WrenchOut(
+        schema_version=SCHEMA_VERSION, session=session, trainee=trainee, tick=tick, sim_time=sim_time, answers_seq=answers_seq,
+        answers_client_time_ns=answers_client_time_ns, frame=frame, saturation=saturation, status=status,
+    )  # fmt: skip
+    f, t = msg.wrench.force, msg.wrench.torque
+    f.x, f.y, f.z, t.x, t.y, t.z = wrench
+    return msg
+
+
+def saturation_masks(saturated: np.ndarray) -> np.ndarray:
+    """SATURATION_BITS masks of rows of six flags.
+
+    >>> saturation_masks(np.array([[True, False, False, False, False, True]])).tolist()
+    [33]
+    """
+    return (np.asarray(saturated, dtype=np.int64) * _SATURATION_BIT_ARRAY).sum(axis=-1)
+
+
+@dataclass(frozen=True)
+class WrenchRows:
+    """A run of VR trainees' WrenchOuts as columns, in publication order (row i of each array is one).
+
+    ``wrench`` is [f, τ] per row, ``saturation`` the SaturationBit mask, ``seq`` / ``client_time_ns``
+    the ``answers_seq`` / ``answers_client_time_ns``; the per-trainee constant fields are the
+    session core's (:func:`wrench_out_message` of :meth:`message` gives the full message).
+    """
+
+    slot: np.ndarray  # int64, the trainee's index
+    tick: np.ndarray  # uint64
+    sim_time: np.ndarray  # float64
+    seq: np.ndarray  # uint64
+    client_time_ns: np.ndarray  # int64
+    status: np.ndarray  # int64
+    wrench: np.ndarray  # float64 (m, 6)
+    saturation: np.ndarray  # int64
+
+    def __len__(self) -> int:
+        return int(self.slot.shape[0])
+
+    def take(self, rows: np.ndarray) -> "WrenchRows":
+        """The rows at ``rows`` (indices), in that order."""
+        return WrenchRows(*(getattr(self, f.name)[rows] for f in dataclasses.fields(self)))
+
+    def message(self, i: int, session: str, trainee: str, frame: str) -> pb.WrenchOut:
+        """Row ``i`` as the core builds it (server_time_ns 0)."""
+        return wrench_out_message(
+            session, trainee, frame, int(self.tick[i]), float(self.sim_time[i]), int(self.seq[i]), int(self.client_time_ns[i]),
+            int(self.saturation[i]), int(self.status[i]), self.wrench[i].tolist(),
+        )  # fmt: skip
+
+
 @dataclass
 class _TraineeSlot:
     """Mutable per-trainee bookkeeping of a SessionCore (internal)."""
@@ -313,7 +374,11 @@ class SessionCore:
         self._derive()
         # keys, built once
         self.handle_keys = {s.name: keys.handle_key(session, s.name) for s in self.slots}
-        self._proxy_frames = [f"proxy/{s.name}" for s in self.slots]  # WrenchOut.frame
+        self.proxy_frames = [f"proxy/{s.name}" for s in self.slots]  # WrenchOut.frame
+        # WrenchOuts kept as columns instead of messages (collect_wrench_rows; replay compares them in bulk)
+        self._wrench_rows: list[tuple[int, int, float, int, int, int, int]] | None = None
+        self._wrench_traces: list[tuple[np.ndarray, np.ndarray]] = []  # (wrenches, saturated) the rows index
+        self._wrench_trace_rows = 0
         self._input_keys = {  # what _split_key makes of each trainee's input keys, looked up instead
             f"{keys.PREFIX}/{session}/{s.name}/{leaf}": (session, s.name, leaf)
             for s in self.slots for leaf in (keys.HANDLE, keys.MEASURED_WRENCH)
@@ -924,7 +989,10 @@ class SessionCore:
                 self._physics_refused(out, f"physics step {self.tick} failed ({exc})")
         self.tick += 1
         st = self.state
-        self._wrench_outputs(out, st.wrench.tolist(), st.saturated.tolist(), float(st.time))
+        if self._wrench_rows is None:
+            self._wrench_outputs(out, st.wrench.tolist(), st.saturated.tolist(), float(st.time))
+        else:
+            self._wrench_rows_due(self._add_wrench_trace(st.wrench[None], st.saturated[None]), float(st.time))
 
     def _physics_refused(self, out: list[tuple[str, Message]], what: str) -> None:
         """The physics refused to step (a bug or an impossible state): keep the last good state,
@@ -947,9 +1015,14 @@ class SessionCore:
         dt, every = self.cfg.dt, self.params.wrench_every_ticks
         # WrenchOuts fall on the first tick (prompt answers) and on the periodic ticks; visit only those
         first_periodic = every - 1 - tick0 % every  # the j with tick0 + j + 1 a multiple of every
+        rows = self._wrench_rows is not None
+        base = self._add_wrench_trace(wrenches, saturated) if rows else 0
         for j in (0, *range(first_periodic or every, k, every)):
             self.tick = tick0 + j + 1
-            self._wrench_outputs(out, wrenches[j].tolist(), saturated[j].tolist(), (phys0 + j + 1) * dt)
+            if rows:
+                self._wrench_rows_due(base + j, (phys0 + j + 1) * dt)
+            else:
+                self._wrench_outputs(out, wrenches[j].tolist(), saturated[j].tolist(), (phys0 + j + 1) * dt)
         self.tick = tick0 + k
         return k
 
@@ -960,6 +1033,57 @@ class SessionCore:
         for s in self.slots:
             if periodic or (promptly and s.answer_pending):
                 out.append((self.wrench_keys[s.name], self._wrench_out(s, wrench[s.index], saturated[s.index], sim_time)))
+                s.answer_pending = False
+
+    # ---- WrenchOuts as columns ---------------------------------------------------------
+    def collect_wrench_rows(self) -> None:
+        """From now on keep the WrenchOuts as columns for :meth:`take_wrench_rows` instead of
+        returning them from :meth:`advance` (everything else still comes as messages).
+
+        For replay, which compares ~640 a simulated second with the recorded bytes in bulk
+        (``recordings/wire_match.py``). VR trainees only: a real robot's WrenchOut carries more.
+        """
+        if any(s.role != "vr" for s in self.slots):
+            raise ValueError("collect_wrench_rows() needs every trainee virtual (a real robot's WrenchOut carries proxy_command)")
+        if self._wrench_rows is None:
+            self._wrench_rows = []
+
+    @property
+    def wrench_rows_pending(self) -> int:
+        """WrenchOuts collected and not yet taken."""
+        return len(self._wrench_rows or ())
+
+    def take_wrench_rows(self) -> WrenchRows | None:
+        """The WrenchOuts collected since the last call, in publication order (None if there are none)."""
+        rows = self._wrench_rows
+        if not rows:
+            return None
+        slot, tick, sim_time, seq, client, status, trace_row = zip(*rows)
+        wrenches = np.concatenate([w for w, _ in self._wrench_traces])
+        saturated = np.concatenate([f for _, f in self._wrench_traces])
+        self._wrench_rows, self._wrench_traces, self._wrench_trace_rows = [], [], 0
+        slots, at = np.array(slot, dtype=np.int64), np.array(trace_row, dtype=np.int64)
+        return WrenchRows(
+            slot=slots, tick=np.array(tick, dtype=np.uint64), sim_time=np.array(sim_time, dtype=np.float64),
+            seq=np.array(seq, dtype=np.uint64), client_time_ns=np.array(client, dtype=np.int64), status=np.array(status, dtype=np.int64),
+            wrench=wrenches[at, slots], saturation=saturation_masks(saturated[at, slots]),
+        )  # fmt: skip
+
+    def _add_wrench_trace(self, wrenches: np.ndarray, saturated: np.ndarray) -> int:
+        """Keep one stretch's per-tick wrenches and flags for the rows; returns the row its first tick is."""
+        self._wrench_traces.append((wrenches, saturated))
+        base = self._wrench_trace_rows
+        self._wrench_trace_rows += wrenches.shape[0]
+        return base
+
+    def _wrench_rows_due(self, trace_row: int, sim_time: float) -> None:
+        """:meth:`_wrench_outputs` as rows: those due at the current tick, its wrenches at ``trace_row``."""
+        periodic = self.tick % self.params.wrench_every_ticks == 0
+        promptly = self.params.answer_promptly
+        rows = self._wrench_rows
+        for s in self.slots:
+            if periodic or (promptly and s.answer_pending):
+                rows.append((s.index, self.tick, sim_time, s.last_seq or 0, s.last_client_time_ns, s.status, trace_row))
                 s.answer_pending = False
 
     def _scheduled_outputs(self, out: list[tuple[str, Message]]) -> None:
@@ -1067,20 +1191,10 @@ class SessionCore:
 
     def _wrench_out(self, s: _TraineeSlot, wrench: list, saturated: list, sim_time: float) -> pb.WrenchOut:
         """The trainee's WrenchOut at the current tick, from its wrench [f, τ] and saturation flags then."""
-        msg = pb.WrenchOut(
-            schema_version=SCHEMA_VERSION,
-            session=self.session,
-            trainee=s.name,
-            tick=self.tick,
-            sim_time=sim_time,
-            answers_seq=s.last_seq or 0,
-            answers_client_time_ns=s.last_client_time_ns,
-            frame=self._proxy_frames[s.index],
-            saturation=self._saturation_mask(saturated) if any(saturated) else 0,
-            status=s.status,
-        )
-        f, t = msg.wrench.force, msg.wrench.torque
-        f.x, f.y, f.z, t.x, t.y, t.z = wrench
+        msg = wrench_out_message(
+            self.session, s.name, self.proxy_frames[s.index], self.tick, sim_time, s.last_seq or 0, s.last_client_time_ns,
+            self._saturation_mask(saturated) if any(saturated) else 0, s.status, wrench,
+        )  # fmt: skip
         if s.role == "real":
             frames.fill_pose_unchecked(msg.proxy_command, self.state.proxy_T[s.index])
         return msg

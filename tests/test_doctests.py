@@ -7,7 +7,10 @@ import importlib
 
 import pytest
 
-MODULES = ["cocarry.server.spatial", "cocarry.server.chain", "cocarry.server.robot", "cocarry.server.physics", "cocarry.server.config"]
+MODULES = [
+    "cocarry.server.spatial", "cocarry.server.chain", "cocarry.server.robot", "cocarry.server.physics", "cocarry.server.config",
+    "cocarry.server.session", "cocarry.recordings.wire_match",
+]
 
 
 @pytest.mark.parametrize("name", MODULES)

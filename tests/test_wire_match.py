@@ -1,0 +1,201 @@
+"""Replay's bulk WrenchOut comparison: its encoding is protobuf's, byte for byte; the session core's
+rows are the messages it would have sent; and replay takes the bulk path only where it is exact."""
+
+from __future__ import annotations
+
+import math
+import struct
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from cocarry.protocol import cocarry_pb2 as pb
+from cocarry.recordings.reader import RecordedMessage
+from cocarry.recordings.replay import replay
+from cocarry.recordings.wire_match import encode_wrench_outs, first_unequal, trainee_fields
+from cocarry.server.config import default_config
+from cocarry.server.session import SCHEMA_VERSION, SessionCore, WrenchRows, saturation_masks
+
+from test_replay import rewrite
+from test_session_batching import PARAMS, S, _script
+
+NAMES = ["trainee1", "trainee2"]
+FIELDS = trainee_fields(SCHEMA_VERSION, S, NAMES, [f"proxy/{n}" for n in NAMES])
+
+doubles = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True), st.sampled_from([0.0, -0.0, 5e-324, -5e-324, 1e308, math.pi]),
+)  # fmt: skip
+row = st.tuples(
+    st.integers(0, 1), st.integers(0, 2**64 - 1), doubles, st.integers(0, 2**64 - 1), st.integers(-(2**63), 2**63 - 1),
+    st.integers(0, 4), st.lists(doubles, min_size=6, max_size=6), st.integers(0, 63),
+)  # fmt: skip
+
+
+def rows_of(items: list[tuple]) -> WrenchRows:
+    cols = list(zip(*items))
+    return WrenchRows(
+        slot=np.array(cols[0], dtype=np.int64), tick=np.array(cols[1], dtype=np.uint64), sim_time=np.array(cols[2], dtype=np.float64),
+        seq=np.array(cols[3], dtype=np.uint64), client_time_ns=np.array(cols[4], dtype=np.int64), status=np.array(cols[5], dtype=np.int64),
+        wrench=np.array(cols[6], dtype=np.float64).reshape(-1, 6), saturation=np.array(cols[7], dtype=np.int64),
+    )  # fmt: skip
+
+
+def messages(rows: WrenchRows) -> list[pb.WrenchOut]:
+    return [rows.message(i, S, NAMES[rows.slot[i]], f"proxy/{NAMES[rows.slot[i]]}") for i in range(len(rows))]
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(row, min_size=1, max_size=20), st.lists(st.integers(0, 2**63 - 1), min_size=20, max_size=20))
+def test_encoding_is_protobufs_and_the_recorded_wall_clock_is_passed_over(items, server_times):
+    rows = rows_of(items)
+    msgs = messages(rows)
+    assert encode_wrench_outs(rows, FIELDS) == [m.SerializeToString() for m in msgs]  # -0.0, NaN bits, 10-byte varints
+    recorded = []
+    for m, t in zip(msgs, server_times):
+        m.server_time_ns = t
+        recorded.append(m.SerializeToString())
+    assert first_unequal(rows, recorded, FIELDS) == -1
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.lists(row, min_size=1, max_size=8), st.data())
+def test_any_changed_byte_is_found(items, data):
+    rows = rows_of(items)
+    recorded = [m.SerializeToString() for m in messages(rows)]
+    i = data.draw(st.integers(0, len(recorded) - 1))
+    k = data.draw(st.integers(0, len(recorded[i]) - 1))
+    changed = bytearray(recorded[i])
+    changed[k] ^= 1 << data.draw(st.integers(0, 7))
+    recorded[i] = bytes(changed)
+    assert first_unequal(rows, recorded, FIELDS) == i
+
+
+def test_extra_fields_truncation_and_other_field_orders_are_unequal():
+    rows = rows_of([(0, 7, 0.007, 3, 1_700_000_000_000_000_000, 1, [1.0, -2.0, 0.0, -0.0, 5.0, 6.0], 33)] * 3)
+    base = messages(rows)[0]
+    base.server_time_ns = 99
+    good = base.SerializeToString()
+    unknown = good + b"\xa0\x06\x01"  # field 100, varint 1: an unknown field
+    truncated = good[:-1]
+    # server_time_ns written last instead of in number order: equal as a message, not as bytes
+    moved = good.replace(b"\x40\x63", b"", 1) + b"\x40\x63"
+    assert pb.WrenchOut.FromString(moved) == base
+    for bad in (unknown, truncated, moved):
+        assert first_unequal(rows, [good, bad, good], FIELDS) == 1
+    with pytest.raises(ValueError, match="3 rows but 2"):
+        first_unequal(rows, [good, good], FIELDS)
+
+
+def test_saturation_masks_are_the_cores():
+    flags = np.random.default_rng(0).random((50, 6)) < 0.4
+    assert saturation_masks(flags).tolist() == [SessionCore._saturation_mask(f.tolist()) for f in flags]
+
+
+def _run(rows: bool) -> tuple[dict[str, list[bytes]], SessionCore]:
+    """The batching script (stale, released, back, a kick, a pause) with WrenchOuts as messages or rows."""
+    core = SessionCore(default_config(2), S, PARAMS)
+    if rows:
+        core.collect_wrench_rows()
+    by_topic: dict[str, list[bytes]] = {}
+
+    def collect(outputs: list) -> None:
+        for key, msg in outputs:
+            by_topic.setdefault(key, []).append(msg.SerializeToString())
+        taken = core.take_wrench_rows() if rows else None
+        if taken is not None:
+            for i, m in enumerate(messages(taken)):
+                by_topic.setdefault(core.wrench_keys[m.trainee], []).append(m.SerializeToString())
+
+    for tick, key, payload in _script() + [(1000, "", b"")]:
+        while core.tick < tick:
+            collect(core.advance(min(tick - core.tick, 37)))
+        if key.endswith("/control"):
+            core.command(payload, tick * 1_000_000)
+        elif key:
+            core.submit(key, payload, tick * 1_000_000)
+    return by_topic, core
+
+
+def test_rows_are_the_wrench_outs_the_core_sends():
+    sent, a = _run(rows=False)
+    collected, b = _run(rows=True)
+    wrench_topics = [k for k in sent if k.endswith("/wrench")]
+    assert len(wrench_topics) == 2 and all(len(sent[k]) > 300 for k in wrench_topics)
+    assert collected == sent  # per topic, byte for byte, through the pause (one tick at a time) too
+    statuses = {pb.WrenchOut.FromString(x).status for k in wrench_topics for x in sent[k]}
+    assert {pb.TRAINEE_STATUS_ACTIVE, pb.TRAINEE_STATUS_STALE, pb.TRAINEE_STATUS_RELEASED} <= statuses
+    assert a.checkpoint_json() == b.checkpoint_json()
+    assert b.take_wrench_rows() is None and b.wrench_rows_pending == 0
+
+
+def test_rows_need_every_trainee_virtual():
+    from cocarry.server.session import default_session_toml
+
+    text = default_session_toml(2).replace('role = "vr"', 'role = "real"', 1)
+    core = SessionCore.from_toml(text, S)
+    assert core.slots[0].role == "real"
+    with pytest.raises(ValueError, match="every trainee virtual"):
+        core.collect_wrench_rows()
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from cocarry.recordings.bench_replay import synthesize_recording
+
+    path = tmp_path_factory.mktemp("wire") / "session.mcap"
+    synthesize_recording(path, seconds=1.2, n_trainees=2, seed=5, checkpoint_interval_s=0.25)
+    return path
+
+
+def _classic(path: Path, **kwargs) -> object:
+    from cocarry.recordings import replay as replay_module
+
+    original = replay_module._replay_segment_once
+
+    def message_by_message(*args, **kw):
+        kw["bulk"] = False
+        return original(*args, **kw)
+
+    replay_module._replay_segment_once = message_by_message
+    try:
+        return replay(path, **kwargs)
+    finally:
+        replay_module._replay_segment_once = original
+
+
+@pytest.mark.parametrize("jobs", [1, 2])
+def test_a_clean_recording_is_decided_in_bulk_with_the_counts_of_one_message_at_a_time(recording: Path, jobs: int):
+    bulk, classic = replay(recording, jobs=jobs), _classic(recording, jobs=jobs)
+    assert bulk.ok and classic.ok
+    assert bulk.bulk and not classic.bulk
+    for name in ("ticks", "inputs", "outputs_recorded", "outputs_compared", "checkpoints_verified", "mismatches"):
+        assert getattr(bulk, name) == getattr(classic, name), name
+    assert bulk.outputs_compared > 700
+
+
+def test_a_changed_wrench_is_named_by_the_message_by_message_replay(recording: Path, tmp_path: Path):
+    def nudge(m: RecordedMessage) -> bytes:
+        if m.topic == "/out/bench/trainee2/wrench" and m.sequence == 300:
+            w = m.decode()
+            w.wrench.torque.z = struct.unpack("<d", struct.pack("<q", struct.unpack("<q", struct.pack("<d", w.wrench.torque.z))[0] + 1))[0]
+            return w.SerializeToString()
+        return m.data
+
+    bad = tmp_path / "nudged.mcap"
+    rewrite(recording, bad, nudge)
+    for jobs in (1, 2):
+        result = replay(bad, jobs=jobs)
+        assert not result.ok and not result.bulk
+        mm = result.first_mismatch
+        assert (mm.topic, mm.sequence, mm.field, mm.reason) == ("/out/bench/trainee2/wrench", 300, "wrench.torque.z", "value differs")
+
+
+def test_a_dropped_wrench_is_counted_by_the_message_by_message_replay(recording: Path, tmp_path: Path):
+    cut = tmp_path / "dropped.mcap"
+    rewrite(recording, cut, lambda m: None if (m.topic == "/out/bench/trainee1/wrench" and m.sequence == 200) else m.data)
+    result = replay(cut)
+    assert not result.bulk and result.outputs_skipped_dropped == 1
+    assert result.first_mismatch is None
