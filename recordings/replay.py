@@ -389,11 +389,35 @@ class _Comparator:
         with their recorded counterparts in one compiled pass; anything but equal bytes: :class:`_Bail`."""
         from cocarry.recordings.wire_match import first_unequal
 
+        recorded, unanswered = self._recorded_for([topics[slot] for slot in rows.slot.tolist()])
+        if unanswered:
+            rows = rows.take(np.setdiff1d(np.arange(len(rows)), unanswered))
+        if recorded and first_unequal(rows, recorded, fields) >= 0:
+            raise _Bail
+        self.result.outputs_compared += len(recorded)
+
+    def feed_state_rows(self, rows: Any, key: str, fields: Any) -> None:
+        """:meth:`feed_wrench_rows` for SessionStates (``session.StateRows``, or messages: fed one by one)."""
+        from cocarry.recordings.wire_match import states_first_unequal
+
+        if isinstance(rows, list):
+            for msg in rows:
+                self.feed(key, msg, int(msg.tick))
+            return
+        recorded, unanswered = self._recorded_for([output_topic(key)] * len(rows))
+        if unanswered:
+            raise _Bail  # the recording ended early: left to the message-by-message replay
+        if recorded and states_first_unequal(rows, recorded, fields) >= 0:
+            raise _Bail
+        self.result.outputs_compared += len(recorded)
+
+    def _recorded_for(self, topics: list[str]) -> tuple[list[bytes], list[int]]:
+        """The recorded counterparts of replayed outputs on ``topics`` (one per output, in order), and
+        the indices of those the recording ended before; a gap or a divergence: :class:`_Bail`."""
         produced, pending = self._produced, self._pending
         recorded: list[bytes] = []
-        unanswered: list[int] = []  # rows the recording ended before (as in feed: not a divergence)
-        for i, slot in enumerate(rows.slot.tolist()):
-            topic = topics[slot]
+        unanswered: list[int] = []  # outputs the recording ended before (as in feed: not a divergence)
+        for i, topic in enumerate(topics):
             seq = produced.get(topic, 0) + 1
             produced[topic] = seq
             queue = pending.get(topic)
@@ -409,11 +433,7 @@ class _Comparator:
             if head.sequence != seq:
                 raise _Bail
             recorded.append(head.data)
-        if unanswered:
-            rows = rows.take(np.setdiff1d(np.arange(len(rows)), unanswered))
-        if recorded and first_unequal(rows, recorded, fields) >= 0:
-            raise _Bail
-        self.result.outputs_compared += len(recorded)
+        return recorded, unanswered
 
     def _same_as_recorded(self, msg: Message, head: RecordedMessage) -> bool:
         """Whether ``msg``, given the recorded wall-clock fields (CLEARED_FIELDS), serializes to ``head.data``.
@@ -620,11 +640,16 @@ def _replay_segment_once(
     bulk = bulk and all(s.role == "vr" for s in core.slots)
     comparator = _Comparator(streams.next_output, result, keep_going, out_before, bulk=bulk)
     if bulk:
-        from cocarry.recordings.wire_match import trainee_fields
+        from cocarry.recordings.wire_match import state_fields, trainee_fields
+        from cocarry.server.session import ROLE_OF_CONFIG
 
         core.collect_wrench_rows()
-        wrench_topics = [output_topic(core.wrench_keys[s.name]) for s in core.slots]
-        wrench_fields = trainee_fields(SCHEMA_VERSION, session, [s.name for s in core.slots], core.proxy_frames)
+        names = [s.name for s in core.slots]
+        wrench_topics = [output_topic(core.wrench_keys[name]) for name in names]
+        wrench_fields = trainee_fields(SCHEMA_VERSION, session, names, core.proxy_frames)
+        if core.model.fused:
+            core.collect_state_rows()
+            state_fields_ = state_fields(SCHEMA_VERSION, session, names, [ROLE_OF_CONFIG[s.role] for s in core.slots], core.model.flat_offsets)
         result.bulk = True
     apply = _input_applier(core)
     physics_s = 0.0
@@ -636,6 +661,9 @@ def _replay_segment_once(
             rows = core.take_wrench_rows()
             if rows is not None:
                 comparator.feed_wrench_rows(rows, wrench_topics, wrench_fields)
+            states = core.take_state_rows()
+            if states is not None:
+                comparator.feed_state_rows(states, core.state_key, state_fields_)
 
     def run_to(tick: int) -> bool:
         nonlocal physics_s
@@ -647,7 +675,7 @@ def _replay_segment_once(
             for key, msg in outs:
                 if not comparator.feed(key, msg, core.tick):
                     return False
-            if bulk and core.wrench_rows_pending >= BULK_ROWS:
+            if bulk and core.wrench_rows_pending >= BULK_ROWS:  # (SessionStates come ~10 times fewer)
                 compare_rows()
             if progress is not None:
                 progress(core.tick - first_tick)  # ticks done in this segment

@@ -18,12 +18,15 @@ Only VR trainees' WrenchOuts come here (a real robot's also carry ``proxy_comman
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numba import njit
 
 from cocarry.protocol import cocarry_pb2 as pb
+from cocarry.server.physics import team_and_internal_compiled
 from cocarry.server.session import SCHEMA_VERSION, WrenchRows
 
 _SERVER_TIME_TAG = (8 << 3) | 0  # WrenchOut.server_time_ns, a varint
@@ -45,14 +48,9 @@ def trainee_fields(schema_version: int, session: str, trainees: list[str], frame
     heads = [pb.WrenchOut(schema_version=schema_version, session=session, trainee=t).SerializeToString() for t in trainees]
     tails = [pb.WrenchOut(frame=f).SerializeToString() for f in frames]
 
-    def blob(parts: list[bytes]) -> tuple[np.ndarray, np.ndarray]:
-        at = np.zeros(len(parts) + 1, dtype=np.int64)
-        at[1:] = np.cumsum([len(p) for p in parts])
-        return np.frombuffer(b"".join(parts) or b"\0", dtype=np.uint8).copy(), at
-
-    head, head_at = blob(heads)
-    frame, frame_at = blob(tails)
-    return TraineeFields(head, head_at, frame, frame_at)
+    head, head_at = _blob(heads)
+    frame, frame_at = _blob(tails)
+    return TraineeFields(head.copy(), head_at, frame.copy(), frame_at)
 
 
 @njit(cache=True, inline="always")
@@ -140,24 +138,38 @@ def _first_unequal(
     buf = np.empty(512, dtype=np.uint8)
     for i in range(slot.shape[0]):
         n, cut = _encode(i, buf, slot, tick, sim_bits, seq, client, status, wrench_bits, saturation, head, head_at, frame, frame_at)
-        r0, r1 = recorded_at[i], recorded_at[i + 1]
-        if r1 - r0 < n:
+        if not _equal_but_wall_clock(recorded, recorded_at[i], recorded_at[i + 1], buf, n, cut, _SERVER_TIME_TAG):
             return i
-        for k in range(cut):
-            if recorded[r0 + k] != buf[k]:
-                return i
-        q = r0 + cut
-        if q < r1 and recorded[q] == _SERVER_TIME_TAG:  # the recorded wall clock: passed over
-            q += 1
-            while q < r1 and recorded[q] >= 0x80:
-                q += 1
-            q += 1
-        if r1 - q != n - cut:
-            return i
-        for k in range(n - cut):
-            if recorded[q + k] != buf[cut + k]:
-                return i
     return -1
+
+
+@njit(cache=True, inline="always")
+def _equal_but_wall_clock(recorded: np.ndarray, r0: int, r1: int, buf: np.ndarray, n: int, cut: int, tag: int) -> bool:
+    """Whether recorded[r0:r1] is buf[:n] with, at ``cut``, perhaps a varint field ``tag`` (the wall clock) more."""
+    if r1 - r0 < n:
+        return False
+    for k in range(cut):
+        if recorded[r0 + k] != buf[k]:
+            return False
+    q = r0 + cut
+    if q < r1 and recorded[q] == tag:  # the recorded wall clock: passed over
+        q += 1
+        while q < r1 and recorded[q] >= 0x80:
+            q += 1
+        q += 1
+    if r1 - q != n - cut:
+        return False
+    for k in range(n - cut):
+        if recorded[q + k] != buf[cut + k]:
+            return False
+    return True
+
+
+def _blob(parts: list[bytes]) -> tuple[np.ndarray, np.ndarray]:
+    """``parts`` concatenated, and where each starts (n + 1 offsets)."""
+    at = np.zeros(len(parts) + 1, dtype=np.int64)
+    at[1:] = np.cumsum([len(p) for p in parts])
+    return np.frombuffer(b"".join(parts) or b"\0", dtype=np.uint8), at
 
 
 @njit(cache=True)
@@ -212,7 +224,266 @@ def first_unequal(rows: WrenchRows, recorded: list[bytes], fields: TraineeFields
     """
     if len(recorded) != len(rows):
         raise ValueError(f"{len(rows)} rows but {len(recorded)} recorded messages")
-    at = np.zeros(len(recorded) + 1, dtype=np.int64)
-    at[1:] = np.cumsum([len(d) for d in recorded])
-    blob = np.frombuffer(b"".join(recorded) or b"\0", dtype=np.uint8)
+    blob, at = _blob(recorded)
     return int(_first_unequal(blob, at, *_columns(rows), fields.head, fields.head_at, fields.frame, fields.frame_at))
+
+
+# ---- SessionState ------------------------------------------------------------------
+_STATE_SERVER_TIME_TAG = (5 << 3) | 0  # SessionState.server_time_ns
+
+
+@dataclass(frozen=True)
+class StateFields:
+    """Constant SessionState bytes: fields 1-2 (``head``), and per trainee its TraineeState fields 1-2
+    (``trainee``, concatenated at ``trainee_at``); ``offsets``: where payload_T, payload_V, proxy_T,
+    ee_T, handle_T, wrench and saturated start in the flat state."""
+
+    head: np.ndarray
+    trainee: np.ndarray
+    trainee_at: np.ndarray
+    offsets: np.ndarray
+
+
+def state_fields(schema_version: int, session: str, trainees: list[str], roles: list[int], flat_offsets: dict[str, int]) -> StateFields:
+    """The constant fields, serialized by protobuf itself."""
+    head = pb.SessionState(schema_version=schema_version, session=session).SerializeToString()
+    parts = [pb.TraineeState(trainee=t, role=r).SerializeToString() for t, r in zip(trainees, roles)]
+    at = np.zeros(len(parts) + 1, dtype=np.int64)
+    at[1:] = np.cumsum([len(p) for p in parts])
+    names = ("payload_T", "payload_V", "proxy_T", "ee_T", "handle_T", "wrench", "saturated")
+    return StateFields(
+        np.frombuffer(head, dtype=np.uint8).copy(), np.frombuffer(b"".join(parts), dtype=np.uint8).copy(), at,
+        np.array([flat_offsets[n] for n in names], dtype=np.int64),
+    )  # fmt: skip
+
+
+@njit(cache=True, inline="always")
+def _bits(x: float) -> np.uint64:
+    return np.array([x]).view(np.uint64)[0]
+
+
+@njit(cache=True, inline="always")
+def _sqrt_max0(v: float) -> float:
+    """math.sqrt(max(v, 0.0)) as Python computes it (max keeps its first argument unless 0.0 > v)."""
+    if 0.0 > v:
+        v = 0.0
+    return math.sqrt(v)
+
+
+@njit(cache=True)
+def _quaternion_of_rows(m: np.ndarray, o: int, q: np.ndarray) -> bool:
+    """``frames._quaternion_of_rows``: the same operations in the same order, into ``q``; False where
+    that function falls back to numpy (degenerate or non-finite rotations: left to the slow path)."""
+    m00, m01, m02 = m[o], m[o + 1], m[o + 2]
+    m10, m11, m12 = m[o + 4], m[o + 5], m[o + 6]
+    m20, m21, m22 = m[o + 8], m[o + 9], m[o + 10]
+    trace = m00 + m11 + m22
+    if trace >= m00 and trace >= m11 and trace >= m22:
+        s = 2.0 * _sqrt_max0(1.0 + trace)
+        if not s > 0.0:
+            return False
+        w, x, y, z = 0.25 * s, (m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s
+    elif m00 >= m11 and m00 >= m22:
+        s = 2.0 * _sqrt_max0(1.0 + m00 - m11 - m22)
+        if not s > 0.0:
+            return False
+        w, x, y, z = (m21 - m12) / s, 0.25 * s, (m01 + m10) / s, (m02 + m20) / s
+    elif m11 >= m22:
+        s = 2.0 * _sqrt_max0(1.0 + m11 - m00 - m22)
+        if not s > 0.0:
+            return False
+        w, x, y, z = (m02 - m20) / s, (m01 + m10) / s, 0.25 * s, (m12 + m21) / s
+    else:
+        s = 2.0 * _sqrt_max0(1.0 + m22 - m00 - m11)
+        if not s > 0.0:
+            return False
+        w, x, y, z = (m10 - m01) / s, (m02 + m20) / s, (m12 + m21) / s, 0.25 * s
+    norm = math.sqrt(w * w + x * x + y * y + z * z)
+    if not (0.0 < norm < math.inf):
+        return False
+    w, x, y, z = w / norm, x / norm, y / norm, z / norm
+    if w < 0.0:
+        w, x, y, z = -w, -x, -y, -z
+    q[0], q[1], q[2], q[3] = w + 0.0, x + 0.0, y + 0.0, z + 0.0
+    return True
+
+
+@njit(cache=True, inline="always")
+def _put_vec3_values(buf: np.ndarray, pos: int, tag: int, x: float, y: float, z: float) -> int:
+    buf[pos] = tag
+    start = pos + 2
+    end = _put_double(buf, start, 0x09, _bits(x))
+    end = _put_double(buf, end, 0x11, _bits(y))
+    end = _put_double(buf, end, 0x19, _bits(z))
+    buf[pos + 1] = end - start
+    return end
+
+
+@njit(cache=True)
+def _put_pose(buf: np.ndarray, pos: int, tag: int, m: np.ndarray, o: int, q: np.ndarray) -> int:
+    """A Pose submessage of the row-major 4x4 at m[o:o+16]; -1 if its rotation is left to the slow path."""
+    if not _quaternion_of_rows(m, o, q):
+        return -1
+    buf[pos] = tag
+    start = pos + 2
+    end = _put_vec3_values(buf, start, 0x0A, m[o + 3], m[o + 7], m[o + 11])
+    buf[end] = 0x12
+    qs = end + 2
+    qe = _put_double(buf, qs, 0x09, _bits(q[0]))
+    qe = _put_double(buf, qe, 0x11, _bits(q[1]))
+    qe = _put_double(buf, qe, 0x19, _bits(q[2]))
+    qe = _put_double(buf, qe, 0x21, _bits(q[3]))
+    buf[end + 1] = qe - qs
+    buf[pos + 1] = qe - start
+    return qe
+
+
+@njit(cache=True)
+def _put_six(buf: np.ndarray, pos: int, tag: int, v: np.ndarray, o: int) -> int:
+    """A Wrench or Twist submessage of v[o:o+6] (two Vec3s, fields 1 and 2)."""
+    buf[pos] = tag
+    start = pos + 2
+    end = _put_vec3_values(buf, start, 0x0A, v[o], v[o + 1], v[o + 2])
+    end = _put_vec3_values(buf, end, 0x12, v[o + 3], v[o + 4], v[o + 5])
+    buf[pos + 1] = end - start
+    return end
+
+
+@njit(cache=True)
+def _encode_state(
+    i: int, buf: np.ndarray, tick: np.ndarray, sim_time: np.ndarray, paused: np.ndarray, recording: np.ndarray, flat: np.ndarray,
+    wrench_to_lc: np.ndarray, status: np.ndarray, last_seq: np.ndarray, head: np.ndarray, trainee: np.ndarray,
+    trainee_at: np.ndarray, offsets: np.ndarray,
+) -> tuple[int, int]:  # fmt: skip
+    """Row ``i`` without its server_time_ns: (its length, where field 5 would go); length -1 if a
+    rotation is left to the slow path."""
+    m = flat[i]
+    n = status.shape[1]
+    q = np.empty(4)
+    ts = np.empty(512, dtype=np.uint8)  # one TraineeState, its length not known before it is written
+    pos = 0
+    for k in range(head.shape[0]):
+        buf[pos] = head[k]
+        pos += 1
+    if tick[i] != _U64(0):
+        buf[pos] = 0x18
+        pos = _put_varint(buf, pos + 1, tick[i])
+    pos = _put_double(buf, pos, 0x21, _bits(sim_time[i]))
+    cut = pos
+    if paused[i]:
+        buf[pos], buf[pos + 1] = 0x30, 1
+        pos += 2
+    pos = _put_pose(buf, pos, 0x3A, m, offsets[0], q)
+    if pos < 0:
+        return -1, 0
+    pos = _put_six(buf, pos, 0x42, m, offsets[1])
+    w_at, s_at = offsets[5], offsets[6]
+    for t in range(n):
+        tp = 0
+        for k in range(trainee_at[t], trainee_at[t + 1]):
+            ts[tp] = trainee[k]
+            tp += 1
+        if status[i, t] != 0:
+            ts[tp] = 0x18
+            tp = _put_varint(ts, tp + 1, _U64(status[i, t]))
+        for field, base in ((0x22, offsets[2]), (0x2A, offsets[3]), (0x32, offsets[4])):
+            tp = _put_pose(ts, tp, field, m, base + 16 * t, q)
+            if tp < 0:
+                return -1, 0
+        tp = _put_six(ts, tp, 0x3A, m, w_at + 6 * t)
+        mask = 0
+        for c in range(6):
+            if m[s_at + 6 * t + c] != 0.0:
+                mask |= 1 << c
+        if mask != 0:
+            ts[tp] = 0x40
+            tp = _put_varint(ts, tp + 1, _U64(mask))
+        if last_seq[i, t] != _U64(0):
+            ts[tp] = 0x48
+            tp = _put_varint(ts, tp + 1, last_seq[i, t])
+        buf[pos] = 0x4A
+        pos = _put_varint(buf, pos + 1, _U64(tp))
+        buf[pos : pos + tp] = ts[:tp]
+        pos += tp
+    team, internal = team_and_internal_compiled(wrench_to_lc[i], m[w_at : w_at + 6 * n].copy().reshape(n, 6))
+    pos = _put_six(buf, pos, 0x52, team, 0)
+    pos = _put_six(buf, pos, 0x5A, internal, 0)
+    if recording[i]:
+        buf[pos], buf[pos + 1] = 0x60, 1
+        pos += 2
+    return pos, cut
+
+
+def _state_columns(rows: Any) -> tuple[np.ndarray, ...]:
+    return (
+        np.ascontiguousarray(rows.tick, dtype=np.uint64), np.ascontiguousarray(rows.sim_time, dtype=np.float64),
+        np.ascontiguousarray(rows.paused, dtype=np.bool_), np.ascontiguousarray(rows.recording, dtype=np.bool_),
+        np.ascontiguousarray(rows.flat, dtype=np.float64), np.ascontiguousarray(rows.wrench_to_lc, dtype=np.float64),
+        np.ascontiguousarray(rows.status, dtype=np.int64), np.ascontiguousarray(rows.last_seq, dtype=np.uint64),
+    )  # fmt: skip
+
+
+def _state_buffer(n_trainees: int) -> np.ndarray:
+    return np.empty(256 + 320 * n_trainees, dtype=np.uint8)  # a TraineeState is at most ~300 bytes
+
+
+@njit(cache=True)
+def _states_first_unequal(
+    recorded: np.ndarray, recorded_at: np.ndarray, buf: np.ndarray, tick: np.ndarray, sim_time: np.ndarray, paused: np.ndarray,
+    recording: np.ndarray, flat: np.ndarray, wrench_to_lc: np.ndarray, status: np.ndarray, last_seq: np.ndarray,
+    head: np.ndarray, trainee: np.ndarray, trainee_at: np.ndarray, offsets: np.ndarray,
+) -> int:  # fmt: skip
+    for i in range(tick.shape[0]):
+        n, cut = _encode_state(i, buf, tick, sim_time, paused, recording, flat, wrench_to_lc, status, last_seq, head, trainee, trainee_at, offsets)
+        if n < 0 or not _equal_but_wall_clock(recorded, recorded_at[i], recorded_at[i + 1], buf, n, cut, _STATE_SERVER_TIME_TAG):
+            return i
+    return -1
+
+
+@njit(cache=True)
+def _encode_states(
+    buf: np.ndarray, tick: np.ndarray, sim_time: np.ndarray, paused: np.ndarray, recording: np.ndarray, flat: np.ndarray,
+    wrench_to_lc: np.ndarray, status: np.ndarray, last_seq: np.ndarray, head: np.ndarray, trainee: np.ndarray,
+    trainee_at: np.ndarray, offsets: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    m = tick.shape[0]
+    out = np.empty(m * buf.shape[0], dtype=np.uint8)
+    at = np.zeros(m + 1, dtype=np.int64)
+    for i in range(m):
+        n, _ = _encode_state(i, buf, tick, sim_time, paused, recording, flat, wrench_to_lc, status, last_seq, head, trainee, trainee_at, offsets)
+        if n < 0:
+            at[i + 1] = at[i]
+            continue
+        out[at[i] : at[i] + n] = buf[:n]
+        at[i + 1] = at[i] + n
+    return out, at
+
+
+def encode_session_states(rows: Any, fields: StateFields) -> list[bytes | None]:
+    """Each row's SessionState serialized as protobuf does, server_time_ns 0 (None where a rotation
+    is degenerate: that is left to the slow path)."""
+    cols = _state_columns(rows)
+    out, at = _encode_states(_state_buffer(cols[6].shape[1]), *cols, fields.head, fields.trainee, fields.trainee_at, fields.offsets)
+    data = out.tobytes()
+    return [data[at[i] : at[i + 1]] or None for i in range(len(rows))]
+
+
+def states_first_unequal(rows: Any, recorded: list[bytes], fields: StateFields) -> int:
+    """Index of the first row whose encoding differs from ``recorded[i]`` (server_time_ns aside), -1 if none."""
+    if len(recorded) != len(rows):
+        raise ValueError(f"{len(rows)} rows but {len(recorded)} recorded messages")
+    blob, at = _blob(recorded)
+    cols = _state_columns(rows)
+    return int(_states_first_unequal(blob, at, _state_buffer(cols[6].shape[1]), *cols, fields.head, fields.trainee, fields.trainee_at, fields.offsets))
+
+
+def quaternion_of_matrix(m: np.ndarray) -> tuple[float, float, float, float] | None:
+    """The compiled ``frames._quaternion_of_rows`` of a 4x4 (row-major) transform; None where that
+    function falls back to numpy (the slow path decides those).
+
+    >>> quaternion_of_matrix(np.eye(4))
+    (1.0, 0.0, 0.0, 0.0)
+    """
+    q = np.empty(4)
+    ok = _quaternion_of_rows(np.ascontiguousarray(m, dtype=np.float64).ravel(), 0, q)
+    return tuple(q.tolist()) if ok else None

@@ -543,7 +543,7 @@ class SessionModel:
         (for two trainees pushing against each other with ±F it is F). Signs follow
         trainee 1's remainder.
         """
-        return _team_and_internal(self.wrench_to_lc, np.ascontiguousarray(wrench, dtype=np.float64))
+        return team_and_internal_wrench(self.wrench_to_lc, wrench)
 
     def with_config(self, cfg: SessionConfig) -> "SessionModel":
         """A model for a changed config (same trainees), keeping robot bases: live parameter changes."""
@@ -556,9 +556,19 @@ class SessionModel:
         return model
 
 
+def team_and_internal_wrench(wrench_to_lc: np.ndarray, wrench: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:meth:`SessionModel.team_and_internal_wrench` with the map to the CoM given (``wrench_to_lc``, (N, 6, 6)).
+
+    >>> team, internal = team_and_internal_wrench(np.array([np.eye(6)] * 2), np.array([[1.0, 0, 0, 0, 0, 0], [-1.0, 0, 0, 0, 0, 0]]))
+    >>> team.tolist(), internal.tolist()
+    ([0.0, 0.0, 0.0, 0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    """
+    return team_and_internal_compiled(np.ascontiguousarray(wrench_to_lc, dtype=np.float64), np.ascontiguousarray(wrench, dtype=np.float64))
+
+
 @njit(cache=True)
-def _team_and_internal(wrench_to_lc: np.ndarray, wrench: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """:meth:`SessionModel.team_and_internal_wrench` (compiled: a SessionState needs it 60 times a
+def team_and_internal_compiled(wrench_to_lc: np.ndarray, wrench: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`team_and_internal_wrench` (compiled: a SessionState needs it 60 times a
     second, and the numpy version is eight small-array calls)."""
     n = wrench.shape[0]
     mapped = np.empty((n, 6))

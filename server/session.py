@@ -285,6 +285,28 @@ class WrenchRows:
         )  # fmt: skip
 
 
+@dataclass(frozen=True)
+class StateRows:
+    """A run of SessionStates as what they are built from (row i of each array is one), in publication order.
+
+    ``flat``: the flat physics state (``SessionModel.flatten``) at each, ``wrench_to_lc`` the model's
+    map of trainee wrenches to the payload (for the team and internal wrenches); ``status`` /
+    ``last_seq`` per trainee. Built by :meth:`SessionCore.take_state_rows` for replay's bulk comparison.
+    """
+
+    tick: np.ndarray  # uint64 (m,)
+    sim_time: np.ndarray  # float64
+    paused: np.ndarray  # bool
+    recording: np.ndarray  # bool
+    flat: np.ndarray  # float64 (m, F)
+    wrench_to_lc: np.ndarray  # float64 (m, N, 6, 6)
+    status: np.ndarray  # int64 (m, N)
+    last_seq: np.ndarray  # uint64 (m, N)
+
+    def __len__(self) -> int:
+        return int(self.tick.shape[0])
+
+
 @dataclass
 class _TraineeSlot:
     """Mutable per-trainee bookkeeping of a SessionCore (internal)."""
@@ -379,6 +401,7 @@ class SessionCore:
         self._wrench_rows: list[tuple[int, int, float, int, int, int, int]] | None = None
         self._wrench_traces: list[tuple[np.ndarray, np.ndarray]] = []  # (wrenches, saturated) the rows index
         self._wrench_trace_rows = 0
+        self._state_rows: list[tuple | pb.SessionState] | None = None  # SessionStates as rows (collect_state_rows)
         self._input_keys = {  # what _split_key makes of each trainee's input keys, looked up instead
             f"{keys.PREFIX}/{session}/{s.name}/{leaf}": (session, s.name, leaf)
             for s in self.slots for leaf in (keys.HANDLE, keys.MEASURED_WRENCH)
@@ -1086,12 +1109,49 @@ class SessionCore:
                 rows.append((s.index, self.tick, sim_time, s.last_seq or 0, s.last_client_time_ns, s.status, trace_row))
                 s.answer_pending = False
 
+    def collect_state_rows(self) -> None:
+        """From now on keep the SessionStates as :class:`StateRows` for :meth:`take_state_rows` instead of
+        returning them from :meth:`advance` (for replay's bulk comparison; the compiled path only)."""
+        if not self.model.fused:
+            raise ValueError("collect_state_rows() needs the compiled path (every trainee virtual, spherical wrists, inertial frame)")
+        if self._state_rows is None:
+            self._state_rows = []
+
+    def take_state_rows(self) -> StateRows | list[pb.SessionState] | None:
+        """The SessionStates collected since the last call (None if none). As messages instead if the
+        model stopped running the compiled path meanwhile (a live parameter change can do that)."""
+        rows = self._state_rows
+        if not rows:
+            return None
+        self._state_rows = []
+        if any(isinstance(r, pb.SessionState) for r in rows):
+            return [r if isinstance(r, pb.SessionState) else self._state_message(r) for r in rows]
+        tick, sim_time, paused, recording, flat, wrench_to_lc, slots = zip(*rows)
+        slots = np.array(slots, dtype=object).reshape(len(rows), len(self.slots), 2)
+        return StateRows(
+            tick=np.array(tick, dtype=np.uint64), sim_time=np.array(sim_time, dtype=np.float64), paused=np.array(paused, dtype=bool),
+            recording=np.array(recording, dtype=bool), flat=np.stack(flat), wrench_to_lc=np.stack(wrench_to_lc),
+            status=slots[:, :, 0].astype(np.int64), last_seq=slots[:, :, 1].astype(np.uint64),
+        )  # fmt: skip
+
+    def _state_message(self, row: tuple) -> pb.SessionState:
+        """A collected row as its SessionState message."""
+        tick, sim_time, paused, recording, flat, wrench_to_lc, slots = row
+        return self._session_state_of(tick, sim_time, paused, recording, flat.tolist(), wrench_to_lc, slots)
+
     def _scheduled_outputs(self, out: list[tuple[str, Message]]) -> None:
         """The SessionState and throttled Errors due at the current tick."""
         slot_no = self._state_slot_at(self.tick)
         if slot_no > self._state_slot:
             self._state_slot = slot_no
-            out.append((self.state_key, self.session_state()))
+            rows = self._state_rows
+            if rows is None:
+                out.append((self.state_key, self.session_state()))
+            elif self.model.fused:
+                slots = tuple((s.status, s.last_seq or 0) for s in self.slots)
+                rows.append((self.tick, self._physics_tick * self.model.dt, self.paused, self.recording, self._flat, self.model.wrench_to_lc, slots))
+            else:
+                rows.append(self.session_state())
         if self._error_pending and self.tick % self._error_ticks == 0:
             self._flush_errors(out, force_due=True)
 
@@ -1207,31 +1267,41 @@ class SessionCore:
             values, sim_time = self._flat.tolist(), self._physics_tick * self.model.dt
         else:
             values, sim_time = self.model.flatten(self.state).tolist(), float(self.state.time)
+        slots = tuple((s.status, s.last_seq or 0) for s in self.slots)
+        return self._session_state_of(self.tick, sim_time, self.paused, self.recording, values, self.model.wrench_to_lc, slots)
+
+    def _session_state_of(
+        self, tick: int, sim_time: float, paused: bool, recording: bool, values: list[float], wrench_to_lc: np.ndarray,
+        slots: tuple[tuple[int, int], ...],
+    ) -> pb.SessionState:  # fmt: skip
+        """A SessionState from a flat physics state's values and each trainee's (status, last_seq)."""
+        from cocarry.server.physics import team_and_internal_wrench
+
         at = self.model.flat_offsets
         msg = pb.SessionState(
             schema_version=SCHEMA_VERSION,
             session=self.session,
-            tick=self.tick,
+            tick=tick,
             sim_time=sim_time,
-            paused=self.paused,
-            recording=self.recording,
+            paused=paused,
+            recording=recording,
         )
         n = len(self.slots)
         wrench = np.array(values[at["wrench"] : at["wrench"] + 6 * n]).reshape(n, 6)
-        team, internal = self.model.team_and_internal_wrench(wrench)
+        team, internal = team_and_internal_wrench(wrench_to_lc, wrench)
         frames.fill_pose_flat_unchecked(msg.payload_pose, values, at["payload_T"])
         frames.fill_twist_unchecked(msg.payload_twist, np.array(values[at["payload_V"] : at["payload_V"] + 6]))
         frames.fill_wrench_unchecked(msg.team_wrench, team)
         frames.fill_wrench_unchecked(msg.internal_wrench, internal)
-        for s in self.slots:
+        for s, (status, last_seq) in zip(self.slots, slots):
             i = s.index
             flags = values[at["saturated"] + 6 * i : at["saturated"] + 6 * i + 6]
             trainee = msg.trainees.add(
                 trainee=s.name,
                 role=ROLE_OF_CONFIG[s.role],
-                status=s.status,
+                status=status,
                 saturation=self._saturation_mask(flags),
-                last_seq=s.last_seq or 0,
+                last_seq=last_seq,
             )
             frames.fill_pose_flat_unchecked(trainee.proxy, values, at["proxy_T"] + 16 * i)
             frames.fill_pose_flat_unchecked(trainee.end_effector, values, at["ee_T"] + 16 * i)

@@ -109,14 +109,19 @@ def _run(rows: bool) -> tuple[dict[str, list[bytes]], SessionCore]:
             for i, m in enumerate(messages(taken)):
                 by_topic.setdefault(core.wrench_keys[m.trainee], []).append(m.SerializeToString())
 
+    drive(core, 37, collect)
+    return by_topic, core
+
+
+def drive(core: SessionCore, chunk: int, collect) -> None:  # noqa: ANN001
+    """The batching script through ``core``, advancing at most ``chunk`` ticks a call; ``collect(outputs)`` after each."""
     for tick, key, payload in _script() + [(1000, "", b"")]:
         while core.tick < tick:
-            collect(core.advance(min(tick - core.tick, 37)))
+            collect(core.advance(min(tick - core.tick, chunk)))
         if key.endswith("/control"):
             core.command(payload, tick * 1_000_000)
         elif key:
             core.submit(key, payload, tick * 1_000_000)
-    return by_topic, core
 
 
 def test_rows_are_the_wrench_outs_the_core_sends():
@@ -199,3 +204,103 @@ def test_a_dropped_wrench_is_counted_by_the_message_by_message_replay(recording:
     result = replay(cut)
     assert not result.bulk and result.outputs_skipped_dropped == 1
     assert result.first_mismatch is None
+
+
+# ---- SessionStates ---------------------------------------------------------------------------
+def _rotations() -> st.SearchStrategy:
+    axis = st.tuples(*[st.floats(-1, 1)] * 3).filter(lambda a: sum(c * c for c in a) > 1e-6)
+    angle = st.one_of(st.floats(-1e-6, 1e-6), st.floats(-math.pi, math.pi), st.floats(math.pi - 1e-6, math.pi), st.just(math.pi))
+    return st.tuples(axis, angle)
+
+
+@settings(max_examples=300, deadline=None)
+@given(_rotations(), st.floats(-1e-9, 1e-9))
+def test_the_compiled_quaternion_is_the_python_one_bit_for_bit(axis_angle, noise):
+    import pinocchio as pin
+
+    from cocarry.protocol.frames import _quaternion_of_rows
+    from cocarry.recordings.wire_match import quaternion_of_matrix
+
+    axis, angle = axis_angle
+    a = np.array(axis) / np.linalg.norm(axis)
+    T = np.eye(4)
+    T[:3, :3] = pin.exp3(a * angle) + noise  # near identity and near pi, slightly off orthonormal
+    T[:3, 3] = [1.0, -2.0, 0.5]
+    compiled = quaternion_of_matrix(T)
+    assert compiled is not None
+    assert np.array(compiled).view(np.uint64).tolist() == np.array(_quaternion_of_rows(T.ravel().tolist(), 0)).view(np.uint64).tolist()
+
+
+def test_degenerate_rotations_are_left_to_the_slow_path():
+    from cocarry.recordings.wire_match import quaternion_of_matrix
+
+    huge = np.eye(4) * 1e308  # its trace overflows
+    with_inf = np.eye(4)
+    with_inf[0, 1] = np.inf
+    for bad in (np.full((4, 4), np.nan), huge, with_inf):
+        assert quaternion_of_matrix(bad) is None
+    assert quaternion_of_matrix(np.zeros((4, 4))) == (1.0, 0.0, 0.0, 0.0)  # as frames gives it: not degenerate there
+
+
+def _states(rows: bool) -> tuple[list, SessionCore]:
+    core = SessionCore(default_config(2), S, PARAMS)
+    if rows:
+        core.collect_state_rows()
+    out: list = []
+
+    def collect(outputs: list) -> None:
+        out.extend(m for _k, m in outputs if isinstance(m, pb.SessionState))
+        taken = core.take_state_rows() if rows else None
+        if taken is not None:
+            out.append(taken)
+
+    drive(core, 41, collect)
+    return out, core
+
+
+def test_state_rows_encode_to_the_session_states_the_core_sends():
+    from cocarry.recordings.wire_match import encode_session_states, state_fields, states_first_unequal
+    from cocarry.server.session import ROLE_OF_CONFIG
+
+    sent, _ = _states(rows=False)
+    taken, core = _states(rows=True)
+    fields = state_fields(SCHEMA_VERSION, S, NAMES, [ROLE_OF_CONFIG[s.role] for s in core.slots], core.model.flat_offsets)
+    encoded = [e for rows in taken for e in encode_session_states(rows, fields)]
+    assert len(sent) == len(encoded) > 50
+    assert encoded == [m.SerializeToString() for m in sent]  # paused ones, stale and released trainees included
+    assert any(m.paused for m in sent) and {t.status for m in sent for t in m.trainees} >= {pb.TRAINEE_STATUS_STALE, pb.TRAINEE_STATUS_RELEASED}
+    rows = taken[3]
+    recorded = []
+    for i in range(len(rows)):
+        m = sent[sum(len(r) for r in taken[:3]) + i]
+        m.server_time_ns = 1_765_000_000_000_000_000 + i
+        recorded.append(m.SerializeToString())
+    assert states_first_unequal(rows, recorded, fields) == -1
+    changed = pb.SessionState.FromString(recorded[-1])
+    changed.trainees[1].handle.orientation.z = np.nextafter(changed.trainees[1].handle.orientation.z, 1.0)
+    assert states_first_unequal(rows, recorded[:-1] + [changed.SerializeToString()], fields) == len(rows) - 1
+
+
+def test_state_rows_become_messages_when_the_model_leaves_the_compiled_path():
+    """A live parameter change can leave the compiled path (here: wrist offsets, a non-spherical wrist);
+    the rows collected before it come back as messages with those after it, in order."""
+    import dataclasses
+
+    def run(rows: bool) -> list[bytes]:
+        core = SessionCore(default_config(2), S, PARAMS)
+        if rows:
+            core.collect_state_rows()
+        out = [m for _k, m in core.advance(40) if isinstance(m, pb.SessionState)]
+        cfg = dataclasses.replace(core.cfg, robot=dataclasses.replace(core.cfg.robot, wrist_offsets=((0.0, 0.0, 0.01), (0, 0, 0), (0, 0, 0))))
+        core.cfg, core.model = cfg, core.model.with_config(cfg)
+        assert not core.model.fused
+        core.state = core.state  # the flat state goes with the compiled path
+        out += [m for _k, m in core.advance(40) if isinstance(m, pb.SessionState)]
+        taken = core.take_state_rows() if rows else None
+        if taken is not None:
+            assert isinstance(taken, list)
+            out += taken
+        return [m.SerializeToString() for m in out]
+
+    sent, collected = run(rows=False), run(rows=True)
+    assert len(sent) >= 4 and collected == sent
