@@ -590,13 +590,16 @@ def _replay_segment(
     """One segment's replay; the counts in its result are its own (see :func:`replay`).
     ``fresh_core``: an unused core of the recording's config, for a segment from the session start.
 
-    Its WrenchOuts are compared in bulk first; whatever that leaves undecided (any difference,
-    a dropped output) replays the segment again message by message, whose result is the one
-    returned: the same verdict, counts and first mismatch either way.
+    Its outputs are compared in bulk first, the physics deferred until its state is needed;
+    whatever that leaves undecided (any difference, a dropped output, a physics step refused)
+    replays the segment again message by message, whose result is the one returned: the same
+    verdict, counts and first mismatch either way.
     """
+    from cocarry.server.session import DeferredPhysicsError
+
     try:
         return _replay_segment_once(path, segment, keep_going, progress, max_extra_ticks, fresh_core, bulk=True)
-    except _Bail:
+    except (_Bail, DeferredPhysicsError):
         return _replay_segment_once(path, segment, keep_going, progress, max_extra_ticks, None, bulk=False)
 
 
@@ -649,6 +652,7 @@ def _replay_segment_once(
         wrench_fields = trainee_fields(SCHEMA_VERSION, session, names, core.proxy_frames)
         if core.model.fused:
             core.collect_state_rows()
+            core.defer_physics()
             state_fields_ = state_fields(SCHEMA_VERSION, session, names, [ROLE_OF_CONFIG[s.role] for s in core.slots], core.model.flat_offsets)
         result.bulk = True
     apply = _input_applier(core)

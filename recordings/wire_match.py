@@ -20,12 +20,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numba import njit
 
 from cocarry.protocol import cocarry_pb2 as pb
+from cocarry.server import physics
+from cocarry.server.kernels import drop_stale_cache
 from cocarry.server.physics import team_and_internal_compiled
 from cocarry.server.session import SCHEMA_VERSION, WrenchRows
 
@@ -487,3 +490,9 @@ def quaternion_of_matrix(m: np.ndarray) -> tuple[float, float, float, float] | N
     q = np.empty(4)
     ok = _quaternion_of_rows(np.ascontiguousarray(m, dtype=np.float64).ravel(), 0, q)
     return tuple(q.tolist()) if ok else None
+
+
+try:  # before the first call: _encode_state compiles physics' team_and_internal_compiled into itself
+    drop_stale_cache(Path(_encode_state._cache._cache_path), Path(physics.__file__), "wire_match.*.nb[ic]", "wire_match.physics-sha256")
+except (AttributeError, OSError):  # another numba, or no writable cache folder
+    pass

@@ -773,8 +773,45 @@ def session_ticks(
     ``s_in`` is the flat state (:func:`unpack_state`), read only; the state after the last tick goes
     to ``s_out``, and each tick's wrenches and saturation flags to ``trace_*[t]``. ``jcache``
     (:func:`jacobian_cache`): the start's Jacobians if it holds them, the end's after.
+    The handle commands are those of ``physics.HandleCommands``; one stretch of :func:`session_ticks_batch`.
     """
     n = active.shape[0]
+    packed = np.empty((1, 40 * n + 8))
+    row = packed[0]
+    for i in range(n):
+        row[i] = 1.0 if active[i] else 0.0
+        row[39 * n + i] = since_tick[i]
+        for a in range(4):
+            for b in range(4):
+                row[n + 16 * i + 4 * a + b] = anchor[i, a, b]
+                row[17 * n + 16 * i + 4 * a + b] = raw_T[i, a, b]
+        for a in range(3):
+            row[33 * n + 3 * i + a] = velocity[i, a]
+            row[36 * n + 3 * i + a] = omega[i, a]
+    row[40 * n] = max_h
+    for a in range(6):
+        row[40 * n + 1 + a] = kick[a]
+    row[40 * n + 7] = kick_until
+    ks = np.full(1, n_ticks, dtype=np.int64)
+    tick0s = np.full(1, tick0, dtype=np.int64)
+    session_ticks_batch(ks, tick0s, packed, cf, ints, s_in, s_out.reshape((1, s_out.shape[0])), trace_wrench, trace_saturated, jcache)
+
+
+@njit(cache=True, nogil=True)
+def session_ticks_batch(ks, tick0s, packed, cf, ints, s_in, s_outs, trace_wrench, trace_saturated, jcache):  # noqa: ANN001, ANN201
+    """Stretches of :func:`session_ticks` back to back in one call: stretch ``s`` runs ``ks[s]`` ticks
+    from ``tick0s[s]`` with the handle commands ``packed[s]`` (``physics.pack_commands``), from where
+    the one before it ended (``s_in`` for the first); its end state goes to ``s_outs[s]``, its ticks'
+    wrenches and flags to the next ``ks[s]`` rows of the traces. Replay's deferred physics runs on
+    this; one stretch is :func:`session_ticks` (the same results, bit for bit: ``tests/test_kernels.py``)."""
+    n = trace_wrench.shape[1]
+    active = np.empty(n, dtype=np.bool_)
+    anchor = np.empty((n, 4, 4))
+    raw_T = np.empty((n, 4, 4))
+    velocity = np.empty((n, 3))
+    omega = np.empty((n, 3))
+    since_tick = np.empty(n, dtype=np.int64)
+    kick = np.empty(6)
     kind, axis = ints[0], ints[1]
     nj = kind.shape[0]
     rows, vec3, inertia, ends, T4, T6, limits, payload, scalars = unpack_constants(cf, n, nj)
@@ -815,67 +852,83 @@ def session_ticks(
     for k in range(n):
         if not _cached_jacobian(jcache[k], Q_c[0, k], Q_c[1, k], J[k], Jd[k]):
             chain.jacobian_rate_into(kind, axis, vec3[1], ends[1], Q_c[0, k], Q_c[1, k], cws, Jc, J[k], Jd[k])
-    for t in range(n_ticks):
-        tick = tick0 + t
-        w_c, w_prev, prox = W_c[0], W_c[1], P_c[0]
-        q_c, qd_c, qdd_c, cur_c = Q_c[0], Q_c[1], Q_c[2], Q_c[3]
-        q_n, qd_n, qdd_n, cur_n = Q_n[0], Q_n[1], Q_n[2], Q_n[3]
-        handle = P_n[2]
-        handle_commands(tick, dt, prox, active, anchor, raw_T, velocity, omega, since_tick, max_h, handle, S4)
-        # 1. references from the proxies
-        stage_references(T_sb, prox, hist, w_c, w_prev, min_cos, dt, refs, new_hist, singular, S4[0])
-        for k in range(n):
-            ik_n[k] = ik[k] + 1 if singular[k] else ik[k]
-            # 2. inverse system with the estimated chain (paper eq. 3), then the true motors
-            for i in range(nj):
-                jerk[i] = refs[3, k, i] + ka[i] * (refs[2, k, i] - qdd_c[k, i]) + kd[i] * (refs[1, k, i] - qd_c[k, i]) + kp[i] * (refs[0, k, i] - q_c[k, i])
-            chain.rnea_rate_into(
-                kind, axis, vec3[0], rows[0], vec3[2], inertia[0], rows[2], ends[2],
-                q_c[k], qd_c[k], qdd_c[k], jerk, cws, tau, rate,
-            )
-            F, Fd = w_c[k], refs[4, k]
-            for i in range(nj):
-                JF = JdF = JFd = 0.0
-                for r in range(6):
-                    JF += J[k, r, i] * F[r]
-                    JdF += Jd[k, r, i] * F[r]
-                    JFd += J[k, r, i] * Fd[r]
-                tau_req = tau[i] + est_d[i] * qd_c[k, i] + JF
-                tau_req_dot = rate[i] + est_d[i] * qdd_c[k, i] + JdF + JFd
-                U = est_La[i] * (tau_req_dot / est_kt[i]) + est_Ra[i] * (tau_req / est_kt[i]) + est_emf[i] * qd_c[k, i]
-                ss = (U - tr_emf[i] * qd_c[k, i]) / tr_Ra[i]
-                cur_n[k, i] = ss + (cur_c[k, i] - ss) * decay[i]
-                acc[i] = tr_kt[i] * cur_n[k, i] - tr_d[i] * qd_c[k, i] - JF  # joint torque for the plant
-            # 3. the true plant: q̈ = M⁻¹(τ − c), semi-implicit Euler
-            chain.forward_dynamics_into(
-                kind, axis, vec3[1], rows[1], vec3[3], inertia[1], rows[3], ends[3],
-                q_c[k], qd_c[k], acc, fws, M, L, qdd_n[k],
-            )
-            for i in range(nj):
-                qd_n[k, i] = qd_c[k, i] + qdd_n[k, i] * dt
-                q_n[k, i] = q_c[k, i] + qd_n[k, i] * dt
-            chain.jacobian_rate_into(kind, axis, vec3[1], ends[1], q_n[k], qd_n[k], cws, Jc, J_new[k], Jd_new[k])
-        # 4. sensors, payload, proxies; the wrenches and flags also to this tick's trace rows
-        F_kick = kick if tick < kick_until else kick_off
-        over = trace_saturated[t]
-        stage_outputs(
-            q_n, qd_n, J_new, T_bs, handle, G_p, limits, w_c, active, scalars, wrench_to_lc, F_kick, T_c, V_c, T_lcp,
-            payload, P_n[1], V_E, W_n[0], over, T_n, V_n, P_n[0], S4, S6,
-        )  # fmt: skip
-        for k in range(n):
-            for i in range(6):
-                trace_wrench[t, k, i] = W_n[0, k, i]
-                W_n[1, k, i] = w_c[k, i]
-                W_n[2, k, i] = over[k, i]
-        s_c, s_n = s_n, s_c
-        T_c, V_c, W_c, P_c, Q_c, hist, ik, T_n, V_n, W_n, P_n, Q_n, new_hist, ik_n = (
-            T_n, V_n, W_n, P_n, Q_n, new_hist, ik_n, T_c, V_c, W_c, P_c, Q_c, hist, ik)  # fmt: skip
-        J, J_new = J_new, J
-        Jd, Jd_new = Jd_new, Jd
+    t = 0  # the trace row of this tick
+    for stretch in range(ks.shape[0]):
+        row = packed[stretch]
+        for i in range(n):
+            active[i] = row[i] != 0.0
+            since_tick[i] = np.int64(row[39 * n + i])
+            for a in range(4):
+                for b in range(4):
+                    anchor[i, a, b] = row[n + 16 * i + 4 * a + b]
+                    raw_T[i, a, b] = row[17 * n + 16 * i + 4 * a + b]
+            for a in range(3):
+                velocity[i, a] = row[33 * n + 3 * i + a]
+                omega[i, a] = row[36 * n + 3 * i + a]
+        max_h, kick_until = row[40 * n], np.int64(row[40 * n + 7])
+        for a in range(6):
+            kick[a] = row[40 * n + 1 + a]
+        for tick in range(tick0s[stretch], tick0s[stretch] + ks[stretch]):
+            w_c, w_prev, prox = W_c[0], W_c[1], P_c[0]
+            q_c, qd_c, qdd_c, cur_c = Q_c[0], Q_c[1], Q_c[2], Q_c[3]
+            q_n, qd_n, qdd_n, cur_n = Q_n[0], Q_n[1], Q_n[2], Q_n[3]
+            handle = P_n[2]
+            handle_commands(tick, dt, prox, active, anchor, raw_T, velocity, omega, since_tick, max_h, handle, S4)
+            # 1. references from the proxies
+            stage_references(T_sb, prox, hist, w_c, w_prev, min_cos, dt, refs, new_hist, singular, S4[0])
+            for k in range(n):
+                ik_n[k] = ik[k] + 1 if singular[k] else ik[k]
+                # 2. inverse system with the estimated chain (paper eq. 3), then the true motors
+                for i in range(nj):
+                    jerk[i] = refs[3, k, i] + ka[i] * (refs[2, k, i] - qdd_c[k, i]) + kd[i] * (refs[1, k, i] - qd_c[k, i]) + kp[i] * (refs[0, k, i] - q_c[k, i])
+                chain.rnea_rate_into(
+                    kind, axis, vec3[0], rows[0], vec3[2], inertia[0], rows[2], ends[2],
+                    q_c[k], qd_c[k], qdd_c[k], jerk, cws, tau, rate,
+                )
+                F, Fd = w_c[k], refs[4, k]
+                for i in range(nj):
+                    JF = JdF = JFd = 0.0
+                    for r in range(6):
+                        JF += J[k, r, i] * F[r]
+                        JdF += Jd[k, r, i] * F[r]
+                        JFd += J[k, r, i] * Fd[r]
+                    tau_req = tau[i] + est_d[i] * qd_c[k, i] + JF
+                    tau_req_dot = rate[i] + est_d[i] * qdd_c[k, i] + JdF + JFd
+                    U = est_La[i] * (tau_req_dot / est_kt[i]) + est_Ra[i] * (tau_req / est_kt[i]) + est_emf[i] * qd_c[k, i]
+                    ss = (U - tr_emf[i] * qd_c[k, i]) / tr_Ra[i]
+                    cur_n[k, i] = ss + (cur_c[k, i] - ss) * decay[i]
+                    acc[i] = tr_kt[i] * cur_n[k, i] - tr_d[i] * qd_c[k, i] - JF  # joint torque for the plant
+                # 3. the true plant: q̈ = M⁻¹(τ − c), semi-implicit Euler
+                chain.forward_dynamics_into(
+                    kind, axis, vec3[1], rows[1], vec3[3], inertia[1], rows[3], ends[3],
+                    q_c[k], qd_c[k], acc, fws, M, L, qdd_n[k],
+                )
+                for i in range(nj):
+                    qd_n[k, i] = qd_c[k, i] + qdd_n[k, i] * dt
+                    q_n[k, i] = q_c[k, i] + qd_n[k, i] * dt
+                chain.jacobian_rate_into(kind, axis, vec3[1], ends[1], q_n[k], qd_n[k], cws, Jc, J_new[k], Jd_new[k])
+            # 4. sensors, payload, proxies; the wrenches and flags also to this tick's trace rows
+            F_kick = kick if tick < kick_until else kick_off
+            over = trace_saturated[t]
+            stage_outputs(
+                q_n, qd_n, J_new, T_bs, handle, G_p, limits, w_c, active, scalars, wrench_to_lc, F_kick, T_c, V_c, T_lcp,
+                payload, P_n[1], V_E, W_n[0], over, T_n, V_n, P_n[0], S4, S6,
+            )  # fmt: skip
+            for k in range(n):
+                for i in range(6):
+                    trace_wrench[t, k, i] = W_n[0, k, i]
+                    W_n[1, k, i] = w_c[k, i]
+                    W_n[2, k, i] = over[k, i]
+            s_c, s_n = s_n, s_c
+            T_c, V_c, W_c, P_c, Q_c, hist, ik, T_n, V_n, W_n, P_n, Q_n, new_hist, ik_n = (
+                T_n, V_n, W_n, P_n, Q_n, new_hist, ik_n, T_c, V_c, W_c, P_c, Q_c, hist, ik)  # fmt: skip
+            J, J_new = J_new, J
+            Jd, Jd_new = Jd_new, Jd
+            t += 1
+        for i in range(size):  # this stretch's end state
+            s_outs[stretch, i] = s_c[i]
     for k in range(n):
         _store_jacobian(jcache[k], Q_c[0, k], Q_c[1, k], J[k], Jd[k])
-    for i in range(size):
-        s_out[i] = s_c[i]
 
 
 def drop_stale_cache(cache_dir: Path, source: Path, pattern: str, stamp_name: str) -> bool:
@@ -897,6 +950,6 @@ def drop_stale_cache(cache_dir: Path, source: Path, pattern: str, stamp_name: st
 
 try:  # before the first call: so no process runs session_ticks with old robot dynamics
     drop_stale_cache(Path(session_ticks._cache._cache_path), Path(chain.__file__),
-                     "kernels.session_ticks-*.nb[ic]", "kernels.session_ticks.chain-sha256")  # fmt: skip
+                     "kernels.session_ticks*-*.nb[ic]", "kernels.session_ticks.chain-sha256")  # fmt: skip (and the batch)
 except (AttributeError, OSError):  # another numba, or no writable cache folder (then numba caches nothing there)
     pass

@@ -74,6 +74,22 @@ class HandleCommands:
     kick_until: int
 
 
+def pack_commands(c: HandleCommands) -> np.ndarray:
+    """``c`` as one float64 row (for :meth:`SessionModel.advance_flat_batch`): active, anchor, raw_T,
+    velocity, omega, since_tick, then max_extrapolation_s, kick, kick_until (40 N + 8 values;
+    ticks are exact in a float64 below 2**53).
+
+    >>> c = HandleCommands(np.ones(1, bool), np.eye(4)[None], np.eye(4)[None], np.zeros((1, 3)), np.zeros((1, 3)),
+    ...                    np.array([7]), 0.05, np.zeros(6), 0)
+    >>> pack_commands(c).shape, float(pack_commands(c)[39])
+    ((48,), 7.0)
+    """
+    return np.concatenate((
+        c.active.astype(np.float64), c.anchor.ravel(), c.raw_T.ravel(), c.velocity.ravel(), c.omega.ravel(),
+        c.since_tick.astype(np.float64), (float(c.max_extrapolation_s),), c.kick, (float(c.kick_until),),
+    ))  # fmt: skip
+
+
 @dataclass(frozen=True)
 class PhysicsState:
     """Plain state of one session; every field is a number or a numpy array (see :meth:`to_arrays`)."""
@@ -497,6 +513,38 @@ class SessionModel:
             if mine:
                 lock.release()
         return out, wrenches, saturated
+
+    def advance_flat_batch(
+        self, flat: np.ndarray, ticks: np.ndarray, packed: np.ndarray, n_ticks: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`advance_flat` for stretches back to back in one call: stretch s starts at ``ticks[s]``
+        (each where the one before ended), runs ``n_ticks[s]`` ticks with the commands ``packed[s]``
+        (:func:`pack_commands`). Returns each stretch's end state (S, F) and every tick's wrenches
+        and saturation flags, all stretches' in a row."""
+        if not self.fused:
+            raise ValueError("advance() runs the common session only (all virtual, spherical wrists, inertial frame); use step()")
+        ks = np.ascontiguousarray(n_ticks, dtype=np.int64)
+        ticks = np.ascontiguousarray(ticks, dtype=np.int64)
+        if ks.ndim != 1 or ks.shape != ticks.shape or ks.size == 0 or ks.min() < 1 or np.any(ticks[1:] != ticks[:-1] + ks[:-1]):
+            raise ValueError("advance_flat_batch() needs stretches of >= 1 tick, each starting where the one before ended")
+        packed = np.ascontiguousarray(packed, dtype=np.float64)
+        if packed.shape != (ks.size, 40 * self.n + 8):
+            raise ValueError(f"packed commands: expected shape {(ks.size, 40 * self.n + 8)}, got {packed.shape}")
+        total = int(ks.sum())
+        outs = np.empty((ks.size, flat.shape[0]))
+        wrenches = np.empty((total, self.n, 6))
+        saturated = np.empty((total, self.n, 6), dtype=bool)
+        lock = self._jacobians_lock
+        mine = lock.acquire(False)  # as in advance_flat
+        try:
+            kernels.session_ticks_batch(
+                ks, ticks, packed, self._fused_constants[0], self._fused_ints, flat, outs, wrenches, saturated,
+                self._jacobians if mine else kernels.jacobian_cache(self.n, self._fused_ints.shape[1]),
+            )  # fmt: skip
+        finally:
+            if mine:
+                lock.release()
+        return outs, wrenches, saturated
 
     def advance(self, state: PhysicsState, commands: HandleCommands, n_ticks: int) -> PhysicsState:
         """``n_ticks`` steps with handles moving as ``commands`` say, in one compiled call.

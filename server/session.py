@@ -88,6 +88,10 @@ RUNTIME_TABLE = "runtime"
 """Name of the TOML table holding :class:`CoreParams` next to a SessionConfig."""
 
 
+class DeferredPhysicsError(RuntimeError):
+    """A physics step refused while deferred (:meth:`SessionCore.defer_physics`): the core ran ahead of it."""
+
+
 @dataclass(frozen=True)
 class CoreParams:
     """Server-side session behaviour that is not physics (rates, timeouts, limits).
@@ -374,9 +378,12 @@ class SessionCore:
         self.params = params or CoreParams()
         self._inputs_cls = StepInputs
         self.model = SessionModel(cfg)
+        # deferred physics (defer_physics): stretches not run yet, as (tick, k, packed commands, trace index, flat holders)
+        self._deferred: list[tuple[int, int, np.ndarray, int, list[list]]] | None = None
         self.state = self.model.initial_state()
         self._commands: Any = None  # HandleCommands of the compiled path
         self._commands_stale: set[int] = set()  # slots whose row in it is out of date
+        self._commands_version = 0  # counts the changes _handle_commands makes to them
         self._kick_source: Any = None  # the self._kick the commands' kick copies
         self.tick = 0
         self.paused = False
@@ -402,6 +409,7 @@ class SessionCore:
         self._wrench_traces: list[tuple[np.ndarray, np.ndarray]] = []  # (wrenches, saturated) the rows index
         self._wrench_trace_rows = 0
         self._state_rows: list[tuple | pb.SessionState] | None = None  # SessionStates as rows (collect_state_rows)
+        self._packed: tuple[int, np.ndarray | None] = (-1, None)  # (commands version, pack_commands of them)
         self._input_keys = {  # what _split_key makes of each trainee's input keys, looked up instead
             f"{keys.PREFIX}/{session}/{s.name}/{leaf}": (session, s.name, leaf)
             for s in self.slots for leaf in (keys.HANDLE, keys.MEASURED_WRENCH)
@@ -418,12 +426,16 @@ class SessionCore:
     @property
     def state(self) -> Any:  # physics.PhysicsState
         """The physics state after the last tick (read only: nothing may write into its arrays)."""
+        if self._deferred:
+            self._settle()
         if self._state is None:
             self._state = self.model.unflatten(self._flat, self._physics_tick)
         return self._state
 
     @state.setter
     def state(self, value: Any) -> None:
+        if self._deferred:
+            self._settle()  # what was queued ran before this state replaces it
         self._state = value
         self._physics_tick = value.tick
         self._flat = self.model.flatten(value) if self.model.fused else None
@@ -739,6 +751,8 @@ class SessionCore:
         return ok, message, code
 
     def _command(self, payload: bytes) -> tuple[bool, str, int | None]:
+        if self._deferred:
+            self._settle()  # a command may replace the model, the state or the kick: the queue runs first
         cmd = codec.decode(pb.Command, payload)
         if isinstance(cmd, codec.Rejection):
             return False, cmd.message, cmd.code
@@ -1027,6 +1041,8 @@ class SessionCore:
     def _advance_compiled(self, k: int, out: list[tuple[str, Message]]) -> int:
         """``k`` quiet ticks in one :meth:`SessionModel.advance_flat` call, WrenchOuts from its traces;
         returns the ticks done (1 if the physics refused them: the session pauses, as in :meth:`_advance_one`)."""
+        if self._deferred is not None:
+            return self._defer_compiled(k)
         try:
             flat, wrenches, saturated = self.model.advance_flat(self._flat, self.tick, self._handle_commands(), k)
         except PHYSICS_ERRORS as exc:
@@ -1048,6 +1064,66 @@ class SessionCore:
                 self._wrench_outputs(out, wrenches[j].tolist(), saturated[j].tolist(), (phys0 + j + 1) * dt)
         self.tick = tick0 + k
         return k
+
+    # ---- deferred physics ---------------------------------------------------------------
+    # Replay knows every input ahead, and most of what an input does needs no physics state: the
+    # core can run ahead of the physics, queueing each quiet stretch's commands, and run the queue
+    # in one compiled call when something needs the state (an anchor, a command, a checkpoint,
+    # the rows). The outputs are the same, byte for byte (tests/test_session_batching.py).
+    def defer_physics(self) -> None:
+        """Run the compiled physics only when its state is needed (for replay). Needs
+        :meth:`collect_wrench_rows` and :meth:`collect_state_rows` first (outputs that carry the
+        state are then built after it is known). A step the physics refuses raises
+        :class:`DeferredPhysicsError` where the state is next needed: the core cannot take
+        back what it ran ahead (replay then replays without deferring)."""
+        if self._wrench_rows is None or self._state_rows is None:
+            raise ValueError("defer_physics() needs collect_wrench_rows() and collect_state_rows() first")
+        if self._deferred is None:
+            self._deferred = []
+
+    def _defer_compiled(self, k: int) -> int:
+        """:meth:`_advance_compiled`, the physics queued (its traces and end state come with :meth:`_settle`)."""
+        c = self._handle_commands()
+        version, packed = self._packed
+        if version != self._commands_version or packed is None:
+            from cocarry.server.physics import pack_commands
+
+            packed = pack_commands(c)
+            self._packed = (self._commands_version, packed)
+        phys0, tick0 = self._physics_tick, self.tick
+        trace = len(self._wrench_traces)
+        self._wrench_traces.append(None)  # filled in by _settle
+        self._deferred.append((tick0, k, packed, trace, []))
+        self._state, self._physics_tick = None, phys0 + k
+        base = self._wrench_trace_rows
+        self._wrench_trace_rows += k
+        dt, every = self.cfg.dt, self.params.wrench_every_ticks
+        first_periodic = every - 1 - tick0 % every
+        for j in (0, *range(first_periodic or every, k, every)):
+            self.tick = tick0 + j + 1
+            self._wrench_rows_due(base + j, (phys0 + j + 1) * dt)
+        self.tick = tick0 + k
+        return k
+
+    def _settle(self) -> None:
+        """Run the queued stretches (one compiled call): the flat state, the rows' traces and end states."""
+        queue = self._deferred
+        if not queue:
+            return
+        self._deferred = []
+        ticks = np.array([e[0] for e in queue], dtype=np.int64)
+        ks = np.array([e[1] for e in queue], dtype=np.int64)
+        try:
+            flats, wrenches, saturated = self.model.advance_flat_batch(self._flat, ticks, np.stack([e[2] for e in queue]), ks)
+        except PHYSICS_ERRORS as exc:
+            raise DeferredPhysicsError(f"physics steps {ticks[0]}..{ticks[-1] + ks[-1] - 1} failed ({exc}) while deferred") from exc
+        row = 0
+        for s, (_tick, k, _packed, trace, holders) in enumerate(queue):
+            self._wrench_traces[trace] = (wrenches[row : row + k], saturated[row : row + k])
+            row += k
+            for holder in holders:
+                holder.append(flats[s])
+        self._flat, self._state = flats[-1], None
 
     def _wrench_outputs(self, out: list[tuple[str, Message]], wrench: list, saturated: list, sim_time: float) -> None:
         """The WrenchOuts due at the current tick, from that tick's wrenches and flags (per trainee, as lists)."""
@@ -1081,6 +1157,8 @@ class SessionCore:
         rows = self._wrench_rows
         if not rows:
             return None
+        if self._deferred:
+            self._settle()
         slot, tick, sim_time, seq, client, status, trace_row = zip(*rows)
         wrenches = np.concatenate([w for w, _ in self._wrench_traces])
         saturated = np.concatenate([f for _, f in self._wrench_traces])
@@ -1123,6 +1201,10 @@ class SessionCore:
         rows = self._state_rows
         if not rows:
             return None
+        if self._deferred:
+            self._settle()
+        # a row made while the physics was deferred holds the flat state in a list _settle filled
+        rows = [(*r[:4], r[4][0] if isinstance(r[4], list) else r[4], *r[5:]) if isinstance(r, tuple) else r for r in rows]
         self._state_rows = []
         if any(isinstance(r, pb.SessionState) for r in rows):
             return [r if isinstance(r, pb.SessionState) else self._state_message(r) for r in rows]
@@ -1149,7 +1231,11 @@ class SessionCore:
                 out.append((self.state_key, self.session_state()))
             elif self.model.fused:
                 slots = tuple((s.status, s.last_seq or 0) for s in self.slots)
-                rows.append((self.tick, self._physics_tick * self.model.dt, self.paused, self.recording, self._flat, self.model.wrench_to_lc, slots))
+                flat = self._flat
+                if self._deferred:  # the state at the end of the last queued stretch, once it has run
+                    flat = []
+                    self._deferred[-1][4].append(flat)
+                rows.append((self.tick, self._physics_tick * self.model.dt, self.paused, self.recording, flat, self.model.wrench_to_lc, slots))
             else:
                 rows.append(self.session_state())
         if self._error_pending and self.tick % self._error_ticks == 0:
@@ -1201,6 +1287,7 @@ class SessionCore:
         if (not self._commands_stale and c is not None and self._kick is self._kick_source
                 and c.kick_until == self._kick_until and c.max_extrapolation_s == self.params.max_extrapolation_s):
             return c  # nothing changed since the last stretch (the common case)
+        self._commands_version += 1
         n = len(self.slots)
         if c is None or c.active.shape[0] != n:
             from cocarry.server.physics import HandleCommands
@@ -1261,6 +1348,8 @@ class SessionCore:
 
     def session_state(self) -> pb.SessionState:
         """The SessionState of the current tick (server_time_ns 0)."""
+        if self._deferred:
+            self._settle()
         # from one list of Python floats of the whole flat state (the fields at model.flat_offsets):
         # a 2-trainee session sends 60 of these a second, and per-array conversions cost more
         if self.model.fused:

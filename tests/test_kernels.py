@@ -117,11 +117,12 @@ def test_a_change_to_chain_py_drops_the_compiled_steps_cache(tmp_path):
     """numba revalidates session_ticks' cache against kernels.py only; chain.py is compiled into it."""
     source = tmp_path / "chain.py"
     source.write_text("v1")
-    cached = [tmp_path / "kernels.session_ticks-640.py311.nbi", tmp_path / "kernels.session_ticks-640.py311.1.nbc"]
+    cached = [tmp_path / "kernels.session_ticks-640.py311.nbi", tmp_path / "kernels.session_ticks-640.py311.1.nbc",
+              tmp_path / "kernels.session_ticks_batch-800.py311.nbi"]  # fmt: skip
     other = tmp_path / "kernels.exp6-49.py311.nbi"
     for f in [*cached, other]:
         f.write_text("x")
-    args = (tmp_path, source, "kernels.session_ticks-*.nb[ic]", "stamp")
+    args = (tmp_path, source, "kernels.session_ticks*-*.nb[ic]", "stamp")  # the pattern kernels.py drops
     assert K.drop_stale_cache(*args)  # no stamp yet: whatever is cached is of unknown age
     assert not any(f.exists() for f in cached) and other.exists()
     for f in cached:
@@ -157,3 +158,45 @@ def test_the_compiled_steps_jacobian_cache_changes_no_result():
     for x, y in [(warm, cold), (a, stale)]:
         for u, v in zip(x, y):
             np.testing.assert_array_equal(u, v)
+
+
+def test_stretches_in_one_batch_equal_one_call_each():
+    """Replay's deferred physics: stretches with their own commands, back to back in one compiled call,
+    give bit for bit what one advance_flat call per stretch gives (each from a cold Jacobian cache)."""
+    import pytest
+
+    from cocarry.server.config import default_config
+    from cocarry.server.physics import HandleCommands, SessionModel, pack_commands
+
+    model = SessionModel(default_config(2))
+    state = model.initial_state()
+    rng = np.random.default_rng(11)
+    stretches = []
+    for s in range(25):
+        raw = state.proxy_T.copy()
+        raw[:, :3, 3] += rng.normal(size=(2, 3)) * 0.01
+        stretches.append(HandleCommands(
+            active=np.array([s % 4 != 1, s % 5 != 2]), anchor=np.tile(np.eye(4), (2, 1, 1)), raw_T=raw,
+            velocity=rng.normal(size=(2, 3)) * 0.05, omega=rng.normal(size=(2, 3)) * 0.1, since_tick=np.array([4 * s, 4 * s - 2]),
+            max_extrapolation_s=0.03 if s % 2 else 0.05, kick=rng.normal(size=6), kick_until=40 + s,
+        ))  # fmt: skip
+    ks = rng.integers(1, 9, size=25)
+    ticks = np.concatenate([[0], np.cumsum(ks)[:-1]])
+    flat, ends, wrenches, flags = model.flatten(state), [], [], []
+    for c, k, t in zip(stretches, ks, ticks):
+        model._jacobians[:] = 0.0
+        flat, w, f = model.advance_flat(flat, int(t), c, int(k))
+        ends.append(flat)
+        wrenches.append(w)
+        flags.append(f)
+    model._jacobians[:] = 0.0
+    b_ends, b_wrenches, b_flags = model.advance_flat_batch(model.flatten(state), ticks, np.stack([pack_commands(c) for c in stretches]), ks)
+    np.testing.assert_array_equal(np.stack(ends), b_ends)
+    np.testing.assert_array_equal(np.concatenate(wrenches), b_wrenches)
+    np.testing.assert_array_equal(np.concatenate(flags), b_flags)
+    assert np.concatenate(flags).any() and not np.concatenate(flags).all()
+    packed = np.stack([pack_commands(c) for c in stretches])
+    with pytest.raises(ValueError, match="each starting where the one before ended"):
+        model.advance_flat_batch(model.flatten(state), ticks + np.arange(25), packed, ks)
+    with pytest.raises(ValueError, match="packed commands"):
+        model.advance_flat_batch(model.flatten(state), ticks, packed[:, :-1], ks)

@@ -94,28 +94,45 @@ def test_saturation_masks_are_the_cores():
     assert saturation_masks(flags).tolist() == [SessionCore._saturation_mask(f.tolist()) for f in flags]
 
 
-def _run(rows: bool) -> tuple[dict[str, list[bytes]], SessionCore]:
-    """The batching script (stale, released, back, a kick, a pause) with WrenchOuts as messages or rows."""
+def _run(rows: bool, deferred: bool = False, extra: list | None = None) -> tuple[dict[str, list[bytes]], SessionCore]:
+    """The batching script (stale, released, back, a kick, a pause) with WrenchOuts as messages or rows,
+    and ``deferred``: SessionStates as rows and the physics deferred, the rows taken now and then."""
+    from cocarry.recordings.wire_match import encode_session_states, state_fields
+    from cocarry.server.session import ROLE_OF_CONFIG
+
     core = SessionCore(default_config(2), S, PARAMS)
     if rows:
         core.collect_wrench_rows()
+    if deferred:
+        core.collect_state_rows()
+        core.defer_physics()
+        fields = state_fields(SCHEMA_VERSION, S, NAMES, [ROLE_OF_CONFIG[s.role] for s in core.slots], core.model.flat_offsets)
     by_topic: dict[str, list[bytes]] = {}
+    calls = [0]
 
-    def collect(outputs: list) -> None:
+    def collect(outputs: list, last: bool = False) -> None:
         for key, msg in outputs:
             by_topic.setdefault(key, []).append(msg.SerializeToString())
+        calls[0] += 1
+        if deferred and not last and calls[0] % 9:
+            return  # let the queue grow over several stretches, inputs and commands
         taken = core.take_wrench_rows() if rows else None
         if taken is not None:
             for i, m in enumerate(messages(taken)):
                 by_topic.setdefault(core.wrench_keys[m.trainee], []).append(m.SerializeToString())
+        states = core.take_state_rows() if deferred else None
+        if states is not None:
+            by_topic.setdefault(core.state_key, []).extend(encode_session_states(states, fields))
 
-    drive(core, 37, collect)
+    drive(core, 37, collect, extra or [])
+    collect([], last=True)
     return by_topic, core
 
 
-def drive(core: SessionCore, chunk: int, collect) -> None:  # noqa: ANN001
-    """The batching script through ``core``, advancing at most ``chunk`` ticks a call; ``collect(outputs)`` after each."""
-    for tick, key, payload in _script() + [(1000, "", b"")]:
+def drive(core: SessionCore, chunk: int, collect, extra: list | tuple = ()) -> None:  # noqa: ANN001
+    """The batching script (and ``extra`` events) through ``core``, advancing at most ``chunk`` ticks a call;
+    ``collect(outputs)`` after each."""
+    for tick, key, payload in sorted(_script() + list(extra), key=lambda e: e[0]) + [(1000, "", b"")]:
         while core.tick < tick:
             collect(core.advance(min(tick - core.tick, chunk)))
         if key.endswith("/control"):
@@ -304,3 +321,56 @@ def test_state_rows_become_messages_when_the_model_leaves_the_compiled_path():
 
     sent, collected = run(rows=False), run(rows=True)
     assert len(sent) >= 4 and collected == sent
+
+
+def test_deferred_physics_gives_the_same_outputs_and_state():
+    """Replay's deferred physics through stale, released and re-anchored trainees, a kick, a pause,
+    a reset and a live parameter change: every output and the final core state, byte for byte."""
+    from cocarry.protocol import keys
+
+    def command(**action) -> bytes:  # noqa: ANN003
+        return pb.Command(schema_version=1, session=S, **action).SerializeToString()
+
+    extra = [(760, keys.control_key(S), command(reset=True)),
+             (820, keys.control_key(S), command(set_parameter=pb.SetParameter(key="sensor.dt1", value=0.03))),
+             (830, keys.control_key(S), command(set_parameter=pb.SetParameter(key="runtime.wrench_every_ticks", value=3)))]  # fmt: skip
+    sent, a = _run(rows=False, extra=extra)
+    deferred, b = _run(rows=True, deferred=True, extra=extra)
+    assert set(deferred) == set(sent) and len(sent[keys.state_key(S)]) > 50
+    for topic in sent:
+        assert deferred[topic] == sent[topic], topic
+    assert a.checkpoint_json() == b.checkpoint_json()
+    assert a.commands_applied == b.commands_applied == 6
+
+
+def test_a_step_refused_while_deferred_is_raised_where_the_state_is_next_needed(monkeypatch):
+    from cocarry.server import physics
+    from cocarry.server.session import DeferredPhysicsError
+
+    core = SessionCore(default_config(2), S, PARAMS)
+    with pytest.raises(ValueError, match="collect_wrench_rows"):
+        core.defer_physics()
+    core.collect_wrench_rows()
+    core.collect_state_rows()
+    core.defer_physics()
+    core.advance(30)
+
+    def refuse(*args, **kwargs):  # noqa: ANN002, ANN003
+        raise FloatingPointError("the step diverged")
+
+    monkeypatch.setattr(physics.SessionModel, "advance_flat_batch", refuse)
+    with pytest.raises(DeferredPhysicsError, match=r"physics steps 0\.\.29 failed \(the step diverged\) while deferred"):
+        core.take_wrench_rows()
+
+
+def test_replay_replays_without_deferring_when_the_physics_refuses(recording: Path, monkeypatch):
+    """Refusing a step is a divergence the deferred replay cannot take back: the segment replays
+    again message by message, whose verdict it is (here the physics refuses only when deferred)."""
+    from cocarry.server import physics
+
+    def refuse(*args, **kwargs):  # noqa: ANN002, ANN003
+        raise FloatingPointError("refused")
+
+    monkeypatch.setattr(physics.SessionModel, "advance_flat_batch", refuse)
+    result = replay(recording)
+    assert result.ok and not result.bulk and result.outputs_compared > 700
