@@ -93,6 +93,9 @@ class Rejection:
         )
 
 
+_VERSIONED: dict[type, bool] = {}  # message type -> whether it carries schema_version
+
+
 def decode(
     message_type: type[M], data: bytes | bytearray | memoryview, max_bytes: int = MAX_MESSAGE_BYTES
 ) -> M | Rejection:
@@ -106,12 +109,13 @@ def decode(
     'ERROR_WRONG_SCHEMA_VERSION'
     """
     type_name = message_type.DESCRIPTOR.full_name
-    if hasattr(data, "to_bytes") and not isinstance(data, (bytes, bytearray, memoryview, int)):
-        data = data.to_bytes()  # a zenoh.ZBytes payload
-    if not isinstance(data, (bytes, bytearray, memoryview)):
-        # bytes(12345) would silently make 12345 zero bytes: refuse anything not bytes-like
-        return Rejection(pb.ERROR_TRUNCATED, f"{type_name}: payload is not bytes; send the serialized protobuf message")
-    data = bytes(data)
+    if type(data) is not bytes:  # (the common case, bytes, needs none of this)
+        if hasattr(data, "to_bytes") and not isinstance(data, (bytes, bytearray, memoryview, int)):
+            data = data.to_bytes()  # a zenoh.ZBytes payload
+        if not isinstance(data, (bytes, bytearray, memoryview)):
+            # bytes(12345) would silently make 12345 zero bytes: refuse anything not bytes-like
+            return Rejection(pb.ERROR_TRUNCATED, f"{type_name}: payload is not bytes; send the serialized protobuf message")
+        data = bytes(data)
     if not data:
         return Rejection(
             pb.ERROR_TRUNCATED,
@@ -131,7 +135,10 @@ def decode(
             f"{type_name}: {len(data)} bytes do not parse as protobuf ({exc}); the payload was truncated or "
             f"is not a serialized {type_name}: send exactly the bytes of SerializeToString()/ToByteArray()",
         )
-    if "schema_version" in message_type.DESCRIPTOR.fields_by_name:
+    versioned = _VERSIONED.get(message_type)
+    if versioned is None:
+        versioned = _VERSIONED[message_type] = "schema_version" in message_type.DESCRIPTOR.fields_by_name
+    if versioned:
         version = msg.schema_version  # type: ignore[attr-defined]
         if version != SCHEMA_VERSION:
             hint = " (field missing: set it)" if version == 0 else ""

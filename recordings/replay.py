@@ -316,12 +316,12 @@ class _Comparator:
         """Outputs per topic so far (a checkpoint's ``output_sequences`` at the same point)."""
         return dict(self._produced)
 
-    def _pull_until(self, topic: str) -> bool | None:
-        """Read recorded outputs until ``topic`` has one pending: True; False if
-        the recording ended; None if none within LOOKAHEAD (a divergence)."""
+    def _pull_until(self, topic: str, count: int = 1) -> bool | None:
+        """Read recorded outputs until ``topic`` has ``count`` pending: True; False if
+        the recording ended; None if not within LOOKAHEAD more (a divergence)."""
         q = self._pending.get(topic)
         pulled = 0
-        while not q:
+        while q is None or len(q) < count:
             if self._exhausted:
                 return False
             if pulled >= LOOKAHEAD:
@@ -389,7 +389,9 @@ class _Comparator:
         with their recorded counterparts in one compiled pass; anything but equal bytes: :class:`_Bail`."""
         from cocarry.recordings.wire_match import first_unequal
 
-        recorded, unanswered = self._recorded_for([topics[slot] for slot in rows.slot.tolist()])
+        slots = rows.slot
+        rows_of_topic = {topics[t]: np.flatnonzero(slots == t).tolist() for t in range(len(topics))}
+        recorded, unanswered = self._recorded_for({t: r for t, r in rows_of_topic.items() if r}, len(rows))
         if unanswered:
             rows = rows.take(np.setdiff1d(np.arange(len(rows)), unanswered))
         if recorded and first_unequal(rows, recorded, fields) >= 0:
@@ -404,35 +406,37 @@ class _Comparator:
             for msg in rows:
                 self.feed(key, msg, int(msg.tick))
             return
-        recorded, unanswered = self._recorded_for([output_topic(key)] * len(rows))
+        recorded, unanswered = self._recorded_for({output_topic(key): list(range(len(rows)))}, len(rows))
         if unanswered:
             raise _Bail  # the recording ended early: left to the message-by-message replay
         if recorded and states_first_unequal(rows, recorded, fields) >= 0:
             raise _Bail
         self.result.outputs_compared += len(recorded)
 
-    def _recorded_for(self, topics: list[str]) -> tuple[list[bytes], list[int]]:
-        """The recorded counterparts of replayed outputs on ``topics`` (one per output, in order), and
-        the indices of those the recording ended before; a gap or a divergence: :class:`_Bail`."""
-        produced, pending = self._produced, self._pending
-        recorded: list[bytes] = []
-        unanswered: list[int] = []  # outputs the recording ended before (as in feed: not a divergence)
-        for i, topic in enumerate(topics):
-            seq = produced.get(topic, 0) + 1
-            produced[topic] = seq
-            queue = pending.get(topic)
-            if not queue:
-                found = self._pull_until(topic)
-                if found is None:
+    def _recorded_for(self, rows_of_topic: dict[str, list[int]], m: int) -> tuple[list[bytes], list[int]]:
+        """The recorded counterparts of ``m`` replayed outputs, ``rows_of_topic[t]`` those on topic t (in
+        order), as a list in row order; and the rows the recording ended before (as in :meth:`feed`: not
+        a divergence). A gap in the sequence numbers, or no counterpart within LOOKAHEAD: :class:`_Bail`."""
+        recorded: list[Any] = [None] * m
+        unanswered: list[int] = []
+        for topic, rows in rows_of_topic.items():
+            need = len(rows)
+            queue = self._pending.get(topic)
+            if queue is None or len(queue) < need:
+                if self._pull_until(topic, need) is None:
                     raise _Bail
-                if not found:
-                    unanswered.append(i)
-                    continue
-                queue = pending[topic]
-            head = queue.popleft()
-            if head.sequence != seq:
+                queue = self._pending.get(topic) or deque()
+            first = self._produced.get(topic, 0) + 1
+            self._produced[topic] = first + need - 1
+            heads = [queue.popleft() for _ in range(min(need, len(queue)))]
+            if any(h.sequence != first + j for j, h in enumerate(heads)):
                 raise _Bail
-            recorded.append(head.data)
+            for i, h in zip(rows, heads):
+                recorded[i] = h.data
+            unanswered.extend(rows[len(heads) :])
+        if unanswered:
+            unanswered.sort()
+            recorded = [d for d in recorded if d is not None]
         return recorded, unanswered
 
     def _same_as_recorded(self, msg: Message, head: RecordedMessage) -> bool:

@@ -593,12 +593,13 @@ class SessionCore:
     def _decode_input(
         self, slot: _TraineeSlot, payload: bytes, message_type: type, role: str, wrong_role: str, validate: Any
     ) -> Any:
-        """The decoded, validated, in-sequence message, or the rejection code (an int)."""
+        """The decoded, validated, in-sequence message, or the rejection code (an int).
+        ``wrong_role``: the refusal for a trainee of another role, ``{name}`` its name (formatted only then)."""
         msg = codec.decode(message_type, payload)
         if isinstance(msg, codec.Rejection):
             return self._reject(slot, slot.name, msg.code, msg.message)
         if slot.role != role:
-            return self._reject(slot, slot.name, pb.ERROR_WRONG_ROLE, wrong_role)
+            return self._reject(slot, slot.name, pb.ERROR_WRONG_ROLE, wrong_role.format(name=repr(slot.name)))
         bad = validate(msg)
         if bad is not None:
             return self._reject(slot, slot.name, bad.code, bad.message)
@@ -621,7 +622,7 @@ class SessionCore:
     def _submit_handle(self, slot: _TraineeSlot, payload: bytes, receive_time_ns: int) -> int | None:
         msg = self._decode_input(
             slot, payload, pb.HandlePose, "vr",
-            f"trainee {slot.name!r} is a real robot: publish MeasuredWrench on measured_wrench, not HandlePose",
+            "trainee {name} is a real robot: publish MeasuredWrench on measured_wrench, not HandlePose",
             codec.validate_handle_pose,
         )
         if isinstance(msg, int):
@@ -684,8 +685,8 @@ class SessionCore:
     def _submit_measured(self, slot: _TraineeSlot, payload: bytes, receive_time_ns: int) -> int | None:
         msg = self._decode_input(
             slot, payload, pb.MeasuredWrench, "real",
-            f"trainee {slot.name!r} is a VR trainee: its wrench comes from the virtual force sensor, so it "
-            f"publishes HandlePose on handle, never MeasuredWrench",
+            "trainee {name} is a VR trainee: its wrench comes from the virtual force sensor, so it "
+            "publishes HandlePose on handle, never MeasuredWrench",
             codec.validate_measured_wrench,
         )
         if isinstance(msg, int):
@@ -1082,7 +1083,10 @@ class SessionCore:
             self._deferred = []
 
     def _defer_compiled(self, k: int) -> int:
-        """:meth:`_advance_compiled`, the physics queued (its traces and end state come with :meth:`_settle`)."""
+        """:meth:`_advance_compiled`, the physics queued (its traces and end state come with :meth:`_settle`).
+
+        The SessionStates due inside the stretch are rows here (the stretch was not cut for them,
+        :meth:`_quiet_ticks`): each ends a piece of the queued stretch, whose end state it shows."""
         c = self._handle_commands()
         version, packed = self._packed
         if version != self._commands_version or packed is None:
@@ -1091,18 +1095,32 @@ class SessionCore:
             packed = pack_commands(c)
             self._packed = (self._commands_version, packed)
         phys0, tick0 = self._physics_tick, self.tick
-        trace = len(self._wrench_traces)
-        self._wrench_traces.append(None)  # filled in by _settle
-        self._deferred.append((tick0, k, packed, trace, []))
+        dt, every = self.cfg.dt, self.params.wrench_every_ticks
+        end, start, queue, traces = tick0 + k, tick0, self._deferred, self._wrench_traces
+        slots = None
+        while True:
+            t = self._next_state_tick()
+            if t > end:
+                break
+            if slots is None:  # no status changes inside a stretch: the same for all of them
+                slots = tuple((s.status, s.last_seq or 0) for s in self.slots)
+            flat: list = []  # the state after tick t, once the queue has run
+            traces.append(None)  # filled in by _settle
+            queue.append((start, t - start, packed, len(traces) - 1, [flat]))
+            self.tick, start = t, t
+            self._state_slot = self._state_slot_at(t)
+            self._state_rows.append((t, (phys0 + t - tick0) * dt, self.paused, self.recording, flat, self.model.wrench_to_lc, slots))
+        if start < end:
+            traces.append(None)
+            queue.append((start, end - start, packed, len(traces) - 1, []))
         self._state, self._physics_tick = None, phys0 + k
         base = self._wrench_trace_rows
         self._wrench_trace_rows += k
-        dt, every = self.cfg.dt, self.params.wrench_every_ticks
         first_periodic = every - 1 - tick0 % every
         for j in (0, *range(first_periodic or every, k, every)):
             self.tick = tick0 + j + 1
             self._wrench_rows_due(base + j, (phys0 + j + 1) * dt)
-        self.tick = tick0 + k
+        self.tick = end
         return k
 
     def _settle(self) -> None:
@@ -1273,9 +1291,10 @@ class SessionCore:
                 k = min(k, self._stale_ticks + 1 - age)
             elif age <= self._release_ticks:
                 k = min(k, self._release_ticks + 1 - age)
-        due = self._next_state_tick() - tick  # the next SessionState (60 Hz: within 17 ticks)
-        if 1 <= due < k:
-            k = due
+        if self._deferred is None:  # (deferred, a stretch goes on past SessionStates: _defer_compiled)
+            due = self._next_state_tick() - tick  # the next SessionState (60 Hz: within 17 ticks)
+            if 1 <= due < k:
+                k = due
         if self._error_pending:
             k = min(k, self._error_ticks - tick % self._error_ticks)
         return max(1, k)
