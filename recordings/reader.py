@@ -38,8 +38,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple
 
+import numpy as np
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from google.protobuf.message import Message
+from numba import njit
 
 import cocarry.recordings.foxglove  # noqa: F401 - registers the foxglove types in the default pool
 from cocarry.protocol import cocarry_pb2  # noqa: F401 - registers cocarry.v1 in the default pool
@@ -247,6 +249,40 @@ def _chunk_records(body: memoryview) -> tuple[bytes, int, int]:
 
 
 # ------------------------------------------------------------- part scanner
+_FOUND, _END, _CHANNEL_OR_SCHEMA, _BAD_HEADER, _BAD_RECORD = 0, 1, 2, 3, 4
+
+
+@njit(cache=True)
+def _count_messages(records: np.ndarray, pos: int, targets: np.ndarray, remaining: int) -> tuple[int, int, int]:
+    """Walk a chunk's records from ``pos`` past ``remaining`` Message records on the channels
+    ``targets``: (where the next one starts, 0, _FOUND); or stop at a Channel or Schema record
+    (its position, the count left, _CHANNEL_OR_SCHEMA), at the end (_END), or at broken framing."""
+    size = records.shape[0]
+    while pos < size:
+        if pos + 9 > size:
+            return pos, remaining, _BAD_HEADER
+        op = records[pos]
+        length = 0
+        for k in range(8):
+            length |= np.int64(records[pos + 1 + k]) << (8 * k)
+        start = pos + 9
+        end = start + length
+        if length < 0 or end > size:
+            return pos, remaining, _BAD_RECORD
+        if op == OP_MESSAGE and length >= 2:
+            cid = np.int64(records[start]) | (np.int64(records[start + 1]) << 8)
+            for t in targets:
+                if t == cid:
+                    if remaining == 0:
+                        return pos, 0, _FOUND
+                    remaining -= 1
+                    break
+        elif op == OP_CHANNEL or op == OP_SCHEMA:
+            return pos, remaining, _CHANNEL_OR_SCHEMA
+        pos = end
+    return pos, remaining, _END
+
+
 def _learn(st: "_PartState", op: int, records: bytes | memoryview, start: int, end: int) -> None:
     """Note the Channel or Schema record ``records[start:end]`` found inside a chunk."""
     if op == OP_CHANNEL:
@@ -458,10 +494,38 @@ class Recording:
     def _skip(self, st: _PartState, offset: int, records: bytes | memoryview, skip: list) -> int:
         """Pass over ``records`` until message number ``skip[1]`` (0-based) on topic ``skip[0]``,
         keeping only channels and schemas; returns where that message starts (``skip[1]`` set to
-        -1) or the end, with ``skip[1]`` counted down by the ones passed."""
-        unpack_record, unpack_cid = _OPLEN.unpack_from, _U16.unpack_from
+        -1) or the end, with ``skip[1]`` counted down by the ones passed.
+
+        Compiled (:func:`_count_messages`) once the topic's channel is known: a parallel replay's
+        worker passes over half the file before its segment."""
         channels = st.channels
         pos, size = 0, len(records)
+        array = None
+        while pos < size:
+            targets = [cid for cid, ch in channels.items() if ch[0] == skip[0]]
+            if not targets:
+                break  # the topic's channel not seen yet: the record-by-record loop below
+            if array is None:
+                array = np.frombuffer(records, dtype=np.uint8)
+            pos, skip[1], status = _count_messages(array, pos, np.array(targets, dtype=np.int64), skip[1])
+            if status == _FOUND:
+                skip[1] = -1
+                return pos
+            if status == _BAD_HEADER:
+                raise _Bad(f"chunk at {offset}: inner record header out of bounds")
+            if status == _BAD_RECORD:
+                raise _Bad(f"chunk at {offset}: inner record out of bounds")
+            if status == _CHANNEL_OR_SCHEMA:
+                op, length = _OPLEN.unpack_from(records, pos)
+                _learn(st, op, records, pos + 9, pos + 9 + length)
+                pos += 9 + length
+        return self._skip_records(st, offset, records, skip, pos)
+
+    def _skip_records(self, st: _PartState, offset: int, records: bytes | memoryview, skip: list, pos: int) -> int:
+        """:meth:`_skip` from ``pos``, one record at a time."""
+        unpack_record, unpack_cid = _OPLEN.unpack_from, _U16.unpack_from
+        channels = st.channels
+        size = len(records)
         while pos < size:
             if pos + 9 > size:
                 raise _Bad(f"chunk at {offset}: inner record header out of bounds")

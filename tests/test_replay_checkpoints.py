@@ -35,7 +35,8 @@ def test_every_checkpoint_is_reproduced_and_parallel_agrees(recording: Path) -> 
     assert one.checkpoints_verified == len(infos)
     two = replay(recording, jobs=2)
     assert two.ok, two.to_dict()
-    assert [(s["first_tick"], s["last_tick"]) for s in two.segments] == [(0, 1500), (1500, 3000)]
+    # cut half an interval past even (3.25 of 6.5 intervals): this process starts on its segment at once
+    assert [(s["first_tick"], s["last_tick"]) for s in two.segments] == [(0, 2000), (2000, 3000)]
     assert (two.inputs, two.outputs_compared, two.checkpoints_verified, two.sim_seconds) == (
         one.inputs, one.outputs_compared, one.checkpoints_verified, one.sim_seconds)  # fmt: skip
     three = replay(recording, jobs=3)
@@ -140,6 +141,10 @@ def test_bench_replay_prints_the_parallel_figure(capsys: pytest.CaptureFixture[s
 
 
 # ---- bad checkpoints, dropped messages at a cut, dead workers, rotated parts (from a review) ----
+CUT = 4
+"""The checkpoint (of 7, every 500 ticks) where a replay with jobs=2 cuts (test_plans_cut_evenly_but_half_an_interval_late)."""
+
+
 def _edit_checkpoint(index: int, change):  # noqa: ANN001, ANN202
     def edit(m: RecordedMessage) -> bytes:
         return change(m.data) if m.topic == CHECKPOINT_TOPIC and m.sequence == index + 1 else m.data
@@ -153,15 +158,15 @@ def _garble(_data: bytes) -> bytes:
 
 def test_an_unparsable_checkpoint_is_noted_and_a_cut_there_falls_back_to_one_pass(recording: Path, tmp_path: Path) -> None:
     bad = tmp_path / "garbled.mcap"
-    rewrite(recording, bad, _edit_checkpoint(3, _garble))  # #3 is where jobs=2 cuts
+    rewrite(recording, bad, _edit_checkpoint(CUT, _garble))  # where jobs=2 cuts
     one, two = replay(bad), replay(bad, jobs=2)
     assert one.ok and any("does not parse" in n for n in one.notes), one.notes
     assert two.ok and any("replayed again in one pass" in n for n in two.notes), two.notes
     assert (two.inputs, two.outputs_compared, two.checkpoints_verified) == (one.inputs, one.outputs_compared, 6)
     from cocarry.recordings.replay import _replay_segment, _Segment
 
-    first = _replay_segment(bad, _Segment(None, 3), False, None, 2000)
-    assert first.ticks <= 1500  # stopped at #3, unreadable or not: not run on to the end
+    first = _replay_segment(bad, _Segment(None, CUT), False, None, 2000)
+    assert first.ticks <= 500 * CUT  # stopped at the cut, unreadable or not: not run on to the end
 
 
 def test_a_checkpoint_that_does_not_restore_is_a_divergence_not_a_crash(recording: Path, tmp_path: Path) -> None:
@@ -171,7 +176,7 @@ def test_a_checkpoint_that_does_not_restore_is_a_divergence_not_a_crash(recordin
         return cp.SerializeToString()
 
     bad = tmp_path / "bad-json.mcap"
-    rewrite(recording, bad, _edit_checkpoint(3, truncate_json))
+    rewrite(recording, bad, _edit_checkpoint(CUT, truncate_json))
     for jobs in (1, 2):
         result = replay(bad, jobs=jobs)
         assert not result.ok and result.first_mismatch.topic == CHECKPOINT_TOPIC, result.to_dict()
@@ -318,3 +323,43 @@ def test_checkpoints_are_made_on_the_recorder_thread_and_one_that_fails_is_count
     written = [pb.Checkpoint.FromString(m.data) for m in Recording(tmp_path / "lazy.mcap").messages(topics=[CHECKPOINT_TOPIC])]
     assert [c.tick for c in written] == [0, 50] and written[0].core_json == expected
     assert stats["topics"][CHECKPOINT_TOPIC]["dropped"] == 1 and stats["error"] is None
+
+
+def test_plans_cut_evenly_but_half_an_interval_late() -> None:
+    from cocarry.recordings.replay import _plan_segments, _Segment
+
+    assert _plan_segments(31, None, 1) == [_Segment(None, None)]
+    assert _plan_segments(31, None, 2) == [_Segment(None, 16), _Segment(16, None)]
+    assert _plan_segments(31, None, 3) == [_Segment(None, 11), _Segment(11, 21), _Segment(21, None)]
+    assert _plan_segments(31, 4, 2) == [_Segment(4, 18), _Segment(18, None)]  # a late start: from checkpoint #4
+    assert _plan_segments(1, None, 4) == [_Segment(None, None)]  # nothing to cut at
+    assert _plan_segments(7, None, 2)[1].start == CUT
+    assert [seg.start for seg in _plan_segments(3601, None, 8)[1:]] == [451, 901, 1351, 1801, 2251, 2701, 3151]
+
+
+def test_the_compiled_skip_counts_messages_on_the_topics_channels_and_stops_at_channels() -> None:
+    import struct
+
+    import numpy as np
+
+    from cocarry.recordings import reader as R
+
+    def record(op: int, body: bytes) -> bytes:
+        return struct.pack("<BQ", op, len(body)) + body
+
+    def message(cid: int, seq: int) -> bytes:
+        return record(R.OP_MESSAGE, struct.pack("<HIQQ", cid, seq, 0, 0) + b"data")
+
+    records = b"".join([message(1, 1), message(2, 1), message(1, 2), record(R.OP_CHANNEL, b"\x03\x00..."), message(1, 3), message(3, 1)])
+    buf = np.frombuffer(records, dtype=np.uint8)
+    at = [0]
+    for part in (message(1, 1), message(2, 1), message(1, 2), record(R.OP_CHANNEL, b"\x03\x00..."), message(1, 3)):
+        at.append(at[-1] + len(part))
+    ones = np.array([1])
+    assert R._count_messages(buf, 0, ones, 0) == (at[0], 0, R._FOUND)
+    assert R._count_messages(buf, 0, ones, 1) == (at[2], 0, R._FOUND)  # channel 2's message passed over
+    assert R._count_messages(buf, 0, ones, 2) == (at[3], 0, R._CHANNEL_OR_SCHEMA)  # stops to let the channel be learnt
+    assert R._count_messages(buf, at[4], np.array([1, 3]), 1) == (at[5], 0, R._FOUND)
+    assert R._count_messages(buf, at[4], ones, 5) == (len(records), 4, R._END)
+    assert R._count_messages(buf[:-3], at[5], ones, 0)[2] == R._BAD_RECORD
+    assert R._count_messages(buf[: at[5] + 4], at[5], ones, 0)[2] == R._BAD_HEADER
