@@ -8,11 +8,14 @@ RecorderThread), then replays it and prints:
 
 * ``replay.speed_x_real_time``: simulated seconds per wall second of replay, the wall time
   including ``replay.setup_seconds`` before the first tick (config, build check, core);
+* ``replay.speed_x_cpu_time``: the same per second of the replay's own CPU time (steadier than
+  wall time on a shared machine, which may not run the process all the time);
 * ``replay.physics_fraction``: share of the replay spent inside SessionCore
   (the rest is reading, decoding and comparing);
 * ``replay_parallel``: the same replay cut at the recording's checkpoints into ``--jobs``
   segments (default: one per CPU) replayed side by side, with its speed-up over one process;
-* ``replay_costs_us``: the non-physics work per message, each part timed alone
+* ``replay_costs_us``: the non-physics work per message of the message-by-message replay (the
+  one a divergence is named by; a clean recording is compared in bulk), each part timed alone
   (:func:`measure_replay_costs`);
 * ``record.write_us_per_message`` / ``record.flush_ms_max``: recorder cost as
   seen from its thread (includes waiting for the GIL while physics runs);
@@ -290,9 +293,17 @@ def run_replay_bench(args: argparse.Namespace) -> dict[str, Any]:
             from cocarry.server.physics import warm_up
 
             warm_up()  # compile the physics first, as set-up does (synthesizing did it above): replay is timed, not numba
-        print(f"replaying {path} (best of {max(1, getattr(args, 'repeats', 3))}) ...", file=sys.stderr)
         repeats = max(1, getattr(args, "repeats", 3))
-        result = min((replay(path, jobs=1) for _ in range(repeats)), key=lambda r: r.wall_seconds)
+        jobs = args.jobs if getattr(args, "jobs", 0) > 0 else (os.cpu_count() or 1)
+        print(f"replaying {path} in one process and in {jobs}, alternately (best of {repeats} each) ...", file=sys.stderr)
+        ones, parallels, cpu = [], [], math.inf
+        for _ in range(repeats):  # alternately: both kinds see the same moods of a shared machine
+            c0 = time.process_time()
+            ones.append(replay(path, jobs=1))
+            cpu = min(cpu, time.process_time() - c0)
+            parallels.append(replay(path, jobs=jobs))
+        result = min(ones, key=lambda r: r.wall_seconds)
+        parallel = min(parallels, key=lambda r: r.wall_seconds)
         out["replay"] = {
             "file": str(path),
             "ok": result.ok,
@@ -301,6 +312,9 @@ def run_replay_bench(args: argparse.Namespace) -> dict[str, Any]:
             "wall_seconds": result.wall_seconds,
             "setup_seconds": result.setup_seconds,
             "speed_x_real_time": result.speed_x_real_time,
+            "cpu_seconds": cpu,
+            "speed_x_cpu_time": result.sim_seconds / cpu if cpu > 0 else None,  # what the replay itself costs
+            "bulk": result.bulk,
             "physics_fraction": result.physics_seconds / result.wall_seconds if result.wall_seconds else None,
             "speed_x_real_time_excluding_physics": (
                 result.sim_seconds / (result.wall_seconds - result.physics_seconds)
@@ -312,9 +326,6 @@ def run_replay_bench(args: argparse.Namespace) -> dict[str, Any]:
             "first_mismatch": None if result.first_mismatch is None else str(result.first_mismatch),
             "goal_x_real_time": 100.0,
         }
-        jobs = args.jobs if getattr(args, "jobs", 0) > 0 else (os.cpu_count() or 1)
-        print(f"replaying it in {jobs} processes ...", file=sys.stderr)
-        parallel = min((replay(path, jobs=jobs) for _ in range(repeats)), key=lambda r: r.wall_seconds)
         out["replay_parallel"] = {
             "ok": parallel.ok and parallel.outputs_compared == result.outputs_compared,
             "jobs": jobs,
