@@ -14,6 +14,14 @@ and outputs, and an output is first compared as bytes, carrying the recorded
 ``server_time_ns`` (see ``_Comparator._same_as_recorded``): the same verdict,
 at a fraction of the cost of parsing and re-serializing both.
 
+A clean recording is decided in bulk: the core keeps its WrenchOuts and SessionStates as
+rows (``SessionCore.collect_wrench_rows`` / ``collect_state_rows``) and runs the physics
+only when its state is needed (``defer_physics``: the queued stretches in one compiled
+call); :mod:`cocarry.recordings.wire_match` encodes the rows as protobuf does and compares
+them with the recorded bytes in compiled loops. Anything else — a difference, a dropped
+output, a refused physics step — replays the segment again message by message as above,
+which decides and names it: the same verdict and counts either way.
+
 Outputs are matched per topic by their MCAP sequence number (the per-topic
 publication count stamped by the producer), so outputs the recorder dropped
 are skipped, not mistaken for divergence. Dropped *inputs* make an exact
