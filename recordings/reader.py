@@ -266,9 +266,9 @@ def _count_messages(records: np.ndarray, pos: int, targets: np.ndarray, remainin
         for k in range(8):
             length |= np.int64(records[pos + 1 + k]) << (8 * k)
         start = pos + 9
-        end = start + length
-        if length < 0 or end > size:
+        if length < 0 or length > size - start:  # (a corrupt length near 2**64 must not wrap the sum)
             return pos, remaining, _BAD_RECORD
+        end = start + length
         if op == OP_MESSAGE and length >= 2:
             cid = np.int64(records[start]) | (np.int64(records[start + 1]) << 8)
             for t in targets:

@@ -416,7 +416,7 @@ class _Comparator:
             return
         recorded, unanswered = self._recorded_for({output_topic(key): list(range(len(rows)))}, len(rows))
         if unanswered:
-            raise _Bail  # the recording ended early: left to the message-by-message replay
+            rows = rows.take(np.setdiff1d(np.arange(len(rows)), unanswered))
         if recorded and states_first_unequal(rows, recorded, fields) >= 0:
             raise _Bail
         self.result.outputs_compared += len(recorded)

@@ -45,6 +45,12 @@ class TraineeFields:
     frame: np.ndarray
     frame_at: np.ndarray
 
+    @property
+    def max_bytes(self) -> int:
+        """An upper bound of one encoded WrenchOut: the longest constant fields and every other at its longest
+        (tick, seq, client time and flags 11 bytes each, sim_time 9, the wrench 62)."""
+        return int(np.diff(self.head_at).max() + np.diff(self.frame_at).max()) + 5 * 11 + 9 + 62 + 16
+
 
 def trainee_fields(schema_version: int, session: str, trainees: list[str], frames: list[str]) -> TraineeFields:
     """The constant fields, serialized by protobuf itself (so strings and their lengths are its own)."""
@@ -136,9 +142,8 @@ def _encode(
 def _first_unequal(
     recorded: np.ndarray, recorded_at: np.ndarray, slot: np.ndarray, tick: np.ndarray, sim_bits: np.ndarray, seq: np.ndarray,
     client: np.ndarray, status: np.ndarray, wrench_bits: np.ndarray, saturation: np.ndarray,
-    head: np.ndarray, head_at: np.ndarray, frame: np.ndarray, frame_at: np.ndarray,
+    head: np.ndarray, head_at: np.ndarray, frame: np.ndarray, frame_at: np.ndarray, buf: np.ndarray,
 ) -> int:  # fmt: skip
-    buf = np.empty(512, dtype=np.uint8)
     for i in range(slot.shape[0]):
         n, cut = _encode(i, buf, slot, tick, sim_bits, seq, client, status, wrench_bits, saturation, head, head_at, frame, frame_at)
         if not _equal_but_wall_clock(recorded, recorded_at[i], recorded_at[i + 1], buf, n, cut, _SERVER_TIME_TAG):
@@ -179,11 +184,11 @@ def _blob(parts: list[bytes]) -> tuple[np.ndarray, np.ndarray]:
 def _encode_all(
     slot: np.ndarray, tick: np.ndarray, sim_bits: np.ndarray, seq: np.ndarray, client: np.ndarray, status: np.ndarray,
     wrench_bits: np.ndarray, saturation: np.ndarray, head: np.ndarray, head_at: np.ndarray, frame: np.ndarray, frame_at: np.ndarray,
+    buf: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     m = slot.shape[0]
-    out = np.empty(m * 512, dtype=np.uint8)
+    out = np.empty(m * buf.shape[0], dtype=np.uint8)
     at = np.zeros(m + 1, dtype=np.int64)
-    buf = np.empty(512, dtype=np.uint8)
     for i in range(m):
         n, _ = _encode(i, buf, slot, tick, sim_bits, seq, client, status, wrench_bits, saturation, head, head_at, frame, frame_at)
         out[at[i] : at[i] + n] = buf[:n]
@@ -210,7 +215,7 @@ def encode_wrench_outs(rows: WrenchRows, fields: TraineeFields) -> list[bytes]:
     >>> encode_wrench_outs(r, f)[0] == r.message(0, "s", "a", "proxy/a").SerializeToString()
     True
     """
-    out, at = _encode_all(*_columns(rows), fields.head, fields.head_at, fields.frame, fields.frame_at)
+    out, at = _encode_all(*_columns(rows), fields.head, fields.head_at, fields.frame, fields.frame_at, np.empty(fields.max_bytes, dtype=np.uint8))
     data = out.tobytes()
     return [data[at[i] : at[i + 1]] for i in range(len(rows))]
 
@@ -228,7 +233,8 @@ def first_unequal(rows: WrenchRows, recorded: list[bytes], fields: TraineeFields
     if len(recorded) != len(rows):
         raise ValueError(f"{len(rows)} rows but {len(recorded)} recorded messages")
     blob, at = _blob(recorded)
-    return int(_first_unequal(blob, at, *_columns(rows), fields.head, fields.head_at, fields.frame, fields.frame_at))
+    buf = np.empty(fields.max_bytes, dtype=np.uint8)
+    return int(_first_unequal(blob, at, *_columns(rows), fields.head, fields.head_at, fields.frame, fields.frame_at, buf))
 
 
 # ---- SessionState ------------------------------------------------------------------
@@ -245,6 +251,17 @@ class StateFields:
     trainee: np.ndarray
     trainee_at: np.ndarray
     offsets: np.ndarray
+
+    @property
+    def max_trainee_bytes(self) -> int:
+        """An upper bound of one encoded TraineeState: the longest name and role, status, saturation and
+        last_seq 11 bytes each, three poses 69 bytes each and a wrench 62."""
+        return int(np.diff(self.trainee_at).max()) + 3 * 11 + 3 * 69 + 62 + 16
+
+    def max_bytes(self, n_trainees: int) -> int:
+        """An upper bound of one encoded SessionState (tick 11 bytes, sim_time 9, the flags 4, the payload's
+        pose 69 and twist 62, two wrenches 62 each, each TraineeState with its tag and length 4 more)."""
+        return int(self.head.shape[0]) + 11 + 9 + 4 + 69 + 62 + 2 * 62 + n_trainees * (self.max_trainee_bytes + 4) + 16
 
 
 def state_fields(schema_version: int, session: str, trainees: list[str], roles: list[int], flat_offsets: dict[str, int]) -> StateFields:
@@ -356,14 +373,14 @@ def _put_six(buf: np.ndarray, pos: int, tag: int, v: np.ndarray, o: int) -> int:
 def _encode_state(
     i: int, buf: np.ndarray, tick: np.ndarray, sim_time: np.ndarray, paused: np.ndarray, recording: np.ndarray, flat: np.ndarray,
     wrench_to_lc: np.ndarray, status: np.ndarray, last_seq: np.ndarray, head: np.ndarray, trainee: np.ndarray,
-    trainee_at: np.ndarray, offsets: np.ndarray,
+    trainee_at: np.ndarray, offsets: np.ndarray, ts: np.ndarray,
 ) -> tuple[int, int]:  # fmt: skip
     """Row ``i`` without its server_time_ns: (its length, where field 5 would go); length -1 if a
-    rotation is left to the slow path."""
+    rotation is left to the slow path. ``buf`` and ``ts`` (one TraineeState, its length not known
+    before it is written) are :meth:`StateFields.max_bytes` and ``max_trainee_bytes`` long."""
     m = flat[i]
     n = status.shape[1]
     q = np.empty(4)
-    ts = np.empty(512, dtype=np.uint8)  # one TraineeState, its length not known before it is written
     pos = 0
     for k in range(head.shape[0]):
         buf[pos] = head[k]
@@ -426,18 +443,18 @@ def _state_columns(rows: Any) -> tuple[np.ndarray, ...]:
     )  # fmt: skip
 
 
-def _state_buffer(n_trainees: int) -> np.ndarray:
-    return np.empty(256 + 320 * n_trainees, dtype=np.uint8)  # a TraineeState is at most ~300 bytes
+def _state_buffers(fields: StateFields, n_trainees: int) -> tuple[np.ndarray, np.ndarray]:
+    return np.empty(fields.max_bytes(n_trainees), dtype=np.uint8), np.empty(fields.max_trainee_bytes, dtype=np.uint8)
 
 
 @njit(cache=True)
 def _states_first_unequal(
     recorded: np.ndarray, recorded_at: np.ndarray, buf: np.ndarray, tick: np.ndarray, sim_time: np.ndarray, paused: np.ndarray,
     recording: np.ndarray, flat: np.ndarray, wrench_to_lc: np.ndarray, status: np.ndarray, last_seq: np.ndarray,
-    head: np.ndarray, trainee: np.ndarray, trainee_at: np.ndarray, offsets: np.ndarray,
+    head: np.ndarray, trainee: np.ndarray, trainee_at: np.ndarray, offsets: np.ndarray, ts: np.ndarray,
 ) -> int:  # fmt: skip
     for i in range(tick.shape[0]):
-        n, cut = _encode_state(i, buf, tick, sim_time, paused, recording, flat, wrench_to_lc, status, last_seq, head, trainee, trainee_at, offsets)
+        n, cut = _encode_state(i, buf, tick, sim_time, paused, recording, flat, wrench_to_lc, status, last_seq, head, trainee, trainee_at, offsets, ts)
         if n < 0 or not _equal_but_wall_clock(recorded, recorded_at[i], recorded_at[i + 1], buf, n, cut, _STATE_SERVER_TIME_TAG):
             return i
     return -1
@@ -447,13 +464,13 @@ def _states_first_unequal(
 def _encode_states(
     buf: np.ndarray, tick: np.ndarray, sim_time: np.ndarray, paused: np.ndarray, recording: np.ndarray, flat: np.ndarray,
     wrench_to_lc: np.ndarray, status: np.ndarray, last_seq: np.ndarray, head: np.ndarray, trainee: np.ndarray,
-    trainee_at: np.ndarray, offsets: np.ndarray,
+    trainee_at: np.ndarray, offsets: np.ndarray, ts: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     m = tick.shape[0]
     out = np.empty(m * buf.shape[0], dtype=np.uint8)
     at = np.zeros(m + 1, dtype=np.int64)
     for i in range(m):
-        n, _ = _encode_state(i, buf, tick, sim_time, paused, recording, flat, wrench_to_lc, status, last_seq, head, trainee, trainee_at, offsets)
+        n, _ = _encode_state(i, buf, tick, sim_time, paused, recording, flat, wrench_to_lc, status, last_seq, head, trainee, trainee_at, offsets, ts)
         if n < 0:
             at[i + 1] = at[i]
             continue
@@ -466,7 +483,8 @@ def encode_session_states(rows: Any, fields: StateFields) -> list[bytes | None]:
     """Each row's SessionState serialized as protobuf does, server_time_ns 0 (None where a rotation
     is degenerate: that is left to the slow path)."""
     cols = _state_columns(rows)
-    out, at = _encode_states(_state_buffer(cols[6].shape[1]), *cols, fields.head, fields.trainee, fields.trainee_at, fields.offsets)
+    buf, ts = _state_buffers(fields, cols[6].shape[1])
+    out, at = _encode_states(buf, *cols, fields.head, fields.trainee, fields.trainee_at, fields.offsets, ts)
     data = out.tobytes()
     return [data[at[i] : at[i + 1]] or None for i in range(len(rows))]
 
@@ -477,7 +495,8 @@ def states_first_unequal(rows: Any, recorded: list[bytes], fields: StateFields) 
         raise ValueError(f"{len(rows)} rows but {len(recorded)} recorded messages")
     blob, at = _blob(recorded)
     cols = _state_columns(rows)
-    return int(_states_first_unequal(blob, at, _state_buffer(cols[6].shape[1]), *cols, fields.head, fields.trainee, fields.trainee_at, fields.offsets))
+    buf, ts = _state_buffers(fields, cols[6].shape[1])
+    return int(_states_first_unequal(blob, at, buf, *cols, fields.head, fields.trainee, fields.trainee_at, fields.offsets, ts))
 
 
 def quaternion_of_matrix(m: np.ndarray) -> tuple[float, float, float, float] | None:

@@ -310,6 +310,10 @@ class StateRows:
     def __len__(self) -> int:
         return int(self.tick.shape[0])
 
+    def take(self, rows: np.ndarray) -> "StateRows":
+        """The rows at ``rows`` (indices), in that order."""
+        return StateRows(*(getattr(self, f.name)[rows] for f in dataclasses.fields(self)))
+
 
 @dataclass
 class _TraineeSlot:

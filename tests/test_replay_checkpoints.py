@@ -363,3 +363,16 @@ def test_the_compiled_skip_counts_messages_on_the_topics_channels_and_stops_at_c
     assert R._count_messages(buf, at[4], ones, 5) == (len(records), 4, R._END)
     assert R._count_messages(buf[:-3], at[5], ones, 0)[2] == R._BAD_RECORD
     assert R._count_messages(buf[: at[5] + 4], at[5], ones, 0)[2] == R._BAD_HEADER
+
+
+def test_a_corrupt_record_length_near_two_to_the_64_is_out_of_bounds_not_a_wrap() -> None:
+    import struct
+
+    import numpy as np
+
+    from cocarry.recordings import reader as R
+
+    records = struct.pack("<BQ", R.OP_MESSAGE, 2**63 + 5) + b"\x01\x00" + b"x" * 40
+    assert R._count_messages(np.frombuffer(records, dtype=np.uint8), 0, np.array([1]), 3)[2] == R._BAD_RECORD
+    records = struct.pack("<BQ", R.OP_MESSAGE, 2**64 - 3) + b"\x01\x00" + b"x" * 40
+    assert R._count_messages(np.frombuffer(records, dtype=np.uint8), 0, np.array([1]), 3)[2] == R._BAD_RECORD

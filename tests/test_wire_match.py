@@ -374,3 +374,42 @@ def test_replay_replays_without_deferring_when_the_physics_refuses(recording: Pa
     monkeypatch.setattr(physics.SessionModel, "advance_flat_batch", refuse)
     result = replay(recording)
     assert result.ok and not result.bulk and result.outputs_compared > 700
+
+
+def test_the_longest_names_fit_the_encoders_buffers(tmp_path: Path):
+    """Session and trainee names of 64 characters (the longest keys.check_name allows), eight trainees:
+    every output fits the bound its encoder sizes its buffer by, and the replay is decided in bulk."""
+    from cocarry.recordings.bench_replay import synthesize_recording
+    from cocarry.recordings.reader import Recording
+    from cocarry.recordings.wire_match import state_fields
+    from cocarry.server.session import ROLE_OF_CONFIG, default_session_toml
+
+    n, session = 8, "S" * 64
+    names = [f"{i}" + "t" * 63 for i in range(n)]
+    toml = default_session_toml(n)
+    for i, name in enumerate(names):
+        toml = toml.replace(f'name = "trainee{i + 1}"', f'name = "{name}"', 1)
+    path = tmp_path / "long.mcap"
+    synthesize_recording(path, seconds=0.4, n_trainees=n, seed=1, session=session, config_toml=toml, checkpoint_interval_s=0.2)
+    sizes: dict[str, int] = {}
+    for m in Recording(path).messages(prefixes=["/out/"]):
+        kind = "state" if m.topic.endswith("/state") else "wrench" if m.topic.endswith("/wrench") else "other"
+        sizes[kind] = max(sizes.get(kind, 0), len(m.data))
+    core = SessionCore.from_toml(toml, session)
+    wrench_bound = trainee_fields(SCHEMA_VERSION, session, names, core.proxy_frames).max_bytes
+    state_bound = state_fields(SCHEMA_VERSION, session, names, [ROLE_OF_CONFIG[s.role] for s in core.slots], core.model.flat_offsets).max_bytes(n)
+    assert sizes["wrench"] < wrench_bound and sizes["state"] < state_bound, (sizes, wrench_bound, state_bound)
+    result = replay(path)
+    assert result.ok and result.bulk and result.outputs_compared > 800
+
+
+def test_session_states_past_the_recordings_end_are_not_a_divergence_in_bulk(recording: Path, tmp_path: Path):
+    """As message by message: an output produced after the recording ended is not compared (a cut tail)."""
+    from cocarry.recordings.reader import Recording
+
+    states = sum(1 for m in Recording(recording).messages(topics=["/out/bench/state"]))
+    cut = tmp_path / "cut.mcap"
+    rewrite(recording, cut, lambda m: None if (m.topic == "/out/bench/state" and m.sequence > states - 3) else m.data)
+    bulk, classic = replay(cut), _classic(cut)
+    assert bulk.bulk and bulk.ok == classic.ok
+    assert (bulk.outputs_compared, bulk.outputs_recorded) == (classic.outputs_compared, classic.outputs_recorded)
