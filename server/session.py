@@ -25,9 +25,9 @@ All times are counted in ticks of ``cfg.dt`` since the last accepted input, so
 replay is exact. Stateful rejections (``codec`` does the stateless ones):
 
 * ERROR_RATE_LIMITED: token bucket per trainee (refill ``rate_limit_factor`` x
-  nominal rate, ``burst`` tokens). Elapsed time for the refill is the larger of
-  ticks x dt and the receive-time difference, both recorded inputs, so a server
-  that falls behind real time does not start rejecting honest clients.
+  nominal rate, ``burst`` tokens). Elapsed time for the refill is the receive-time
+  difference (recorded with each input), ticks x dt without receive times, so a
+  server that falls behind real time does not start rejecting honest clients.
 * ERROR_STALE_SEQUENCE: ``seq`` not greater than the last accepted one
   (a Join, or a release, lets a restarted client start its numbering again).
 * ERROR_POSE_JUMP: a handle more than ``max_jump_m`` from the last accepted one.
@@ -518,9 +518,12 @@ class SessionCore:
         return parts[2], parts[3], parts[4]
 
     def _take_token(self, slot: _TraineeSlot, receive_time_ns: int) -> bool:
-        elapsed = (self.tick - slot.bucket_tick) * self.cfg.dt
-        if slot.bucket_time_ns and receive_time_ns > slot.bucket_time_ns:
-            elapsed = max(elapsed, (receive_time_ns - slot.bucket_time_ns) * 1e-9)
+        # One clock per refill: the receive times when there are (the wall clock), else ticks. A larger of
+        # the two per message would add up their jitter and let a flood through faster than the rate.
+        if receive_time_ns > 0 and slot.bucket_time_ns > 0:
+            elapsed = max(0, receive_time_ns - slot.bucket_time_ns) * 1e-9  # (none for a clock stepped back)
+        else:
+            elapsed = (self.tick - slot.bucket_tick) * self.cfg.dt
         slot.tokens = min(self.params.burst, slot.tokens + elapsed * self._refill_per_s[slot.role])
         slot.bucket_tick = self.tick
         if receive_time_ns > slot.bucket_time_ns:

@@ -234,11 +234,12 @@ def test_bad_input_is_counted_announced_and_harmless(rig: Rig, name, send, train
     if name == "unknown_session":
         assert error.session == "nosuch"
     if name == "flood_100x":
-        flood_s = time.monotonic() - t0
         time.sleep(0.3)  # let the rest of the flood drain
         accepted = trainee_report(rig.status(), "trainee1").accepted - trainee_report(before, "trainee1").accepted
-        # token bucket: burst 30 + 3 x 90 Hz while flooding (the bucket also refills on wall time)
-        assert accepted <= 30 + 270 * (flood_s + 0.3) + 10, (accepted, flood_s)
+        span_s = time.monotonic() - t0  # every accepted pose was received within it
+        # token bucket on the receive times: burst 30 + 3 x 90 Hz over the span they fall in
+        assert accepted <= 30 + 270 * span_s + 10, (accepted, span_s)
+        assert accepted < 4500 / 5, accepted  # and far from all of them
     # the well-behaved trainee is unaffected
     wait_until(lambda: trainee_report(rig.status(), "trainee2").accepted > good_before + 3, what="good trainee still accepted")
     time.sleep(max(0.0, 1.0 - (time.monotonic() - t0)))

@@ -457,3 +457,17 @@ def test_team_and_internal_wrench_equal_their_definition():
     pushes = np.array([[50.0, 0, 0, 0, 0, 0], [-50.0, 0, 0, 0, 0, 0]])  # at the CoM: a pure squeeze along x
     team, internal = two.team_and_internal_wrench(np.linalg.solve(two.wrench_to_lc, pushes[:, :, None])[:, :, 0])
     assert np.allclose(team, 0.0, atol=1e-9) and np.isclose(internal[0], 50.0)
+
+
+def test_the_bucket_refills_on_one_clock_so_jitter_does_not_add_up():
+    """A flood whose receive times and ticks jitter against each other (ticks in bursts of 5,
+    receive times smooth): the refill follows the receive times alone, so 0.5 s of 9 kHz gets
+    burst + 3 x 90 Hz x 0.5 s, not the sum of the larger of the two clocks' steps."""
+    core = make_core()
+    T = proxy(core, 0)
+    accepted = 0
+    for k in range(4500):  # 9 kHz of wall time
+        accepted += submit_pose(core, "trainee1", k + 1, T, t_ns=1_000_000_000 + int(k * 1e9 / 9000)).accepted
+        if k % 45 == 44:
+            core.advance(5)  # the physics catches up 5 ms at a time
+    assert 150 <= accepted <= 166, accepted  # 30 + 270 x 0.5 = 165 (+1 for the first)
