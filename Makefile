@@ -12,7 +12,7 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet -e '.[test]'
 	@echo "compiling the physics kernels (numba, cached on disk)"
-	$(BIN)/python -c "from cocarry.server import physics; physics.warm_up()"
+	$(BIN)/python -c "from cocarry.server import physics; physics.warm_up(); from cocarry.recordings import wire_match; wire_match.warm_up()"
 	touch $(STAMP)
 
 # Debian's Chromium drives the dashboard tests (Playwright never downloads a browser here).

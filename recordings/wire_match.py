@@ -511,6 +511,26 @@ def quaternion_of_matrix(m: np.ndarray) -> tuple[float, float, float, float] | N
     return tuple(q.tolist()) if ok else None
 
 
+def warm_up() -> None:
+    """Compile (or load from numba's cache) the bulk comparison, as replay calls it (set-up calls this,
+    so no first replay pays for compilation): a few ticks of a default session, compared with themselves."""
+    from cocarry.recordings import reader
+    from cocarry.server.session import ROLE_OF_CONFIG, SessionCore, default_session_toml
+
+    core = SessionCore.from_toml(default_session_toml(2), "warmup")
+    core.collect_wrench_rows()
+    core.collect_state_rows()
+    core.defer_physics()
+    core.advance(20)
+    names = [s.name for s in core.slots]
+    wrench_fields = trainee_fields(SCHEMA_VERSION, core.session, names, core.proxy_frames)
+    fields = state_fields(SCHEMA_VERSION, core.session, names, [ROLE_OF_CONFIG[s.role] for s in core.slots], core.model.flat_offsets)
+    rows, states = core.take_wrench_rows(), core.take_state_rows()
+    assert first_unequal(rows, encode_wrench_outs(rows, wrench_fields), wrench_fields) == -1
+    assert states_first_unequal(states, encode_session_states(states, fields), fields) == -1
+    reader._count_messages(np.frombuffer(b"", dtype=np.uint8), 0, np.zeros(1, dtype=np.int64), 0)  # read-only, as from a chunk
+
+
 try:  # before the first call: _encode_state compiles physics' team_and_internal_compiled into itself
     drop_stale_cache(Path(_encode_state._cache._cache_path), Path(physics.__file__), "wire_match.*.nb[ic]", "wire_match.physics-sha256")
 except (AttributeError, OSError):  # another numba, or no writable cache folder

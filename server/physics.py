@@ -646,6 +646,10 @@ def warm_up() -> None:
 
     model = SessionModel(default_config(2))
     model.team_and_internal_wrench(np.zeros((2, 6)))
+    state = model.initial_state()  # and replay's batches of stretches (SessionCore.defer_physics)
+    hold = HandleCommands(np.zeros(2, dtype=bool), np.tile(np.eye(4), (2, 1, 1)), state.proxy_T.copy(), np.zeros((2, 3)),
+                          np.zeros((2, 3)), np.zeros(2, dtype=np.int64), 0.0, np.zeros(6), 0)  # fmt: skip
+    model.advance_flat_batch(model.flatten(state), np.zeros(1, dtype=np.int64), pack_commands(hold)[None], np.ones(1, dtype=np.int64))
 
 
 __all__ = ["HandleCommands", "PayloadDynamics", "PhysicsState", "SessionModel", "StepInputs", "VirtualForceSensors"]

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 
 def pytest_sessionstart(session) -> None:
+    from cocarry.recordings import wire_match
     from cocarry.server import physics
 
     physics.warm_up()
+    wire_match.warm_up()  # replay's bulk comparison, for the same reason
