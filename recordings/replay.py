@@ -821,14 +821,14 @@ def _replay_segment_once(
 def _plan_segments(n_checkpoints: int, first: int | None, jobs: int) -> list[_Segment]:
     """Cut the replay at up to ``jobs - 1`` of the ``n_checkpoints`` checkpoints after ``first``
     (None: from the session start, where checkpoint #0 stands), evenly: the recorder takes them
-    at a fixed interval, so equal counts are equal stretches of simulated time. Each cut is half
-    an interval later than even, since a worker starts later than this process (it forks, reads
-    to its checkpoint and restores it, ~20 ms, about a simulated second's replay)."""
+    at a fixed interval, so equal counts are equal stretches of simulated time. (A worker starts
+    ~10 ms after this process: it forks, passes over the records before its checkpoint and restores
+    it; this process pays its set-up before the fork, about as much.)"""
     start = 0 if first is None else first
     if jobs <= 1 or n_checkpoints - start < 2:
         return [_Segment(first, None)]
     span = n_checkpoints - 1 - start + 0.5  # intervals between them, and half a one after the last
-    cuts = sorted({min(n_checkpoints - 1, max(start + 1, start + round(span * j / jobs + 0.5))) for j in range(1, jobs)})
+    cuts = sorted({min(n_checkpoints - 1, max(start + 1, start + round(span * j / jobs))) for j in range(1, jobs)})
     bounds = [first, *cuts]
     return [_Segment(a, b) for a, b in zip(bounds, [*cuts, None])]
 

@@ -35,8 +35,7 @@ def test_every_checkpoint_is_reproduced_and_parallel_agrees(recording: Path) -> 
     assert one.checkpoints_verified == len(infos)
     two = replay(recording, jobs=2)
     assert two.ok, two.to_dict()
-    # cut half an interval past even (3.25 of 6.5 intervals): this process starts on its segment at once
-    assert [(s["first_tick"], s["last_tick"]) for s in two.segments] == [(0, 2000), (2000, 3000)]
+    assert [(s["first_tick"], s["last_tick"]) for s in two.segments] == [(0, 1500), (1500, 3000)]
     assert (two.inputs, two.outputs_compared, two.checkpoints_verified, two.sim_seconds) == (
         one.inputs, one.outputs_compared, one.checkpoints_verified, one.sim_seconds)  # fmt: skip
     three = replay(recording, jobs=3)
@@ -141,8 +140,8 @@ def test_bench_replay_prints_the_parallel_figure(capsys: pytest.CaptureFixture[s
 
 
 # ---- bad checkpoints, dropped messages at a cut, dead workers, rotated parts (from a review) ----
-CUT = 4
-"""The checkpoint (of 7, every 500 ticks) where a replay with jobs=2 cuts (test_plans_cut_evenly_but_half_an_interval_late)."""
+CUT = 3
+"""The checkpoint (of 7, every 500 ticks) where a replay with jobs=2 cuts (test_plans_cut_evenly)."""
 
 
 def _edit_checkpoint(index: int, change):  # noqa: ANN001, ANN202
@@ -325,16 +324,16 @@ def test_checkpoints_are_made_on_the_recorder_thread_and_one_that_fails_is_count
     assert stats["topics"][CHECKPOINT_TOPIC]["dropped"] == 1 and stats["error"] is None
 
 
-def test_plans_cut_evenly_but_half_an_interval_late() -> None:
+def test_plans_cut_evenly() -> None:
     from cocarry.recordings.replay import _plan_segments, _Segment
 
     assert _plan_segments(31, None, 1) == [_Segment(None, None)]
-    assert _plan_segments(31, None, 2) == [_Segment(None, 16), _Segment(16, None)]
-    assert _plan_segments(31, None, 3) == [_Segment(None, 11), _Segment(11, 21), _Segment(21, None)]
-    assert _plan_segments(31, 4, 2) == [_Segment(4, 18), _Segment(18, None)]  # a late start: from checkpoint #4
+    assert _plan_segments(31, None, 2) == [_Segment(None, 15), _Segment(15, None)]
+    assert _plan_segments(31, None, 3) == [_Segment(None, 10), _Segment(10, 20), _Segment(20, None)]
+    assert _plan_segments(31, 4, 2) == [_Segment(4, 17), _Segment(17, None)]  # a late start: from checkpoint #4
     assert _plan_segments(1, None, 4) == [_Segment(None, None)]  # nothing to cut at
     assert _plan_segments(7, None, 2)[1].start == CUT
-    assert [seg.start for seg in _plan_segments(3601, None, 8)[1:]] == [451, 901, 1351, 1801, 2251, 2701, 3151]
+    assert [seg.start for seg in _plan_segments(3601, None, 8)[1:]] == [450, 900, 1350, 1800, 2250, 2700, 3150]
 
 
 def test_the_compiled_skip_counts_messages_on_the_topics_channels_and_stops_at_channels() -> None:
