@@ -283,6 +283,12 @@ def _count_messages(records: np.ndarray, pos: int, targets: np.ndarray, remainin
     return pos, remaining, _END
 
 
+def preload_compiled() -> None:
+    """Load the reader's compiled code (numba's cache) now: a process about to fork workers that
+    read from a checkpoint on calls this once, instead of each worker loading it."""
+    _count_messages(np.frombuffer(b"", dtype=np.uint8), 0, np.zeros(1, dtype=np.int64), 0)
+
+
 def _learn(st: "_PartState", op: int, records: bytes | memoryview, start: int, end: int) -> None:
     """Note the Channel or Schema record ``records[start:end]`` found inside a chunk."""
     if op == OP_CHANNEL:

@@ -600,7 +600,8 @@ def _replay_segment(
     fresh_core: Any = None,
 ) -> ReplayResult:
     """One segment's replay; the counts in its result are its own (see :func:`replay`).
-    ``fresh_core``: an unused core of the recording's config, for a segment from the session start.
+    ``fresh_core``: an unused core of the recording's config, for a segment from the session start
+    (or, in a forked worker, whose model a segment from a checkpoint may take over).
 
     Its outputs are compared in bulk first, the physics deferred until its state is needed;
     whatever that leaves undecided (any difference, a dropped output, a physics step refused)
@@ -640,7 +641,9 @@ def _replay_segment_once(
             return result
         try:
             start_cp = pb.Checkpoint.FromString(m.data)
-            core = SessionCore.from_checkpoint(start_cp.config_toml, session, start_cp.core_json)
+            # a forked worker may take over the unused core's model (its own copy): no second build
+            model = fresh_core.model if fresh_core is not None else None
+            core = SessionCore.from_checkpoint(start_cp.config_toml, session, start_cp.core_json, model=model)
         except Exception as exc:  # noqa: BLE001 - an unusable checkpoint is reported, never crashed on
             result.notes.append(f"checkpoint #{segment.start} cannot be replayed from ({type(exc).__name__}: {exc})")
             result.start_failed = True
@@ -843,13 +846,16 @@ def _checkpoint_count(recording: Recording) -> int:
     return len(checkpoints(recording))
 
 
-def _segment_child(path: str, segment: _Segment, slot: int, keep_going: bool, max_extra_ticks: int, send: Any, done: Any) -> None:
-    """A forked worker: replay one segment, send its result (or the exception) back."""
+def _segment_child(
+    path: str, segment: _Segment, slot: int, keep_going: bool, max_extra_ticks: int, send: Any, done: Any, fresh_core: Any
+) -> None:  # fmt: skip
+    """A forked worker: replay one segment, send its result (or the exception) back. ``fresh_core``: its
+    copy of the parent's unused core (whose model it may take over)."""
     def report(ticks: int) -> None:
         done[slot] = ticks
 
     try:
-        send.send(_replay_segment(path, segment, keep_going, report, max_extra_ticks))
+        send.send(_replay_segment(path, segment, keep_going, report, max_extra_ticks, fresh_core))
     except BaseException as exc:  # noqa: BLE001 - the parent re-raises it
         send.send(exc)
     finally:
@@ -908,7 +914,6 @@ def replay(
         result.notes.append(str(exc))
         result.issues = [str(i) for i in recording.issues]
         return result
-    _compare_builds(recording, result.notes)
     start_tick = _start_tick(recording)
     first_part = _first_part(recording)
     late = start_tick != 0 or first_part > 1  # begun mid-session, or the earlier parts are missing
@@ -922,13 +927,16 @@ def replay(
         else:
             result.notes.append(f"recording {where}, not at the session start, and has no checkpoint: exact replay needs the whole session")
     plan = _plan_segments(n_checkpoints, first, max(1, int(jobs)))
+    build_notes: list[str] = []
     if len(plan) == 1:
+        _compare_builds(recording, build_notes)
         done = [_replay_segment(path, plan[0], keep_going, (lambda t: progress(t, 0)) if progress else None, max_extra_ticks)]
         result.setup_seconds = time.perf_counter() - t_wall - done[0].wall_seconds
     else:
         fresh = make_core(config_toml, session)  # loads the compiled step once, before the fork, for every worker
         result.setup_seconds = time.perf_counter() - t_wall
-        done = _run_parallel(str(path), plan, keep_going, max_extra_ticks, progress, fresh)
+        # the build is compared while the workers finish (it decides nothing)
+        done = _run_parallel(str(path), plan, keep_going, max_extra_ticks, progress, fresh, lambda: _compare_builds(recording, build_notes))
         if any(r.start_failed for r in done[1:]):  # a cut at a checkpoint that cannot be restored: no cut
             result.notes.extend(n for r in done[1:] if r.start_failed for n in r.notes)
             result.notes.append("replayed again in one pass, without cuts")
@@ -938,6 +946,7 @@ def replay(
             stop = next((i for i, r in enumerate(done) if r.first_mismatch is not None or r.inputs_out_of_order), None)
             if stop is not None:
                 plan, done = plan[: stop + 1], done[: stop + 1]
+    result.notes.extend(build_notes)
     _merge(plan, done, result)
     absent = _inputs_absent(recording) if first is None else 0  # (a late start's file lacks the earlier ones by design)
     if absent > result.inputs_missing:  # e.g. dropped right before a divergence the replay stopped at
@@ -962,21 +971,26 @@ def replay(
 
 def _run_parallel(
     path: str, plan: list[_Segment], keep_going: bool, max_extra_ticks: int, progress: Callable[[int, int], None] | None,
-    fresh_core: Any,
+    fresh_core: Any, meanwhile: Callable[[], None] = lambda: None,
 ) -> list[ReplayResult]:
     """Segment 0 in this process, the others in forked children (which inherit the loaded
-    compiled step); results in plan order."""
+    compiled step); results in plan order. ``meanwhile`` runs here after segment 0, before
+    the children are waited for."""
     import multiprocessing
 
     try:
         ctx = multiprocessing.get_context("fork")
     except ValueError:  # no fork on this platform: one segment after the other
+        meanwhile()
         return [_replay_segment(path, seg, keep_going, None, max_extra_ticks) for seg in plan]
     done = ctx.Array("q", len(plan), lock=False)  # ticks replayed per segment, for the progress bar
+    from cocarry.recordings.reader import preload_compiled
+
+    preload_compiled()  # what only the workers call, loaded once here rather than in each
     children = []
     for slot, seg in enumerate(plan[1:], start=1):
         recv, send = ctx.Pipe(duplex=False)
-        child = ctx.Process(target=_segment_child, args=(path, seg, slot, keep_going, max_extra_ticks, send, done), daemon=True)
+        child = ctx.Process(target=_segment_child, args=(path, seg, slot, keep_going, max_extra_ticks, send, done, fresh_core), daemon=True)
         child.start()
         send.close()
         children.append((child, recv))
@@ -987,6 +1001,7 @@ def _run_parallel(
             progress(sum(done), 0)
 
     results = [_replay_segment(path, plan[0], keep_going, report, max_extra_ticks, fresh_core)]
+    meanwhile()
     for slot, (child, recv) in enumerate(children, start=1):
         try:
             answer = recv.recv()

@@ -528,7 +528,7 @@ def warm_up() -> None:
     rows, states = core.take_wrench_rows(), core.take_state_rows()
     assert first_unequal(rows, encode_wrench_outs(rows, wrench_fields), wrench_fields) == -1
     assert states_first_unequal(states, encode_session_states(states, fields), fields) == -1
-    reader._count_messages(np.frombuffer(b"", dtype=np.uint8), 0, np.zeros(1, dtype=np.int64), 0)  # read-only, as from a chunk
+    reader.preload_compiled()
 
 
 try:  # before the first call: _encode_state compiles physics' team_and_internal_compiled into itself

@@ -371,7 +371,8 @@ class SessionCore:
     ``[(key, message), ...]``.
     """
 
-    def __init__(self, cfg: SessionConfig, session: str, params: CoreParams | None = None) -> None:
+    def __init__(self, cfg: SessionConfig, session: str, params: CoreParams | None = None, model: Any = None) -> None:
+        """``model``: a SessionModel of ``cfg`` to take instead of building one (this core owns it then)."""
         from cocarry.server.physics import SessionModel, StepInputs
 
         keys.check_name(session, "session")
@@ -381,7 +382,9 @@ class SessionCore:
         self.cfg = cfg
         self.params = params or CoreParams()
         self._inputs_cls = StepInputs
-        self.model = SessionModel(cfg)
+        if model is not None and model.cfg != cfg:
+            raise ValueError("SessionCore(model=...): the model was built for another config")
+        self.model = model if model is not None else SessionModel(cfg)
         # deferred physics (defer_physics): stretches not run yet, as (tick, k, packed commands, trace index, flat holders)
         self._deferred: list[tuple[int, int, np.ndarray, int, list[list]]] | None = None
         self.state = self.model.initial_state()
@@ -446,10 +449,10 @@ class SessionCore:
 
     # ---- construction helpers ---------------------------------------------------
     @classmethod
-    def from_toml(cls, text: str, session: str) -> "SessionCore":
-        """A core from a session TOML (physics config + optional ``[runtime]`` table)."""
+    def from_toml(cls, text: str, session: str, model: Any = None) -> "SessionCore":
+        """A core from a session TOML (physics config + optional ``[runtime]`` table); ``model`` as in the constructor."""
         cfg, params = parse_session_toml(text)
-        return cls(cfg, session, params)
+        return cls(cfg, session, params, model=model)
 
     def config_toml(self) -> str:
         """The full session TOML this core runs (physics config + ``[runtime]``)."""
@@ -919,11 +922,14 @@ class SessionCore:
         }
 
     @classmethod
-    def from_checkpoint(cls, config_toml: str, session: str, core_json: str) -> "SessionCore":
-        """The core :meth:`checkpoint_json` described, under the session TOML in force then."""
+    def from_checkpoint(cls, config_toml: str, session: str, core_json: str, model: Any = None) -> "SessionCore":
+        """The core :meth:`checkpoint_json` described, under the session TOML in force then. ``model``: a
+        SessionModel of that config to take over (its robot bases are set as the checkpoint says), or None."""
         from cocarry.server.physics import PhysicsState
 
-        core = cls.from_toml(config_toml, session)
+        if model is not None and model.cfg != parse_session_toml(config_toml)[0]:
+            model = None  # a live parameter change since: built afresh
+        core = cls.from_toml(config_toml, session, model=model)
         data = json.loads(core_json)
         T_bs, T_sb = np.array(data["robot_bases"], dtype=float), np.array(data["robot_bases_inverse"], dtype=float)
         if not (np.array_equal(T_bs, core.model.T_bs) and np.array_equal(T_sb, core.model.T_sb)):

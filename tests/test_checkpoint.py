@@ -119,3 +119,20 @@ def test_the_per_tick_path_restores_too():
     restored = SessionCore.from_checkpoint(first.config_toml(), "lab", first.checkpoint_json())
     assert head + drive(restored, range(60, 120)) == expected
     assert restored.checkpoint_json() == straight.checkpoint_json()
+
+
+def test_a_restore_may_take_over_a_model_of_the_same_config():
+    """A parallel replay's worker restores onto the model of its unused core (no second build): the
+    same core, byte for byte; a model of another config (a live change since) is not taken."""
+    out, _, core = _run(SessionCore(default_config(2), S, PARAMS), _events()[:40])
+    text, config = core.checkpoint_json(), core.config_toml()
+    spare = SessionCore(default_config(2), S, PARAMS)  # the session's first config
+    built = SessionCore.from_checkpoint(config, S, text)
+    taken = SessionCore.from_checkpoint(config, S, text, model=spare.model)
+    assert taken.checkpoint_json() == built.checkpoint_json() == text
+    assert (taken.model is spare.model) == (taken.cfg == spare.cfg)
+    later, _, changed = _run(SessionCore(default_config(2), S, PARAMS), _events())  # past the dt1 change
+    other = SessionCore.from_checkpoint(changed.config_toml(), S, changed.checkpoint_json(), model=SessionCore(default_config(2), S, PARAMS).model)
+    assert other.model.cfg == changed.cfg and other.checkpoint_json() == changed.checkpoint_json()
+    with pytest.raises(ValueError, match="another config"):
+        SessionCore(changed.cfg, S, PARAMS, model=spare.model)

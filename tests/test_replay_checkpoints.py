@@ -375,3 +375,13 @@ def test_a_corrupt_record_length_near_two_to_the_64_is_out_of_bounds_not_a_wrap(
     assert R._count_messages(np.frombuffer(records, dtype=np.uint8), 0, np.array([1]), 3)[2] == R._BAD_RECORD
     records = struct.pack("<BQ", R.OP_MESSAGE, 2**64 - 3) + b"\x01\x00" + b"x" * 40
     assert R._count_messages(np.frombuffer(records, dtype=np.uint8), 0, np.array([1]), 3)[2] == R._BAD_RECORD
+
+
+def test_a_build_difference_is_noted_in_one_process_and_in_parallel(recording: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from cocarry.recordings import recorder
+
+    real = recorder.build_fingerprint()
+    monkeypatch.setattr(recorder, "build_fingerprint", lambda: {**real, "numpy": "0.0-other"})
+    for jobs in (1, 2):
+        result = replay(recording, jobs=jobs)
+        assert result.ok and any(n.startswith("build differs from the recording's: numpy") for n in result.notes), (jobs, result.notes)
