@@ -502,18 +502,13 @@ class Recording:
         keeping only channels and schemas; returns where that message starts (``skip[1]`` set to
         -1) or the end, with ``skip[1]`` counted down by the ones passed.
 
-        Compiled (:func:`_count_messages`) once the topic's channel is known: a parallel replay's
-        worker passes over half the file before its segment."""
-        channels = st.channels
+        Compiled (:func:`_count_messages`, a parallel replay's worker passes over half the file
+        before its segment), back here for each Channel or Schema record to learn it."""
+        array = np.frombuffer(records, dtype=np.uint8)
         pos, size = 0, len(records)
-        array = None
         while pos < size:
-            targets = [cid for cid, ch in channels.items() if ch[0] == skip[0]]
-            if not targets:
-                break  # the topic's channel not seen yet: the record-by-record loop below
-            if array is None:
-                array = np.frombuffer(records, dtype=np.uint8)
-            pos, skip[1], status = _count_messages(array, pos, np.array(targets, dtype=np.int64), skip[1])
+            targets = np.array([cid for cid, ch in st.channels.items() if ch[0] == skip[0]], dtype=np.int64)
+            pos, skip[1], status = _count_messages(array, pos, targets, skip[1])
             if status == _FOUND:
                 skip[1] = -1
                 return pos
@@ -525,31 +520,6 @@ class Recording:
                 op, length = _OPLEN.unpack_from(records, pos)
                 _learn(st, op, records, pos + 9, pos + 9 + length)
                 pos += 9 + length
-        return self._skip_records(st, offset, records, skip, pos)
-
-    def _skip_records(self, st: _PartState, offset: int, records: bytes | memoryview, skip: list, pos: int) -> int:
-        """:meth:`_skip` from ``pos``, one record at a time."""
-        unpack_record, unpack_cid = _OPLEN.unpack_from, _U16.unpack_from
-        channels = st.channels
-        size = len(records)
-        while pos < size:
-            if pos + 9 > size:
-                raise _Bad(f"chunk at {offset}: inner record header out of bounds")
-            op, length = unpack_record(records, pos)
-            start = pos + 9
-            end = start + length
-            if end > size:
-                raise _Bad(f"chunk at {offset}: inner record out of bounds")
-            if op == OP_MESSAGE and length >= 2:
-                ch = channels.get(unpack_cid(records, start)[0])
-                if ch is not None and ch[0] == skip[0]:
-                    if skip[1] == 0:
-                        skip[1] = -1
-                        return pos
-                    skip[1] -= 1
-            elif op == OP_CHANNEL or op == OP_SCHEMA:
-                _learn(st, op, records, start, end)
-            pos = end
         return pos
 
     def _walk(

@@ -1065,12 +1065,10 @@ class SessionCore:
             return 1
         phys0, tick0 = self._physics_tick, self.tick
         self._flat, self._state, self._physics_tick = flat, None, phys0 + k
-        dt, every = self.cfg.dt, self.params.wrench_every_ticks
-        # WrenchOuts fall on the first tick (prompt answers) and on the periodic ticks; visit only those
-        first_periodic = every - 1 - tick0 % every  # the j with tick0 + j + 1 a multiple of every
+        dt = self.cfg.dt
         rows = self._wrench_rows is not None
         base = self._add_wrench_trace(wrenches, saturated) if rows else 0
-        for j in (0, *range(first_periodic or every, k, every)):
+        for j in self._wrench_ticks(tick0, k):
             self.tick = tick0 + j + 1
             if rows:
                 self._wrench_rows_due(base + j, (phys0 + j + 1) * dt)
@@ -1108,7 +1106,7 @@ class SessionCore:
             packed = pack_commands(c)
             self._packed = (self._commands_version, packed)
         phys0, tick0 = self._physics_tick, self.tick
-        dt, every = self.cfg.dt, self.params.wrench_every_ticks
+        dt = self.cfg.dt
         end, start, queue, traces = tick0 + k, tick0, self._deferred, self._wrench_traces
         slots = None
         while True:
@@ -1129,8 +1127,7 @@ class SessionCore:
         self._state, self._physics_tick = None, phys0 + k
         base = self._wrench_trace_rows
         self._wrench_trace_rows += k
-        first_periodic = every - 1 - tick0 % every
-        for j in (0, *range(first_periodic or every, k, every)):
+        for j in self._wrench_ticks(tick0, k):
             self.tick = tick0 + j + 1
             self._wrench_rows_due(base + j, (phys0 + j + 1) * dt)
         self.tick = end
@@ -1156,14 +1153,26 @@ class SessionCore:
                 holder.append(flats[s])
         self._flat, self._state = flats[-1], None
 
-    def _wrench_outputs(self, out: list[tuple[str, Message]], wrench: list, saturated: list, sim_time: float) -> None:
-        """The WrenchOuts due at the current tick, from that tick's wrenches and flags (per trainee, as lists)."""
+    def _wrench_ticks(self, tick0: int, k: int) -> tuple[int, ...]:
+        """The j of a stretch of ``k`` ticks from ``tick0`` whose tick ``tick0 + j + 1`` may have WrenchOuts
+        due: the first (prompt answers) and the periodic ones (only those are visited)."""
+        every = self.params.wrench_every_ticks
+        first_periodic = every - 1 - tick0 % every  # the j with tick0 + j + 1 a multiple of every
+        return (0, *range(first_periodic or every, k, every))
+
+    def _due_wrench_slots(self) -> list[_TraineeSlot]:
+        """The trainees whose WrenchOut is due at the current tick (a prompt answer is given with it)."""
         periodic = self.tick % self.params.wrench_every_ticks == 0
         promptly = self.params.answer_promptly
-        for s in self.slots:
-            if periodic or (promptly and s.answer_pending):
-                out.append((self.wrench_keys[s.name], self._wrench_out(s, wrench[s.index], saturated[s.index], sim_time)))
-                s.answer_pending = False
+        due = [s for s in self.slots if periodic or (promptly and s.answer_pending)]
+        for s in due:
+            s.answer_pending = False
+        return due
+
+    def _wrench_outputs(self, out: list[tuple[str, Message]], wrench: list, saturated: list, sim_time: float) -> None:
+        """The WrenchOuts due at the current tick, from that tick's wrenches and flags (per trainee, as lists)."""
+        for s in self._due_wrench_slots():
+            out.append((self.wrench_keys[s.name], self._wrench_out(s, wrench[s.index], saturated[s.index], sim_time)))
 
     # ---- WrenchOuts as columns ---------------------------------------------------------
     def collect_wrench_rows(self) -> None:
@@ -1210,13 +1219,9 @@ class SessionCore:
 
     def _wrench_rows_due(self, trace_row: int, sim_time: float) -> None:
         """:meth:`_wrench_outputs` as rows: those due at the current tick, its wrenches at ``trace_row``."""
-        periodic = self.tick % self.params.wrench_every_ticks == 0
-        promptly = self.params.answer_promptly
         rows = self._wrench_rows
-        for s in self.slots:
-            if periodic or (promptly and s.answer_pending):
-                rows.append((s.index, self.tick, sim_time, s.last_seq or 0, s.last_client_time_ns, s.status, trace_row))
-                s.answer_pending = False
+        for s in self._due_wrench_slots():
+            rows.append((s.index, self.tick, sim_time, s.last_seq or 0, s.last_client_time_ns, s.status, trace_row))
 
     def collect_state_rows(self) -> None:
         """From now on keep the SessionStates as :class:`StateRows` for :meth:`take_state_rows` instead of
@@ -1261,12 +1266,9 @@ class SessionCore:
             if rows is None:
                 out.append((self.state_key, self.session_state()))
             elif self.model.fused:
+                assert not self._deferred, "_defer_compiled makes the rows of the SessionStates due inside its stretch"
                 slots = tuple((s.status, s.last_seq or 0) for s in self.slots)
-                flat = self._flat
-                if self._deferred:  # the state at the end of the last queued stretch, once it has run
-                    flat = []
-                    self._deferred[-1][4].append(flat)
-                rows.append((self.tick, self._physics_tick * self.model.dt, self.paused, self.recording, flat, self.model.wrench_to_lc, slots))
+                rows.append((self.tick, self._physics_tick * self.model.dt, self.paused, self.recording, self._flat, self.model.wrench_to_lc, slots))
             else:
                 rows.append(self.session_state())
         if self._error_pending and self.tick % self._error_ticks == 0:
