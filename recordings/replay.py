@@ -675,7 +675,7 @@ def _replay_segment_once(
     last_seq: dict[str, int] = dict(start_cp.input_sequences) if start_cp is not None else {}
 
     def compare_rows() -> None:
-        """The WrenchOuts collected so far, compared in bulk (before counts are read)."""
+        """The WrenchOuts and SessionStates collected so far, compared in bulk (before counts are read)."""
         if bulk:
             rows = core.take_wrench_rows()
             if rows is not None:
