@@ -610,6 +610,14 @@ def _replay_segment(
     """
     from cocarry.server.session import DeferredPhysicsError
 
+    if progress is not None:  # a second pass must not take the progress bar back
+        report, furthest = progress, [0]
+
+        def progress(ticks: int) -> None:
+            if ticks > furthest[0]:
+                furthest[0] = ticks
+                report(ticks)
+
     try:
         return _replay_segment_once(path, segment, keep_going, progress, max_extra_ticks, fresh_core, bulk=True)
     except (_Bail, DeferredPhysicsError):

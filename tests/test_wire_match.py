@@ -413,3 +413,23 @@ def test_session_states_past_the_recordings_end_are_not_a_divergence_in_bulk(rec
     bulk, classic = replay(cut), _classic(cut)
     assert bulk.bulk and bulk.ok == classic.ok
     assert (bulk.outputs_compared, bulk.outputs_recorded) == (classic.outputs_compared, classic.outputs_recorded)
+
+
+def test_the_progress_bar_does_not_go_back_when_a_segment_is_replayed_again(recording: Path, tmp_path: Path):
+    from cocarry.recordings.reader import Recording
+
+    late = sum(1 for _ in Recording(recording).messages(topics=["/out/bench/trainee1/wrench"])) - 20
+
+    def nudge(m: RecordedMessage) -> bytes:
+        if m.topic == "/out/bench/trainee1/wrench" and m.sequence == late:  # late: bulk has run most of the way
+            w = m.decode()
+            w.wrench.force.x += 1.0
+            return w.SerializeToString()
+        return m.data
+
+    bad = tmp_path / "late.mcap"
+    rewrite(recording, bad, nudge)
+    seen: list[int] = []
+    result = replay(bad, progress=lambda done, _hint: seen.append(done))
+    assert not result.ok and not result.bulk and result.first_mismatch.sequence == late
+    assert seen and seen == sorted(seen) and len(set(seen)) == len(seen), seen[:20]
