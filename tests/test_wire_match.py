@@ -331,16 +331,22 @@ def test_deferred_physics_gives_the_same_outputs_and_state():
     def command(**action) -> bytes:  # noqa: ANN003
         return pb.Command(schema_version=1, session=S, **action).SerializeToString()
 
-    extra = [(760, keys.control_key(S), command(reset=True)),
-             (820, keys.control_key(S), command(set_parameter=pb.SetParameter(key="sensor.dt1", value=0.03))),
-             (830, keys.control_key(S), command(set_parameter=pb.SetParameter(key="runtime.wrench_every_ticks", value=3)))]  # fmt: skip
+    def setting(tick: int, key: str, value: float) -> tuple[int, str, bytes]:
+        return tick, keys.control_key(S), command(set_parameter=pb.SetParameter(key=key, value=value))
+
+    extra = [(760, keys.control_key(S), command(reset=True)), setting(820, "sensor.dt1", 0.03),
+             setting(830, "runtime.wrench_every_ticks", 3), setting(100, "runtime.state_rate_hz", 182.9268292652439),
+             setting(250, "runtime.answer_promptly", 0.0), setting(300, "runtime.max_extrapolation_s", 0.01),
+             setting(700, "runtime.state_rate_hz", 60.0)]  # fmt: skip
     sent, a = _run(rows=False, extra=extra)
     deferred, b = _run(rows=True, deferred=True, extra=extra)
     assert set(deferred) == set(sent) and len(sent[keys.state_key(S)]) > 50
     for topic in sent:
         assert deferred[topic] == sent[topic], topic
     assert a.checkpoint_json() == b.checkpoint_json()
-    assert a.commands_applied == b.commands_applied == 6
+    assert a.commands_applied == b.commands_applied == 10
+    assert (b.params.state_rate_hz, b.params.answer_promptly, b.params.max_extrapolation_s, b.params.wrench_every_ticks) == (60.0, False, 0.01, 3)
+    assert b.session_rejected == a.session_rejected and not b.session_rejected  # every command taken
 
 
 def test_a_step_refused_while_deferred_is_raised_where_the_state_is_next_needed(monkeypatch):
