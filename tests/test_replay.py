@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -37,6 +38,19 @@ def rewrite(src: Path, dst: Path, edit: Callable[[RecordedMessage], bytes | None
             if data is not None:
                 cls = type(m.decode())
                 out.write_serialized(m.topic, cls, data, m.log_time_ns, m.publish_time_ns, m.sequence)
+
+
+def edit_output(topic: str, sequence: int, change: Callable[[Any], None]) -> Callable[[RecordedMessage], bytes]:
+    """An edit for :func:`rewrite`: output #``sequence`` on ``topic`` decoded, ``change``d in place, re-encoded."""
+
+    def edit(m: RecordedMessage) -> bytes:
+        if m.topic == topic and m.sequence == sequence:
+            msg = m.decode()
+            change(msg)
+            return msg.SerializeToString()
+        return m.data
+
+    return edit
 
 
 def test_recording_through_session_core_replays_bit_for_bit(recording: Path) -> None:

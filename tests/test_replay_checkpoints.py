@@ -13,7 +13,7 @@ from cocarry.recordings.bench_replay import synthesize_recording
 from cocarry.recordings.reader import Recording, RecordedMessage
 from cocarry.recordings.recorder import CHECKPOINT_TOPIC, SessionRecorder
 from cocarry.recordings.replay import checkpoints, replay
-from test_replay import rewrite
+from test_replay import edit_output, rewrite
 
 SECONDS = 3.0
 
@@ -63,15 +63,11 @@ def test_a_changed_checkpoint_is_named_by_its_field(recording: Path, tmp_path: P
 
 
 def test_a_divergence_in_the_second_half_is_found_in_parallel(recording: Path, tmp_path: Path) -> None:
-    def nudge(m: RecordedMessage) -> bytes:
-        if m.topic == "/out/bench/trainee2/wrench" and m.sequence == 700:  # ~tick 2600
-            w = m.decode()
-            w.wrench.torque.z += 1e-12
-            return w.SerializeToString()
-        return m.data
+    def nudge(w: pb.WrenchOut) -> None:
+        w.wrench.torque.z += 1e-12
 
     bad = tmp_path / "late-divergence.mcap"
-    rewrite(recording, bad, nudge)
+    rewrite(recording, bad, edit_output("/out/bench/trainee2/wrench", 700, nudge))  # ~tick 2600
     one, two = replay(bad), replay(bad, jobs=2)
     for result in (one, two):
         assert not result.ok

@@ -13,13 +13,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from cocarry.protocol import cocarry_pb2 as pb
-from cocarry.recordings.reader import RecordedMessage
 from cocarry.recordings.replay import replay
 from cocarry.recordings.wire_match import encode_wrench_outs, first_unequal, trainee_fields
 from cocarry.server.config import default_config
 from cocarry.server.session import SCHEMA_VERSION, SessionCore, WrenchRows, saturation_masks
 
-from test_replay import rewrite
+from test_replay import edit_output, rewrite
 from test_session_batching import PARAMS, S, _script
 
 NAMES = ["trainee1", "trainee2"]
@@ -199,15 +198,11 @@ def test_a_clean_recording_is_decided_in_bulk_with_the_counts_of_one_message_at_
 
 
 def test_a_changed_wrench_is_named_by_the_message_by_message_replay(recording: Path, tmp_path: Path):
-    def nudge(m: RecordedMessage) -> bytes:
-        if m.topic == "/out/bench/trainee2/wrench" and m.sequence == 300:
-            w = m.decode()
-            w.wrench.torque.z = struct.unpack("<d", struct.pack("<q", struct.unpack("<q", struct.pack("<d", w.wrench.torque.z))[0] + 1))[0]
-            return w.SerializeToString()
-        return m.data
+    def nudge(w: pb.WrenchOut) -> None:  # one unit in the last place
+        w.wrench.torque.z = struct.unpack("<d", struct.pack("<q", struct.unpack("<q", struct.pack("<d", w.wrench.torque.z))[0] + 1))[0]
 
     bad = tmp_path / "nudged.mcap"
-    rewrite(recording, bad, nudge)
+    rewrite(recording, bad, edit_output("/out/bench/trainee2/wrench", 300, nudge))
     for jobs in (1, 2):
         result = replay(bad, jobs=jobs)
         assert not result.ok and not result.bulk
@@ -426,15 +421,11 @@ def test_the_progress_bar_does_not_go_back_when_a_segment_is_replayed_again(reco
 
     late = sum(1 for _ in Recording(recording).messages(topics=["/out/bench/trainee1/wrench"])) - 20
 
-    def nudge(m: RecordedMessage) -> bytes:
-        if m.topic == "/out/bench/trainee1/wrench" and m.sequence == late:  # late: bulk has run most of the way
-            w = m.decode()
-            w.wrench.force.x += 1.0
-            return w.SerializeToString()
-        return m.data
+    def nudge(w: pb.WrenchOut) -> None:
+        w.wrench.force.x += 1.0
 
     bad = tmp_path / "late.mcap"
-    rewrite(recording, bad, nudge)
+    rewrite(recording, bad, edit_output("/out/bench/trainee1/wrench", late, nudge))  # late: bulk has run most of the way
     seen: list[int] = []
     result = replay(bad, progress=lambda done, _hint: seen.append(done))
     assert not result.ok and not result.bulk and result.first_mismatch.sequence == late
