@@ -86,13 +86,33 @@ def _put_double(buf: np.ndarray, pos: int, tag: int, bits: np.uint64) -> int:
 
 
 @njit(cache=True, inline="always")
-def _put_vector3(buf: np.ndarray, pos: int, tag: int, b: np.ndarray, first: int) -> int:
-    """A Vector3 submessage from bits b[first : first + 3] (its length fits one byte: at most 27)."""
+def _put_varint_field(buf: np.ndarray, pos: int, tag: int, value: np.uint64) -> int:
+    """A varint field (its tag, then the value), left out when the value is 0 (proto3's default)."""
+    if value == _U64(0):
+        return pos
+    buf[pos] = tag
+    return _put_varint(buf, pos + 1, value)
+
+
+@njit(cache=True, inline="always")
+def _put_vec3(buf: np.ndarray, pos: int, tag: int, b: np.ndarray, ix: int, iy: int, iz: int) -> int:
+    """A Vec3 submessage of the doubles whose bits are b[ix], b[iy], b[iz] (its length fits one byte: at most 27)."""
     buf[pos] = tag
     start = pos + 2
-    end = _put_double(buf, start, 0x09, b[first])
-    end = _put_double(buf, end, 0x11, b[first + 1])
-    end = _put_double(buf, end, 0x19, b[first + 2])
+    end = _put_double(buf, start, 0x09, b[ix])
+    end = _put_double(buf, end, 0x11, b[iy])
+    end = _put_double(buf, end, 0x19, b[iz])
+    buf[pos + 1] = end - start
+    return end
+
+
+@njit(cache=True)
+def _put_six(buf: np.ndarray, pos: int, tag: int, b: np.ndarray, o: int) -> int:
+    """A Wrench or Twist submessage (two Vec3s, fields 1 and 2) of the doubles whose bits are b[o:o+6]."""
+    buf[pos] = tag
+    start = pos + 2
+    end = _put_vec3(buf, start, 0x0A, b, o, o + 1, o + 2)
+    end = _put_vec3(buf, end, 0x12, b, o + 3, o + 4, o + 5)
     buf[pos + 1] = end - start
     return end
 
@@ -109,32 +129,17 @@ def _encode(
     for k in range(head_at[s], head_at[s + 1]):
         buf[pos] = head[k]
         pos += 1
-    if tick[i] != _U64(0):
-        buf[pos] = 0x20
-        pos = _put_varint(buf, pos + 1, tick[i])
+    pos = _put_varint_field(buf, pos, 0x20, tick[i])
     pos = _put_double(buf, pos, 0x29, sim_bits[i])
-    if seq[i] != _U64(0):
-        buf[pos] = 0x30
-        pos = _put_varint(buf, pos + 1, seq[i])
-    if client[i] != 0:
-        buf[pos] = 0x38
-        pos = _put_varint(buf, pos + 1, _U64(client[i]))  # two's complement: 10 bytes when negative
+    pos = _put_varint_field(buf, pos, 0x30, seq[i])
+    pos = _put_varint_field(buf, pos, 0x38, _U64(client[i]))  # two's complement: 10 bytes when negative
     server_time_at = pos
     for k in range(frame_at[s], frame_at[s + 1]):
         buf[pos] = frame[k]
         pos += 1
-    buf[pos] = 0x52  # wrench: force and torque, always present
-    start = pos + 2
-    end = _put_vector3(buf, start, 0x0A, wrench_bits[i], 0)
-    end = _put_vector3(buf, end, 0x12, wrench_bits[i], 3)
-    buf[pos + 1] = end - start
-    pos = end
-    if saturation[i] != 0:
-        buf[pos] = 0x58
-        pos = _put_varint(buf, pos + 1, _U64(saturation[i]))
-    if status[i] != 0:
-        buf[pos] = 0x60
-        pos = _put_varint(buf, pos + 1, _U64(status[i]))
+    pos = _put_six(buf, pos, 0x52, wrench_bits[i], 0)  # wrench: force and torque, always present
+    pos = _put_varint_field(buf, pos, 0x58, _U64(saturation[i]))
+    pos = _put_varint_field(buf, pos, 0x60, _U64(status[i]))
     return pos, server_time_at
 
 
@@ -278,11 +283,6 @@ def state_fields(schema_version: int, session: str, trainees: list[str], roles: 
 
 
 @njit(cache=True, inline="always")
-def _bits(x: float) -> np.uint64:
-    return np.array([x]).view(np.uint64)[0]
-
-
-@njit(cache=True, inline="always")
 def _sqrt_max0(v: float) -> float:
     """math.sqrt(max(v, 0.0)) as Python computes it (max keeps its first argument unless 0.0 > v)."""
     if 0.0 > v:
@@ -328,45 +328,24 @@ def _quaternion_of_rows(m: np.ndarray, o: int, q: np.ndarray) -> bool:
     return True
 
 
-@njit(cache=True, inline="always")
-def _put_vec3_values(buf: np.ndarray, pos: int, tag: int, x: float, y: float, z: float) -> int:
-    buf[pos] = tag
-    start = pos + 2
-    end = _put_double(buf, start, 0x09, _bits(x))
-    end = _put_double(buf, end, 0x11, _bits(y))
-    end = _put_double(buf, end, 0x19, _bits(z))
-    buf[pos + 1] = end - start
-    return end
-
-
 @njit(cache=True)
-def _put_pose(buf: np.ndarray, pos: int, tag: int, m: np.ndarray, o: int, q: np.ndarray) -> int:
-    """A Pose submessage of the row-major 4x4 at m[o:o+16]; -1 if its rotation is left to the slow path."""
+def _put_pose(buf: np.ndarray, pos: int, tag: int, m: np.ndarray, mb: np.ndarray, o: int, q: np.ndarray, qb: np.ndarray) -> int:
+    """A Pose submessage of the row-major 4x4 at m[o:o+16] (``mb``: m's bits; ``qb``: the bits of the
+    scratch quaternion ``q``); -1 if its rotation is left to the slow path."""
     if not _quaternion_of_rows(m, o, q):
         return -1
     buf[pos] = tag
     start = pos + 2
-    end = _put_vec3_values(buf, start, 0x0A, m[o + 3], m[o + 7], m[o + 11])
+    end = _put_vec3(buf, start, 0x0A, mb, o + 3, o + 7, o + 11)
     buf[end] = 0x12
     qs = end + 2
-    qe = _put_double(buf, qs, 0x09, _bits(q[0]))
-    qe = _put_double(buf, qe, 0x11, _bits(q[1]))
-    qe = _put_double(buf, qe, 0x19, _bits(q[2]))
-    qe = _put_double(buf, qe, 0x21, _bits(q[3]))
+    qe = _put_double(buf, qs, 0x09, qb[0])
+    qe = _put_double(buf, qe, 0x11, qb[1])
+    qe = _put_double(buf, qe, 0x19, qb[2])
+    qe = _put_double(buf, qe, 0x21, qb[3])
     buf[end + 1] = qe - qs
     buf[pos + 1] = qe - start
     return qe
-
-
-@njit(cache=True)
-def _put_six(buf: np.ndarray, pos: int, tag: int, v: np.ndarray, o: int) -> int:
-    """A Wrench or Twist submessage of v[o:o+6] (two Vec3s, fields 1 and 2)."""
-    buf[pos] = tag
-    start = pos + 2
-    end = _put_vec3_values(buf, start, 0x0A, v[o], v[o + 1], v[o + 2])
-    end = _put_vec3_values(buf, end, 0x12, v[o + 3], v[o + 4], v[o + 5])
-    buf[pos + 1] = end - start
-    return end
 
 
 @njit(cache=True)
@@ -379,55 +358,49 @@ def _encode_state(
     rotation is left to the slow path. ``buf`` and ``ts`` (one TraineeState, its length not known
     before it is written) are :meth:`StateFields.max_bytes` and ``max_trainee_bytes`` long."""
     m = flat[i]
+    mb = m.view(np.uint64)  # the doubles' bits, as written
     n = status.shape[1]
     q = np.empty(4)
+    qb = q.view(np.uint64)
     pos = 0
     for k in range(head.shape[0]):
         buf[pos] = head[k]
         pos += 1
-    if tick[i] != _U64(0):
-        buf[pos] = 0x18
-        pos = _put_varint(buf, pos + 1, tick[i])
-    pos = _put_double(buf, pos, 0x21, _bits(sim_time[i]))
+    pos = _put_varint_field(buf, pos, 0x18, tick[i])
+    pos = _put_double(buf, pos, 0x21, sim_time[i : i + 1].view(np.uint64)[0])
     cut = pos
     if paused[i]:
         buf[pos], buf[pos + 1] = 0x30, 1
         pos += 2
-    pos = _put_pose(buf, pos, 0x3A, m, offsets[0], q)
+    pos = _put_pose(buf, pos, 0x3A, m, mb, offsets[0], q, qb)
     if pos < 0:
         return -1, 0
-    pos = _put_six(buf, pos, 0x42, m, offsets[1])
+    pos = _put_six(buf, pos, 0x42, mb, offsets[1])
     w_at, s_at = offsets[5], offsets[6]
     for t in range(n):
         tp = 0
         for k in range(trainee_at[t], trainee_at[t + 1]):
             ts[tp] = trainee[k]
             tp += 1
-        if status[i, t] != 0:
-            ts[tp] = 0x18
-            tp = _put_varint(ts, tp + 1, _U64(status[i, t]))
+        tp = _put_varint_field(ts, tp, 0x18, _U64(status[i, t]))
         for field, base in ((0x22, offsets[2]), (0x2A, offsets[3]), (0x32, offsets[4])):
-            tp = _put_pose(ts, tp, field, m, base + 16 * t, q)
+            tp = _put_pose(ts, tp, field, m, mb, base + 16 * t, q, qb)
             if tp < 0:
                 return -1, 0
-        tp = _put_six(ts, tp, 0x3A, m, w_at + 6 * t)
+        tp = _put_six(ts, tp, 0x3A, mb, w_at + 6 * t)
         mask = 0
         for c in range(6):
             if m[s_at + 6 * t + c] != 0.0:
                 mask |= 1 << c
-        if mask != 0:
-            ts[tp] = 0x40
-            tp = _put_varint(ts, tp + 1, _U64(mask))
-        if last_seq[i, t] != _U64(0):
-            ts[tp] = 0x48
-            tp = _put_varint(ts, tp + 1, last_seq[i, t])
+        tp = _put_varint_field(ts, tp, 0x40, _U64(mask))
+        tp = _put_varint_field(ts, tp, 0x48, last_seq[i, t])
         buf[pos] = 0x4A
         pos = _put_varint(buf, pos + 1, _U64(tp))
         buf[pos : pos + tp] = ts[:tp]
         pos += tp
     team, internal = team_and_internal_compiled(wrench_to_lc[i], m[w_at : w_at + 6 * n].copy().reshape(n, 6))
-    pos = _put_six(buf, pos, 0x52, team, 0)
-    pos = _put_six(buf, pos, 0x5A, internal, 0)
+    pos = _put_six(buf, pos, 0x52, team.view(np.uint64), 0)
+    pos = _put_six(buf, pos, 0x5A, internal.view(np.uint64), 0)
     if recording[i]:
         buf[pos], buf[pos + 1] = 0x60, 1
         pos += 2
