@@ -385,8 +385,9 @@ class SessionCore:
         if model is not None and model.cfg != cfg:
             raise ValueError("SessionCore(model=...): the model was built for another config")
         self.model = model if model is not None else SessionModel(cfg)
-        # deferred physics (defer_physics): stretches not run yet, as (tick, k, packed commands, trace index, flat holders)
-        self._deferred: list[tuple[int, int, np.ndarray, int, list[list]]] | None = None
+        # deferred physics (defer_physics): stretches not run yet, as (tick, k, packed commands, trace index,
+        # the list a SessionState row holds its flat state in, or None)
+        self._deferred: list[tuple[int, int, np.ndarray, int, list | None]] | None = None
         self.state = self.model.initial_state()
         self._commands: Any = None  # HandleCommands of the compiled path
         self._commands_stale: set[int] = set()  # slots whose row in it is out of date
@@ -1117,13 +1118,13 @@ class SessionCore:
                 slots = tuple((s.status, s.last_seq or 0) for s in self.slots)
             flat: list = []  # the state after tick t, once the queue has run
             traces.append(None)  # filled in by _settle
-            queue.append((start, t - start, packed, len(traces) - 1, [flat]))
+            queue.append((start, t - start, packed, len(traces) - 1, flat))
             self.tick, start = t, t
             self._state_slot = self._state_slot_at(t)
             self._state_rows.append((t, (phys0 + t - tick0) * dt, self.paused, self.recording, flat, self.model.wrench_to_lc, slots))
         if start < end:
             traces.append(None)
-            queue.append((start, end - start, packed, len(traces) - 1, []))
+            queue.append((start, end - start, packed, len(traces) - 1, None))
         self._state, self._physics_tick = None, phys0 + k
         base = self._wrench_trace_rows
         self._wrench_trace_rows += k
@@ -1146,10 +1147,10 @@ class SessionCore:
         except PHYSICS_ERRORS as exc:
             raise DeferredPhysicsError(f"physics steps {ticks[0]}..{ticks[-1] + ks[-1] - 1} failed ({exc}) while deferred") from exc
         row = 0
-        for s, (_tick, k, _packed, trace, holders) in enumerate(queue):
+        for s, (_tick, k, _packed, trace, holder) in enumerate(queue):
             self._wrench_traces[trace] = (wrenches[row : row + k], saturated[row : row + k])
             row += k
-            for holder in holders:
+            if holder is not None:
                 holder.append(flats[s])
         self._flat, self._state = flats[-1], None
 
