@@ -760,6 +760,28 @@ def _store_jacobian(row: np.ndarray, q: np.ndarray, qd: np.ndarray, J: np.ndarra
             row[o + 6 * nj + r * nj + c] = Jd[r, c]
 
 
+@njit(cache=True)
+def pack_commands_into(row, active, anchor, raw_T, velocity, omega, since_tick, max_h, kick, kick_until):  # noqa: ANN001, ANN201
+    """The handle commands (``physics.HandleCommands``' fields) as the one float64 row of 40 N + 8 values
+    :func:`session_ticks_batch` reads: active, anchor, raw_T, velocity, omega, since_tick, then
+    max_extrapolation_s, kick, kick_until (ticks are exact in a float64 below 2**53)."""
+    n = active.shape[0]
+    for i in range(n):
+        row[i] = 1.0 if active[i] else 0.0
+        row[39 * n + i] = since_tick[i]
+        for a in range(4):
+            for b in range(4):
+                row[n + 16 * i + 4 * a + b] = anchor[i, a, b]
+                row[17 * n + 16 * i + 4 * a + b] = raw_T[i, a, b]
+        for a in range(3):
+            row[33 * n + 3 * i + a] = velocity[i, a]
+            row[36 * n + 3 * i + a] = omega[i, a]
+    row[40 * n] = max_h
+    for a in range(6):
+        row[40 * n + 1 + a] = kick[a]
+    row[40 * n + 7] = kick_until
+
+
 @njit(cache=True, nogil=True)  # nogil: the server's Zenoh callbacks run while the physics computes
 def session_ticks(
     n_ticks, tick0, cf, ints, active, anchor, raw_T, velocity, omega, since_tick, max_h, kick, kick_until,
@@ -775,23 +797,8 @@ def session_ticks(
     (:func:`jacobian_cache`): the start's Jacobians if it holds them, the end's after.
     The handle commands are those of ``physics.HandleCommands``; one stretch of :func:`session_ticks_batch`.
     """
-    n = active.shape[0]
-    packed = np.empty((1, 40 * n + 8))
-    row = packed[0]
-    for i in range(n):
-        row[i] = 1.0 if active[i] else 0.0
-        row[39 * n + i] = since_tick[i]
-        for a in range(4):
-            for b in range(4):
-                row[n + 16 * i + 4 * a + b] = anchor[i, a, b]
-                row[17 * n + 16 * i + 4 * a + b] = raw_T[i, a, b]
-        for a in range(3):
-            row[33 * n + 3 * i + a] = velocity[i, a]
-            row[36 * n + 3 * i + a] = omega[i, a]
-    row[40 * n] = max_h
-    for a in range(6):
-        row[40 * n + 1 + a] = kick[a]
-    row[40 * n + 7] = kick_until
+    packed = np.empty((1, 40 * active.shape[0] + 8))
+    pack_commands_into(packed[0], active, anchor, raw_T, velocity, omega, since_tick, max_h, kick, kick_until)
     ks = np.full(1, n_ticks, dtype=np.int64)
     tick0s = np.full(1, tick0, dtype=np.int64)
     session_ticks_batch(ks, tick0s, packed, cf, ints, s_in, s_out.reshape((1, s_out.shape[0])), trace_wrench, trace_saturated, jcache)

@@ -75,19 +75,17 @@ class HandleCommands:
 
 
 def pack_commands(c: HandleCommands) -> np.ndarray:
-    """``c`` as one float64 row (for :meth:`SessionModel.advance_flat_batch`): active, anchor, raw_T,
-    velocity, omega, since_tick, then max_extrapolation_s, kick, kick_until (40 N + 8 values;
-    ticks are exact in a float64 below 2**53).
+    """``c`` as one float64 row for :meth:`SessionModel.advance_flat_batch` (``kernels.pack_commands_into``:
+    active, anchor, raw_T, velocity, omega, since_tick, then max_extrapolation_s, kick, kick_until).
 
     >>> c = HandleCommands(np.ones(1, bool), np.eye(4)[None], np.eye(4)[None], np.zeros((1, 3)), np.zeros((1, 3)),
     ...                    np.array([7]), 0.05, np.zeros(6), 0)
     >>> pack_commands(c).shape, float(pack_commands(c)[39])
     ((48,), 7.0)
     """
-    return np.concatenate((
-        c.active.astype(np.float64), c.anchor.ravel(), c.raw_T.ravel(), c.velocity.ravel(), c.omega.ravel(),
-        c.since_tick.astype(np.float64), (float(c.max_extrapolation_s),), c.kick, (float(c.kick_until),),
-    ))  # fmt: skip
+    row = np.empty(40 * c.active.shape[0] + 8)
+    kernels.pack_commands_into(row, c.active, c.anchor, c.raw_T, c.velocity, c.omega, c.since_tick, float(c.max_extrapolation_s), c.kick, int(c.kick_until))
+    return row
 
 
 @dataclass(frozen=True)
