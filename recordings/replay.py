@@ -286,6 +286,9 @@ def _output_tick(msg: Message, default: int) -> int:
     return int(msg.tick) if "tick" in msg.DESCRIPTOR.fields_by_name else default
 
 
+INPUT_RUN = 256
+"""Recorded inputs handed to the core at once when its physics is deferred (``SessionCore.take_recorded``)."""
+
 LOOKAHEAD = 20000
 """Recorded outputs read ahead, at most, looking for the counterpart of a replayed one.
 File order is production order, so a counterpart more than this far ahead means
@@ -744,10 +747,44 @@ def _replay_segment_once(
         result.checkpoints_verified += 1
         return True
 
+    # Deferred, the core takes runs of inputs at once (SessionCore.take_recorded): those read and not applied yet.
+    runs = bulk and core.model.fused
+    waiting: list[pb.RecordedInput] = []
+
+    def apply_waiting() -> bool:
+        """The inputs read and not applied yet, applied (the compiled path where it goes, else one by one)."""
+        nonlocal physics_s
+        if not waiting:
+            return True
+        batch = core.input_batch(waiting)
+        i, n = 0, len(waiting)
+        while True:
+            t0 = time.perf_counter()
+            i = core.take_recorded(batch, i)
+            physics_s += time.perf_counter() - t0
+            if core.wrench_rows_pending >= BULK_ROWS:
+                compare_rows()
+            if progress is not None:
+                progress(core.tick - first_tick)
+            if i == n:
+                break
+            rec = waiting[i]
+            if not run_to(rec.apply_tick):
+                return False
+            t0 = time.perf_counter()
+            apply(rec)
+            physics_s += time.perf_counter() - t0
+            i += 1
+        waiting.clear()
+        return True
+
     stopped = False  # at a mismatch (keep_going False) or an out-of-order input
     reached_stop = False
     for m in events:
         if m.topic == CHECKPOINT_TOPIC:
+            if not apply_waiting():
+                stopped = True
+                break
             cp_index += 1
             try:
                 cp = pb.Checkpoint.FromString(m.data)
@@ -777,6 +814,14 @@ def _replay_segment_once(
         last_seq[m.topic] = m.sequence
         rec = pb.RecordedInput.FromString(m.data)
         result.inputs += 1
+        if runs:
+            if rec.apply_tick < (waiting[-1].apply_tick if waiting else core.tick):
+                raise _Bail  # out of order: the message-by-message replay says so
+            waiting.append(rec)
+            if len(waiting) >= INPUT_RUN and not apply_waiting():
+                stopped = True
+                break
+            continue
         if rec.apply_tick < core.tick:
             if bulk:
                 raise _Bail
@@ -795,6 +840,8 @@ def _replay_segment_once(
         t0 = time.perf_counter()
         apply(rec)
         physics_s += time.perf_counter() - t0
+    if not stopped and not reached_stop and not apply_waiting():
+        stopped = True
     if not stopped and not reached_stop:
         # run on until every recorded output has a counterpart (the session ran
         # past its last input), but not forever

@@ -315,6 +315,21 @@ class StateRows:
         return StateRows(*(getattr(self, f.name)[rows] for f in dataclasses.fields(self)))
 
 
+@dataclass(frozen=True)
+class InputBatch:
+    """Recorded inputs in order, with the columns :meth:`SessionCore.take_recorded` reads
+    (:meth:`SessionCore.input_batch` builds it): ``slot_of`` is the VR trainee whose handle key an
+    input came on (-1 for any other key), ``payload`` all payloads back to back, input i's at
+    ``offsets[i]:offsets[i + 1]``."""
+
+    recs: list  # pb.RecordedInput
+    apply_tick: np.ndarray  # int64
+    slot_of: np.ndarray  # int64
+    receive_ns: np.ndarray  # int64
+    payload: np.ndarray  # uint8
+    offsets: np.ndarray  # int64 (len(recs) + 1,)
+
+
 @dataclass
 class _TraineeSlot:
     """Mutable per-trainee bookkeeping of a SessionCore (internal)."""
@@ -414,6 +429,7 @@ class SessionCore:
         self.proxy_frames = [f"proxy/{s.name}" for s in self.slots]  # WrenchOut.frame
         # WrenchOuts kept as columns instead of messages (collect_wrench_rows; replay compares them in bulk)
         self._wrench_rows: list[tuple[int, int, float, int, int, int, int]] | None = None
+        self._wrench_blocks: list[tuple[np.ndarray, ...]] = []  # runs of rows as columns, before the tuples above
         self._wrench_traces: list[tuple[np.ndarray, np.ndarray]] = []  # (wrenches, saturated) the rows index
         self._wrench_trace_rows = 0
         self._state_rows: list[tuple | pb.SessionState] | None = None  # SessionStates as rows (collect_state_rows)
@@ -423,6 +439,14 @@ class SessionCore:
             for s in self.slots for leaf in (keys.HANDLE, keys.MEASURED_WRENCH)
         }  # fmt: skip
         self.wrench_keys = {s.name: keys.wrench_key(session, s.name) for s in self.slots}
+        self._handle_key_slots = {key: self._by_name[trainee].index for key, (_, trainee, leaf) in self._input_keys.items()
+                                  if leaf == keys.HANDLE and self._by_name[trainee].role == "vr"}  # fmt: skip
+        self._session_bytes = np.frombuffer(session.encode(), dtype=np.uint8)
+        names = [s.name.encode() for s in self.slots]
+        self._trainee_lengths = np.array([len(b) for b in names], dtype=np.int64)
+        self._trainee_bytes = np.zeros((len(names), max(1, *self._trainee_lengths)), dtype=np.uint8)
+        for i, b in enumerate(names):
+            self._trainee_bytes[i, : len(b)] = np.frombuffer(b, dtype=np.uint8)
         self.state_key = keys.state_key(session)
         self.error_key = keys.error_key(session)
         self.control_key = keys.control_key(session)
@@ -1154,6 +1178,170 @@ class SessionCore:
                 holder.append(flats[s])
         self._flat, self._state = flats[-1], None
 
+    # ---- compiled inputs (replay) ---------------------------------------------------------
+    # With the physics deferred, replay hands the core runs of recorded inputs: the common ones (an
+    # accepted, in-order pose of a tracked handle) and the ticks between them go through one compiled
+    # call (server/compiled_inputs.py), which stops at anything else for the Python path to take.
+    def input_batch(self, recs: list[pb.RecordedInput]) -> InputBatch:
+        """Recorded inputs, in order, as :meth:`take_recorded` reads them."""
+        handle_slots = self._handle_key_slots
+        lengths = [len(r.payload) for r in recs]
+        offsets = np.zeros(len(recs) + 1, dtype=np.int64)
+        np.cumsum(lengths, out=offsets[1:])
+        return InputBatch(
+            recs=recs,
+            apply_tick=np.array([r.apply_tick for r in recs], dtype=np.int64),
+            slot_of=np.array([handle_slots.get(r.key, -1) for r in recs], dtype=np.int64),
+            receive_ns=np.array([r.receive_time_ns for r in recs], dtype=np.int64),
+            payload=np.frombuffer(b"".join([r.payload for r in recs]), dtype=np.uint8),
+            offsets=offsets,
+        )
+
+    @property
+    def takes_recorded(self) -> bool:
+        """Whether :meth:`take_recorded` can take inputs now: the physics deferred, running, no Error due."""
+        return (self._deferred is not None and not self.paused and not self._errors and not self._error_pending
+                and self.model.fused)  # fmt: skip
+
+    def take_recorded(self, batch: InputBatch, start: int) -> int:
+        """Apply ``batch``'s inputs from ``start`` on as far as the compiled path goes, running the ticks
+        up to each; returns the index of the first input not applied (its tick may not be reached yet:
+        :meth:`advance` to it and :meth:`apply_recorded` it). The same state and outputs as
+        :meth:`advance` and :meth:`apply_recorded` input by input (``tests/test_compiled_inputs.py``)."""
+        from cocarry.server import compiled_inputs as ci
+
+        n_inputs = len(batch.recs)
+        i = start
+        while i < n_inputs and self.takes_recorded:
+            if batch.apply_tick[i] < self.tick:
+                raise ValueError(f"recorded input for tick {batch.apply_tick[i]} applied at tick {self.tick}")
+            i, why = self._take_recorded_once(batch, i, ci)
+            if why != ci.STOP_FULL:
+                break
+        return i
+
+    def _take_recorded_once(self, batch: InputBatch, start: int, ci: Any) -> tuple[int, int]:
+        n = len(self.slots)
+        span = int(batch.apply_tick[-1]) - self.tick + 1
+        inputs = len(batch.recs) - start
+        states = int(span * self.cfg.dt * self.params.state_rate_hz) + 2
+        st_cap = inputs + states + 4
+        w_cap = n * (inputs + span // max(1, self.params.wrench_every_ticks) + 2)
+        fast = self._compiled_slots()
+        st_tick, st_k = np.empty(st_cap, dtype=np.int64), np.empty(st_cap, dtype=np.int64)
+        st_packed = np.empty((st_cap, 40 * n + 8))
+        w_slot, w_tick, w_row = np.empty(w_cap, dtype=np.int64), np.empty(w_cap, dtype=np.int64), np.empty(w_cap, dtype=np.int64)
+        w_seq, w_client, w_status = np.empty(w_cap, dtype=np.uint64), np.empty(w_cap, dtype=np.int64), np.empty(w_cap, dtype=np.int64)
+        s_tick, s_stretch = np.empty(states, dtype=np.int64), np.empty(states, dtype=np.int64)
+        s_status, s_seq = np.empty((states, n), dtype=np.int64), np.empty((states, n), dtype=np.uint64)
+        state_slot = np.array([self._state_slot], dtype=np.int64)
+        tick0 = self.tick
+        i, tick, n_st, n_w, n_s, why = ci.run_handle_poses(
+            batch.apply_tick, batch.slot_of, batch.receive_ns, batch.payload, batch.offsets, start, tick0,
+            self._session_bytes, self._trainee_bytes, self._trainee_lengths, self._compiled_fparams(), self._compiled_iparams(),
+            *fast, self._kick, state_slot,
+            st_tick, st_k, st_packed, w_slot, w_tick, w_row, w_seq, w_client, w_status, s_tick, s_stretch, s_status, s_seq,
+        )  # fmt: skip
+        self._sync_compiled_slots(fast, batch, start, i)
+        self._state_slot = int(state_slot[0])
+        if tick > tick0:
+            if self._deferred:
+                self._settle()
+            try:
+                flats, wrenches, saturated = self.model.advance_flat_batch(self._flat, st_tick[:n_st], st_packed[:n_st], st_k[:n_st])
+            except PHYSICS_ERRORS as exc:
+                raise DeferredPhysicsError(f"physics steps {tick0}..{tick - 1} failed ({exc}) while deferred") from exc
+            dt = self.cfg.dt
+            offset = self._physics_tick - tick0
+            self._wrench_rows_as_block()
+            base = self._wrench_trace_rows
+            self._wrench_traces.append((wrenches, saturated))
+            self._wrench_trace_rows += tick - tick0
+            w_ticks = w_tick[:n_w]
+            self._wrench_blocks.append((
+                w_slot[:n_w], w_ticks.astype(np.uint64), (w_ticks + offset) * dt, w_seq[:n_w], w_client[:n_w], w_status[:n_w],
+                w_row[:n_w] + base,
+            ))  # fmt: skip
+            rows, recording, wrench_to_lc = self._state_rows, self.recording, self.model.wrench_to_lc
+            for j in range(n_s):
+                t = int(s_tick[j])
+                slots = tuple(zip(s_status[j].tolist(), s_seq[j].tolist()))
+                rows.append((t, (t + offset) * dt, False, recording, flats[s_stretch[j]], wrench_to_lc, slots))
+            self._flat, self._state = flats[-1], None
+            self._physics_tick += tick - tick0
+            self.tick = tick
+        self._commands_stale.update(range(n))
+        return i, why
+
+    def _compiled_slots(self) -> tuple[np.ndarray, ...]:
+        """The slots' fields as :func:`compiled_inputs.run_handle_poses` takes them (copies)."""
+        slots = self.slots
+        n = len(slots)
+        eye = np.eye(4)
+        return (
+            np.array([s.last_seq or 0 for s in slots], dtype=np.uint64),
+            np.array([s.last_seq is not None for s in slots]),
+            np.array([s.accepted for s in slots], dtype=np.int64),
+            np.array([s.status for s in slots], dtype=np.int64),
+            np.array([s.last_input_tick or 0 for s in slots], dtype=np.int64),
+            np.array([s.last_input_tick is not None for s in slots]),
+            np.array([s.needs_anchor for s in slots]),
+            np.array([s.raw_T is not None for s in slots]),
+            np.array([s.last_client_time_ns for s in slots], dtype=np.int64),
+            np.array([s.last_receive_time_ns for s in slots], dtype=np.int64),
+            np.array([s.answer_pending for s in slots]),
+            np.array([s.tokens for s in slots], dtype=np.float64),
+            np.array([s.bucket_tick for s in slots], dtype=np.int64),
+            np.array([s.bucket_time_ns for s in slots], dtype=np.int64),
+            np.array([s.receive_times[-1] if s.receive_times else -(2**63) for s in slots], dtype=np.int64),
+            np.array([s.raw_T if s.raw_T is not None else eye for s in slots], dtype=np.float64).reshape(n, 4, 4),
+            np.array([s.raw_quat if s.raw_quat is not None else (1.0, 0.0, 0.0, 0.0) for s in slots], dtype=np.float64),
+            np.array([s.raw_time for s in slots], dtype=np.float64),
+            np.array([s.velocity for s in slots], dtype=np.float64).reshape(n, 3),
+            np.array([s.omega for s in slots], dtype=np.float64).reshape(n, 3),
+            np.array([s.anchor for s in slots], dtype=np.float64).reshape(n, 4, 4),
+        )
+
+    def _sync_compiled_slots(self, fast: tuple[np.ndarray, ...], batch: InputBatch, start: int, stop: int) -> None:
+        """Write back what :func:`compiled_inputs.run_handle_poses` changed of the slots (inputs ``start:stop`` taken)."""
+        (last_seq, has_seq, accepted, status, last_input_tick, has_input_tick, _needs_anchor, _has_raw, last_client,
+         last_receive, answer_pending, tokens, bucket_tick, bucket_time, _appended, raw_T, raw_quat, raw_time, velocity,
+         omega, _anchor) = fast  # fmt: skip
+        taken = batch.slot_of[start:stop]
+        for s in self.slots:
+            k = s.index
+            s.answer_pending = bool(answer_pending[k])
+            mine = batch.receive_ns[start:stop][taken == k]
+            if not mine.size:
+                continue
+            s.last_seq = int(last_seq[k]) if has_seq[k] else None
+            s.accepted = int(accepted[k])
+            s.status = int(status[k])
+            s.last_input_tick = int(last_input_tick[k]) if has_input_tick[k] else None
+            s.last_client_time_ns, s.last_receive_time_ns = int(last_client[k]), int(last_receive[k])
+            s.tokens, s.bucket_tick, s.bucket_time_ns = float(tokens[k]), int(bucket_tick[k]), int(bucket_time[k])
+            s.raw_T, s.raw_quat, s.raw_time = raw_T[k].copy(), raw_quat[k].tolist(), float(raw_time[k])
+            s.velocity, s.omega = velocity[k].copy(), omega[k].copy()
+            times = s.receive_times  # as _submit keeps it: the last second (the compiled path took them in order)
+            times.extend(mine.tolist())
+            last = times[-1]
+            while last - times[0] > 1_000_000_000:
+                times.popleft()
+
+    def _compiled_fparams(self) -> np.ndarray:
+        p = self.params
+        return np.array([
+            self.cfg.dt, p.max_jump_m, p.max_extrapolation_speed, p.max_extrapolation_rate, p.burst, self._refill_per_s["vr"],
+            p.max_extrapolation_s, p.state_rate_hz, codec.QUATERNION_NORM_TOLERANCE, codec.MAX_POSITION_M,
+        ], dtype=np.float64)  # fmt: skip
+
+    def _compiled_iparams(self) -> np.ndarray:
+        p = self.params
+        return np.array([
+            self._stale_ticks, self._release_ticks, p.wrench_every_ticks, int(p.answer_promptly), self._kick_until,
+            codec.MAX_MESSAGE_BYTES,
+        ], dtype=np.int64)  # fmt: skip
+
     def _wrench_ticks(self, tick0: int, k: int) -> tuple[int, ...]:
         """The j of a stretch of ``k`` ticks from ``tick0`` whose tick ``tick0 + j + 1`` may have WrenchOuts
         due: the first (prompt answers) and the periodic ones (only those are visited)."""
@@ -1191,23 +1379,36 @@ class SessionCore:
     @property
     def wrench_rows_pending(self) -> int:
         """WrenchOuts collected and not yet taken."""
-        return len(self._wrench_rows or ())
+        return len(self._wrench_rows or ()) + sum(b[0].shape[0] for b in self._wrench_blocks)
+
+    def _wrench_rows_as_block(self) -> None:
+        """The rows collected as tuples, appended to the blocks as columns (the order kept)."""
+        rows = self._wrench_rows
+        if rows:
+            slot, tick, sim_time, seq, client, status, trace_row = zip(*rows)
+            self._wrench_blocks.append((
+                np.array(slot, dtype=np.int64), np.array(tick, dtype=np.uint64), np.array(sim_time, dtype=np.float64),
+                np.array(seq, dtype=np.uint64), np.array(client, dtype=np.int64), np.array(status, dtype=np.int64),
+                np.array(trace_row, dtype=np.int64),
+            ))  # fmt: skip
+            rows.clear()
 
     def take_wrench_rows(self) -> WrenchRows | None:
         """The WrenchOuts collected since the last call, in publication order (None if there are none)."""
-        rows = self._wrench_rows
-        if not rows:
+        if not self._wrench_rows and not self._wrench_blocks:
             return None
         if self._deferred:
             self._settle()
-        slot, tick, sim_time, seq, client, status, trace_row = zip(*rows)
+        self._wrench_rows_as_block()
+        blocks = self._wrench_blocks
+        slots, tick, sim_time, seq, client, status, at = (
+            blocks[0] if len(blocks) == 1 else [np.concatenate(c) for c in zip(*blocks)]
+        )
         wrenches = np.concatenate([w for w, _ in self._wrench_traces])
         saturated = np.concatenate([f for _, f in self._wrench_traces])
-        self._wrench_rows, self._wrench_traces, self._wrench_trace_rows = [], [], 0
-        slots, at = np.array(slot, dtype=np.int64), np.array(trace_row, dtype=np.int64)
+        self._wrench_blocks, self._wrench_traces, self._wrench_trace_rows = [], [], 0
         return WrenchRows(
-            slot=slots, tick=np.array(tick, dtype=np.uint64), sim_time=np.array(sim_time, dtype=np.float64),
-            seq=np.array(seq, dtype=np.uint64), client_time_ns=np.array(client, dtype=np.int64), status=np.array(status, dtype=np.int64),
+            slot=slots, tick=tick, sim_time=sim_time, seq=seq, client_time_ns=client, status=status,
             wrench=wrenches[at, slots], saturation=saturation_masks(saturated[at, slots]),
         )  # fmt: skip
 

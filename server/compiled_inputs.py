@@ -1,0 +1,392 @@
+"""The session core's common input path, compiled (numba), for replay.
+
+A two-trainee recording holds ~180 HandlePoses and ~700 WrenchOuts a simulated second. Python
+spends more on each accepted pose (decode, validate, rate limit, velocity estimate) and on each
+quiet stretch between two of them (commands, due outputs) than the physics spends on the ticks.
+Replay knows every input ahead, so :func:`run_handle_poses` takes a run of them at once: the
+accepted, in-order poses of tracked handles, and the ticks between them, exactly as
+:class:`cocarry.server.session.SessionCore` would (its ``_submit`` and ``advance``), producing
+
+- the stretches of ticks with one set of handle commands each (``physics.pack_commands`` rows),
+  for ``SessionModel.advance_flat_batch``;
+- the WrenchOuts due (as the columns of ``session.WrenchRows``, the wrench taken from the traces);
+- the ticks SessionStates are due at, and the stretch whose end state each shows.
+
+It stops, before touching anything, at the first input that is not of that kind (a rejection of any
+sort, a lost track, a re-anchoring, another key) and at the first status change; the core then
+goes on in Python from there. The decoder accepts only what protobuf parses to the same values:
+known fields, each at most once, with their wire types; anything else is left to protobuf.
+Bit for bit with the Python path: ``tests/test_compiled_inputs.py``.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+from numba import njit
+
+from cocarry.protocol import cocarry_pb2 as pb
+from cocarry.server import kernels
+from cocarry.server.kernels import drop_stale_cache, pack_commands_into
+
+# why run_handle_poses stopped
+STOP_END = 0  # every input taken
+STOP_INPUT = 1  # at an input the Python path must take
+STOP_STATUS = 2  # a trainee's status changes at the tick reached
+STOP_FULL = 3  # an output buffer is full (call again)
+
+_ACTIVE = pb.TRAINEE_STATUS_ACTIVE  # (numba takes these as constants when it compiles)
+_STALE = pb.TRAINEE_STATUS_STALE
+_RELEASED = pb.TRAINEE_STATUS_RELEASED
+
+# HandlePose fields, as the decoder returns them
+F_SCHEMA, F_SEQ, F_CLIENT, F_TRACKING, F_SESSION_OK, F_TRAINEE_OK = 0, 1, 2, 3, 4, 5
+
+
+@njit(cache=True)
+def _varint(buf, pos, end):  # noqa: ANN001, ANN202
+    """(value, position after it); position -1 if it runs past ``end`` or over 10 bytes."""
+    value = np.uint64(0)
+    shift = 0
+    while pos < end and shift < 64:
+        b = buf[pos]
+        pos += 1
+        value |= np.uint64(b & 0x7F) << np.uint64(shift)
+        if b < 0x80:
+            return value, pos
+        shift += 7
+    return value, -1
+
+
+@njit(cache=True)
+def _double(buf, pos, bits):  # noqa: ANN001, ANN202
+    """The little-endian float64 at ``pos`` (``bits``: a 1-element uint64 scratch with a float64 view)."""
+    v = np.uint64(0)
+    for i in range(8):
+        v |= np.uint64(buf[pos + i]) << np.uint64(8 * i)
+    bits[0] = v
+
+
+@njit(cache=True)
+def _same_bytes(buf, pos, n, expected, expected_len):  # noqa: ANN001, ANN202
+    if n != expected_len:
+        return False
+    for i in range(n):
+        if buf[pos + i] != expected[i]:
+            return False
+    return True
+
+
+@njit(cache=True)
+def _decode_doubles(buf, pos, end, count, out, o, bits, as_float):  # noqa: ANN001, ANN202
+    """A Vec3 (count 3) or Quaternion (count 4): fixed64 fields 1..count, each at most once,
+    into ``out[o:o+count]`` (absent ones 0.0). False for anything else."""
+    seen = 0
+    for i in range(count):
+        out[o + i] = 0.0
+    while pos < end:
+        tag, pos = _varint(buf, pos, end)
+        if pos < 0:
+            return False
+        field = int(tag >> np.uint64(3))
+        if (tag & np.uint64(7)) != 1 or field < 1 or field > count or (seen >> field) & 1 or pos + 8 > end:
+            return False
+        seen |= 1 << field
+        _double(buf, pos, bits)
+        out[o + field - 1] = as_float[0]
+        pos += 8
+    return pos == end
+
+
+@njit(cache=True)
+def decode_handle_pose(buf, start, end, session, trainee, trainee_len, ints, pose, bits, as_float):  # noqa: ANN001, ANN201
+    """Decode one serialized HandlePose in ``buf[start:end]``: True and ``ints`` (schema_version, seq,
+    client_time_ns, tracking_valid, session names this one or none, trainee names ``trainee`` or
+    none) and ``pose`` (position x y z, orientation w x y z), or False if protobuf must decide
+    (an unknown or repeated field, a wrong wire type, a bad length, no pose)."""
+    pos = start
+    seen = 0
+    ints[F_SCHEMA] = 0
+    ints[F_SEQ] = 0
+    ints[F_CLIENT] = 0
+    ints[F_TRACKING] = 0
+    ints[F_SESSION_OK] = 1
+    ints[F_TRAINEE_OK] = 1
+    while pos < end:
+        tag, pos = _varint(buf, pos, end)
+        if pos < 0:
+            return False
+        field = int(tag >> np.uint64(3))
+        wire = int(tag & np.uint64(7))
+        if field < 1 or field > 7 or (seen >> field) & 1:
+            return False
+        seen |= 1 << field
+        if field == 1 or field == 4 or field == 5 or field == 7:
+            if wire != 0:
+                return False
+            value, pos = _varint(buf, pos, end)
+            if pos < 0:
+                return False
+            if field == 1:
+                if value > np.uint64(0xFFFFFFFF):  # uint32: protobuf would keep the low bits
+                    return False
+                ints[F_SCHEMA] = np.int64(value)
+            elif field == 4:
+                ints[F_SEQ] = np.int64(value)  # the bits of the uint64
+            elif field == 5:
+                ints[F_CLIENT] = np.int64(value)  # int64: two's complement
+            else:
+                if value > np.uint64(1):
+                    return False
+                ints[F_TRACKING] = np.int64(value)
+            continue
+        if wire != 2:
+            return False
+        n, pos = _varint(buf, pos, end)
+        if pos < 0 or n > np.uint64(end - pos):
+            return False
+        m = int(n)
+        if field == 2:
+            ints[F_SESSION_OK] = 1 if m == 0 or _same_bytes(buf, pos, m, session, session.shape[0]) else 0
+        elif field == 3:
+            ints[F_TRAINEE_OK] = 1 if m == 0 or _same_bytes(buf, pos, m, trainee, trainee_len) else 0
+        else:  # field 6: the Pose
+            p, p_end = pos, pos + m
+            inner = 0
+            for i in range(7):
+                pose[i] = 0.0
+            while p < p_end:
+                t, p = _varint(buf, p, p_end)
+                if p < 0:
+                    return False
+                f = int(t >> np.uint64(3))
+                if (t & np.uint64(7)) != 2 or f < 1 or f > 2 or (inner >> f) & 1:
+                    return False
+                inner |= 1 << f
+                k, p = _varint(buf, p, p_end)
+                if p < 0 or k > np.uint64(p_end - p):
+                    return False
+                if f == 1:
+                    ok = _decode_doubles(buf, p, p + int(k), 3, pose, 0, bits, as_float)
+                else:
+                    ok = _decode_doubles(buf, p, p + int(k), 4, pose, 3, bits, as_float)
+                if not ok:
+                    return False
+                p += int(k)
+        pos += m
+    return pos == end and (seen >> 6) & 1 == 1
+
+
+@njit(cache=True)
+def _status_of(age, stale_ticks, release_ticks):  # noqa: ANN001, ANN202
+    if age > release_ticks:
+        return _RELEASED
+    if age > stale_ticks:
+        return _STALE
+    return _ACTIVE
+
+
+@njit(cache=True)
+def run_handle_poses(
+    apply_tick, slot_of, receive_ns, payload, offsets, i0, tick0,
+    session, trainee_names, trainee_lens, fparams, iparams,
+    last_seq, has_seq, accepted, status, last_input_tick, has_input_tick, needs_anchor, has_raw,
+    last_client_ns, last_receive_ns, answer_pending, tokens, bucket_tick, bucket_time_ns, last_appended_ns,
+    raw_T, raw_quat, raw_time, velocity, omega, anchor, kick, state_slot,
+    st_tick, st_k, st_packed, w_slot, w_tick, w_row, w_seq, w_client, w_status, s_tick, s_stretch, s_status, s_seq,
+):  # noqa: ANN001, ANN201
+    """Take the inputs from ``i0`` at the core's tick ``tick0`` (see the module docstring).
+
+    ``fparams``: dt, max_jump_m, max_extrapolation_speed, max_extrapolation_rate, burst, refill per s,
+    max_extrapolation_s, state_rate_hz, quaternion tolerance, max position. ``iparams``: stale
+    ticks, release ticks, wrench_every_ticks, answer_promptly, kick_until, max payload bytes.
+    The per-trainee arrays are the slots' fields, updated in place; ``state_slot`` (1 element) too.
+    Returns (inputs taken up to, tick reached, stretches, WrenchOut rows, SessionState rows, why
+    stopped). A stretch's ticks are its rows in the traces, in order; a WrenchOut row's ``w_row``
+    is the trace row of its tick; a SessionState shows the end state of stretch ``s_stretch``.
+    """
+    n = status.shape[0]
+    m_inputs = apply_tick.shape[0]
+    dt, max_jump, max_speed, max_rate, burst, refill = fparams[0], fparams[1], fparams[2], fparams[3], fparams[4], fparams[5]
+    max_h, state_rate, q_tol, max_pos = fparams[6], fparams[7], fparams[8], fparams[9]
+    stale_ticks, release_ticks, every, promptly, kick_until, max_bytes = iparams[0], iparams[1], iparams[2], iparams[3], iparams[4], iparams[5]
+    ints = np.zeros(6, dtype=np.int64)
+    pose = np.zeros(7)
+    bits = np.zeros(1, dtype=np.uint64)
+    as_float = bits.view(np.float64)
+    active = np.zeros(n, dtype=np.bool_)
+    since = np.zeros(n, dtype=np.int64)
+    cap_st, cap_w, cap_s = st_tick.shape[0], w_slot.shape[0], s_tick.shape[0]
+    n_st = 0
+    n_w = 0
+    n_s = 0
+    t = tick0
+    i = i0
+    start = t  # the open stretch's first tick
+    changed = True
+    stop = STOP_END
+    while True:
+        # the inputs applied before tick t is stepped
+        while i < m_inputs and apply_tick[i] == t:
+            s = slot_of[i]
+            if s < 0 or not has_raw[s] or needs_anchor[s]:
+                stop = STOP_INPUT
+                break
+            r = receive_ns[i]
+            if r < last_appended_ns[s]:  # a clock stepped back: the one-second window is Python's to cut
+                stop = STOP_INPUT
+                break
+            if r > 0 and bucket_time_ns[s] > 0:
+                elapsed = max(0, r - bucket_time_ns[s]) * 1e-9
+            else:
+                elapsed = (t - bucket_tick[s]) * dt
+            new_tokens = min(burst, tokens[s] + elapsed * refill)
+            if new_tokens < 1.0:
+                stop = STOP_INPUT
+                break
+            a, b = offsets[i], offsets[i + 1]
+            if b - a == 0 or b - a > max_bytes:
+                stop = STOP_INPUT
+                break
+            if not decode_handle_pose(payload, a, b, session, trainee_names[s], trainee_lens[s], ints, pose, bits, as_float):
+                stop = STOP_INPUT
+                break
+            if ints[F_SCHEMA] != 1 or ints[F_TRACKING] != 1 or ints[F_SESSION_OK] == 0 or ints[F_TRAINEE_OK] == 0:
+                stop = STOP_INPUT
+                break
+            px, py, pz, qw, qx, qy, qz = pose[0], pose[1], pose[2], pose[3], pose[4], pose[5], pose[6]
+            if not (math.isfinite(px) and math.isfinite(py) and math.isfinite(pz) and math.isfinite(qw)
+                    and math.isfinite(qx) and math.isfinite(qy) and math.isfinite(qz)):  # fmt: skip
+                stop = STOP_INPUT
+                break
+            norm = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+            if abs(norm - 1.0) > q_tol or math.sqrt(px * px + py * py + pz * pz) > max_pos:
+                stop = STOP_INPUT
+                break
+            seq = np.uint64(ints[F_SEQ])
+            if has_seq[s] and seq <= last_seq[s]:
+                stop = STOP_INPUT
+                break
+            dx, dy, dz = px - raw_T[s, 0, 3], py - raw_T[s, 1, 3], pz - raw_T[s, 2, 3]
+            if math.sqrt(dx * dx + dy * dy + dz * dz) > max_jump:
+                stop = STOP_INPUT
+                break
+            # accepted: what _take_token, _mark_accepted, _submit_handle and _mark_fresh do
+            tokens[s] = new_tokens - 1.0
+            bucket_tick[s] = t
+            if r > bucket_time_ns[s]:
+                bucket_time_ns[s] = r
+            last_appended_ns[s] = r
+            client = ints[F_CLIENT]
+            last_seq[s] = seq
+            has_seq[s] = True
+            accepted[s] += 1
+            last_client_ns[s] = client
+            last_receive_ns[s] = r
+            w, x, y, z = qw / norm, qx / norm, qy / norm, qz / norm
+            sample_time = client * 1e-9 if client > 0 else t * dt
+            dt_s = sample_time - raw_time[s]
+            if client <= 0 or not (1e-4 <= dt_s <= 0.25):
+                dt_s = (t - (last_input_tick[s] if has_input_tick[s] else 0)) * dt
+            if 1e-4 <= dt_s <= 0.25:
+                # spatial.RotationVectorBetween(raw_quat, (w, x, y, z))
+                wa, xa, ya, za = raw_quat[s, 0], raw_quat[s, 1], raw_quat[s, 2], raw_quat[s, 3]
+                rw = wa * w + xa * x + ya * y + za * z
+                rx = wa * x - xa * w - ya * z + za * y
+                ry = wa * y + xa * z - ya * w - za * x
+                rz = wa * z - xa * y + ya * x - za * w
+                if rw < 0.0:
+                    rw, rx, ry, rz = -rw, -rx, -ry, -rz
+                sn = math.sqrt(rx * rx + ry * ry + rz * rz)
+                if sn == 0.0:
+                    wx, wy, wz = 0.0, 0.0, 0.0
+                else:
+                    kk = 2.0 * math.atan2(sn, rw) / sn
+                    wx, wy, wz = kk * rx, kk * ry, kk * rz
+                v0, v1, v2 = dx / dt_s, dy / dt_s, dz / dt_s
+                w0, w1, w2 = wx / dt_s, wy / dt_s, wz / dt_s
+                speed = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+                rate = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+                if speed > max_speed:
+                    scale = max_speed / speed
+                    v0, v1, v2 = v0 * scale, v1 * scale, v2 * scale
+                if rate > max_rate:
+                    scale = max_rate / rate
+                    w0, w1, w2 = w0 * scale, w1 * scale, w2 * scale
+                velocity[s, 0], velocity[s, 1], velocity[s, 2] = v0, v1, v2
+                omega[s, 0], omega[s, 1], omega[s, 2] = w0, w1, w2
+            else:
+                for c in range(3):
+                    velocity[s, c] = 0.0
+                    omega[s, c] = 0.0
+            # frames.pose_to_matrix_quaternion_unchecked
+            R = raw_T[s]
+            R[0, 0], R[0, 1], R[0, 2], R[0, 3] = 1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y), px
+            R[1, 0], R[1, 1], R[1, 2], R[1, 3] = 2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x), py
+            R[2, 0], R[2, 1], R[2, 2], R[2, 3] = 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y), pz
+            R[3, 0], R[3, 1], R[3, 2], R[3, 3] = 0.0, 0.0, 0.0, 1.0
+            raw_quat[s, 0], raw_quat[s, 1], raw_quat[s, 2], raw_quat[s, 3] = w, x, y, z
+            raw_time[s] = sample_time
+            last_input_tick[s] = t
+            has_input_tick[s] = True
+            status[s] = _ACTIVE
+            answer_pending[s] = True
+            changed = True
+            i += 1
+        if stop != STOP_END:
+            break
+        if i == m_inputs:
+            break
+        # as _update_status before tick t is stepped: a status change is Python's
+        for s in range(n):
+            if has_input_tick[s] and _status_of(t - last_input_tick[s], stale_ticks, release_ticks) != status[s]:
+                stop = STOP_STATUS
+        if stop != STOP_END:
+            break
+        if n_w + n > cap_w or n_s >= cap_s or n_st + 2 > cap_st:
+            stop = STOP_FULL
+            break
+        if changed:
+            if t > start:  # close the open stretch
+                st_tick[n_st], st_k[n_st] = start, t - start
+                n_st += 1
+                start = t
+            for s in range(n):
+                active[s] = (status[s] == _ACTIVE or status[s] == _STALE) and has_raw[s]
+                since[s] = last_input_tick[s]
+            pack_commands_into(st_packed[n_st], active, anchor, raw_T, velocity, omega, since, max_h, kick, kick_until)
+            changed = False
+        t += 1  # tick t − 1 stepped: its outputs
+        periodic = t % every == 0
+        for s in range(n):
+            if periodic or (promptly != 0 and answer_pending[s]):
+                answer_pending[s] = False
+                w_slot[n_w], w_tick[n_w], w_row[n_w] = s, t, t - tick0 - 1
+                w_seq[n_w] = last_seq[s] if has_seq[s] else np.uint64(0)
+                w_client[n_w], w_status[n_w] = last_client_ns[s], status[s]
+                n_w += 1
+        slot_no = math.floor(t * dt * state_rate + 1e-9)  # SessionCore._state_slot_at
+        if slot_no > state_slot[0]:
+            state_slot[0] = slot_no
+            st_tick[n_st], st_k[n_st] = start, t - start  # a SessionState shows this piece's end
+            st_packed[n_st + 1, :] = st_packed[n_st, :]
+            s_tick[n_s], s_stretch[n_s] = t, n_st
+            for s in range(n):
+                s_status[n_s, s] = status[s]
+                s_seq[n_s, s] = last_seq[s] if has_seq[s] else np.uint64(0)
+            n_s += 1
+            n_st += 1
+            start = t
+    if t > start:
+        st_tick[n_st], st_k[n_st] = start, t - start
+        n_st += 1
+    return i, t, n_st, n_w, n_s, stop
+
+
+try:  # run_handle_poses compiles kernels.pack_commands_into into itself: a change to kernels.py must drop it
+    drop_stale_cache(Path(run_handle_poses._cache._cache_path), Path(kernels.__file__),
+                     "compiled_inputs.*.nb[ic]", "compiled_inputs.kernels-sha256")  # fmt: skip
+except (AttributeError, OSError):  # another numba, or no writable cache folder
+    pass
