@@ -12,6 +12,8 @@ RecorderThread), then replays it and prints:
   wall time on a shared machine, which may not run the process all the time);
 * ``replay.physics_fraction``: share of the replay spent inside SessionCore
   (the rest is reading, decoding and comparing);
+* ``replay.inputs_compiled_fraction``: share of the inputs the core took on its compiled path
+  (``SessionCore.take_recorded``; the rest went through Python: rejections, re-anchoring, commands);
 * ``replay_parallel``: the same replay cut at the recording's checkpoints into ``--jobs``
   segments (default: one per CPU) replayed side by side, with its speed-up over one process;
 * ``replay_costs_us``: the non-physics work per message of the message-by-message replay (the
@@ -315,6 +317,7 @@ def run_replay_bench(args: argparse.Namespace) -> dict[str, Any]:
             "cpu_seconds": cpu,
             "speed_x_cpu_time": result.sim_seconds / cpu if cpu > 0 else None,  # what the replay itself costs
             "bulk": result.bulk,
+            "inputs_compiled_fraction": result.inputs_compiled / result.inputs if result.inputs else None,
             "physics_fraction": result.physics_seconds / result.wall_seconds if result.wall_seconds else None,
             "speed_x_real_time_excluding_physics": (
                 result.sim_seconds / (result.wall_seconds - result.physics_seconds)

@@ -166,6 +166,7 @@ class ReplayResult:
     start_failed: bool = False  # the segment's starting checkpoint could not be restored
     inputs_out_of_order: int = 0
     bulk: bool = False  # the WrenchOuts were compared in bulk (wire_match), not one message at a time
+    inputs_compiled: int = 0  # inputs the core took on its compiled path (SessionCore.take_recorded)
     mismatches: int = 0
     first_mismatch: Mismatch | None = None
     notes: list[str] = field(default_factory=list)
@@ -868,6 +869,7 @@ def _replay_segment_once(
                          f"{left} recorded outputs were never produced by the replay")  # fmt: skip
             )
     result.ticks = int(core.tick)
+    result.inputs_compiled = getattr(core, "inputs_compiled", 0)
     result.first_tick = int(start_cp.tick) if start_cp is not None else 0
     result.sim_seconds = (result.ticks - result.first_tick) * core.cfg.dt
     result.physics_seconds = physics_s
@@ -921,7 +923,7 @@ def _merge(plan: list[_Segment], parts: list[ReplayResult], into: ReplayResult) 
     """Sum the segments' counts into ``into``; the earliest segment's mismatch is the first."""
     for r in parts:
         for name in ("inputs", "outputs_recorded", "outputs_compared", "outputs_skipped_dropped", "inputs_missing",
-                     "inputs_out_of_order", "mismatches", "checkpoints_verified", "physics_seconds"):  # fmt: skip
+                     "inputs_out_of_order", "mismatches", "checkpoints_verified", "physics_seconds", "inputs_compiled"):  # fmt: skip
             setattr(into, name, getattr(into, name) + getattr(r, name))
         if into.first_mismatch is None and r.first_mismatch is not None:
             into.first_mismatch = r.first_mismatch

@@ -42,7 +42,7 @@ _STALE = pb.TRAINEE_STATUS_STALE
 _RELEASED = pb.TRAINEE_STATUS_RELEASED
 
 # HandlePose fields, as the decoder returns them
-F_SCHEMA, F_SEQ, F_CLIENT, F_TRACKING, F_SESSION_OK, F_TRAINEE_OK = 0, 1, 2, 3, 4, 5
+F_SCHEMA, F_SEQ, F_CLIENT, F_TRACKING = 0, 1, 2, 3
 
 
 @njit(cache=True)
@@ -103,17 +103,15 @@ def _decode_doubles(buf, pos, end, count, out, o, bits, as_float):  # noqa: ANN0
 @njit(cache=True)
 def decode_handle_pose(buf, start, end, session, trainee, trainee_len, ints, pose, bits, as_float):  # noqa: ANN001, ANN201
     """Decode one serialized HandlePose in ``buf[start:end]``: True and ``ints`` (schema_version, seq,
-    client_time_ns, tracking_valid, session names this one or none, trainee names ``trainee`` or
-    none) and ``pose`` (position x y z, orientation w x y z), or False if protobuf must decide
-    (an unknown or repeated field, a wrong wire type, a bad length, no pose)."""
+    client_time_ns, tracking_valid) and ``pose`` (position x y z, orientation w x y z), or False if
+    protobuf must decide (an unknown or repeated field, a wrong wire type, a bad length, no pose,
+    a session other than ``session`` or none, a trainee other than ``trainee`` or none)."""
     pos = start
     seen = 0
     ints[F_SCHEMA] = 0
     ints[F_SEQ] = 0
     ints[F_CLIENT] = 0
     ints[F_TRACKING] = 0
-    ints[F_SESSION_OK] = 1
-    ints[F_TRAINEE_OK] = 1
     while pos < end:
         tag, pos = _varint(buf, pos, end)
         if pos < 0:
@@ -148,10 +146,12 @@ def decode_handle_pose(buf, start, end, session, trainee, trainee_len, ints, pos
         if pos < 0 or n > np.uint64(end - pos):
             return False
         m = int(n)
-        if field == 2:
-            ints[F_SESSION_OK] = 1 if m == 0 or _same_bytes(buf, pos, m, session, session.shape[0]) else 0
+        if field == 2:  # (any other text, valid UTF-8 or not, is protobuf's and the Python path's)
+            if m != 0 and not _same_bytes(buf, pos, m, session, session.shape[0]):
+                return False
         elif field == 3:
-            ints[F_TRAINEE_OK] = 1 if m == 0 or _same_bytes(buf, pos, m, trainee, trainee_len) else 0
+            if m != 0 and not _same_bytes(buf, pos, m, trainee, trainee_len):
+                return False
         else:  # field 6: the Pose
             p, p_end = pos, pos + m
             inner = 0
@@ -212,7 +212,7 @@ def run_handle_poses(
     dt, max_jump, max_speed, max_rate, burst, refill = fparams[0], fparams[1], fparams[2], fparams[3], fparams[4], fparams[5]
     max_h, state_rate, q_tol, max_pos = fparams[6], fparams[7], fparams[8], fparams[9]
     stale_ticks, release_ticks, every, promptly, kick_until, max_bytes = iparams[0], iparams[1], iparams[2], iparams[3], iparams[4], iparams[5]
-    ints = np.zeros(6, dtype=np.int64)
+    ints = np.zeros(4, dtype=np.int64)
     pose = np.zeros(7)
     bits = np.zeros(1, dtype=np.uint64)
     as_float = bits.view(np.float64)
@@ -253,7 +253,7 @@ def run_handle_poses(
             if not decode_handle_pose(payload, a, b, session, trainee_names[s], trainee_lens[s], ints, pose, bits, as_float):
                 stop = STOP_INPUT
                 break
-            if ints[F_SCHEMA] != 1 or ints[F_TRACKING] != 1 or ints[F_SESSION_OK] == 0 or ints[F_TRAINEE_OK] == 0:
+            if ints[F_SCHEMA] != 1 or ints[F_TRACKING] != 1:
                 stop = STOP_INPUT
                 break
             px, py, pz, qw, qx, qy, qz = pose[0], pose[1], pose[2], pose[3], pose[4], pose[5], pose[6]

@@ -423,6 +423,7 @@ class SessionCore:
         self._error_last_tick: dict[tuple[str, int], int] = {}
         self._error_pending: dict[tuple[str, int], pb.Error] = {}
         self._state_slot = 0  # index of the last SessionState in the 60 Hz schedule
+        self.inputs_compiled = 0  # inputs take_recorded applied on the compiled path (not core state)
         self._derive()
         # keys, built once
         self.handle_keys = {s.name: keys.handle_key(session, s.name) for s in self.slots}
@@ -1215,7 +1216,8 @@ class SessionCore:
         while i < n_inputs and self.takes_recorded:
             if batch.apply_tick[i] < self.tick:
                 raise ValueError(f"recorded input for tick {batch.apply_tick[i]} applied at tick {self.tick}")
-            i, why = self._take_recorded_once(batch, i, ci)
+            taken, (i, why) = i, self._take_recorded_once(batch, i, ci)
+            self.inputs_compiled += i - taken
             if why != ci.STOP_FULL:
                 break
         return i

@@ -1,0 +1,346 @@
+"""The compiled input path (server/compiled_inputs.py, SessionCore.take_recorded) is the Python one.
+
+Two cores replay the same recorded inputs with deferred physics and outputs as rows: one input by
+input (advance + apply_recorded), one in runs through take_recorded. After every run their
+checkpoints (the whole core state, as text) and every output must be equal, for clean streams
+(where the compiled path must take nearly everything) and for streams full of what it must leave
+to Python: rejections of every kind, lost tracking, silences, re-anchoring, commands.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from cocarry.protocol import cocarry_pb2 as pb
+from cocarry.protocol import frames, keys
+from cocarry.recordings.wire_match import encode_session_states, state_fields
+from cocarry.server import compiled_inputs as ci
+from cocarry.server.config import default_config
+from cocarry.server.session import ROLE_OF_CONFIG, SCHEMA_VERSION, CoreParams, SessionCore
+
+S = "ci"
+NAMES = ("trainee1", "trainee2")
+
+
+def _pose_msg(core: SessionCore, i: int, seq: int, tick: int, **fields) -> pb.HandlePose:  # noqa: ANN003
+    T = core.model.initial_state().proxy_T[i].copy()
+    T[:3, 3] += [0.05 * math.sin(tick * 0.01), 0.02 * i, 0.01 * math.cos(tick * 0.013)]
+    c, s = math.cos(tick * 0.002), math.sin(tick * 0.002)
+    T[:3, :3] = T[:3, :3] @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    msg = pb.HandlePose(schema_version=1, session=S, trainee=NAMES[i], seq=seq, client_time_ns=tick * 1_000_000 + 7,
+                        pose=frames.matrix_to_pose(T), tracking_valid=True)  # fmt: skip
+    for name, value in fields.items():
+        setattr(msg, name, value)
+    return msg
+
+
+def _hostile(msg: pb.HandlePose, kind: str, rng: np.random.Generator) -> tuple[str | None, bytes]:
+    """One of the things the compiled path must leave to Python: (key leaf or None for the handle key, payload)."""
+    if kind == "nan":
+        msg.pose.position.y = float("nan")
+    elif kind == "non_unit":
+        msg.pose.orientation.w *= 1.01
+    elif kind == "far":
+        msg.pose.position.x = 150.0
+    elif kind == "jump":
+        msg.pose.position.z += 0.9
+    elif kind == "untracked":
+        msg.tracking_valid = False
+    elif kind == "old_seq":
+        msg.seq = max(0, msg.seq - 3)
+    elif kind == "session":
+        msg.session = "another"
+    elif kind == "trainee":
+        msg.trainee = "someone"
+    elif kind == "schema":
+        msg.schema_version = 2
+    elif kind == "no_client_time":
+        msg.client_time_ns = 0
+    elif kind == "negative_client_time":
+        msg.client_time_ns = -5
+    elif kind == "nonunit_small":  # within the tolerance: accepted, normalized
+        msg.pose.orientation.x += 2e-4
+    data = msg.SerializeToString()
+    if kind == "truncated":
+        data = data[: len(data) // 2]
+    elif kind == "unknown_field":
+        data += b"\x40\x01"  # field 8, a varint
+    elif kind == "repeated_field":
+        data += pb.HandlePose(seq=msg.seq + 1).SerializeToString()  # protobuf keeps the last
+    elif kind == "oversized":
+        data += b"\x42" + bytes([0x80 | 0x7F, 0x20]) + bytes(4095)  # an unknown length-delimited field
+    elif kind == "empty":
+        data = b""
+    elif kind == "garbage":
+        data = rng.bytes(24)
+    elif kind == "measured":
+        return keys.MEASURED_WRENCH, pb.MeasuredWrench(schema_version=1, seq=msg.seq).SerializeToString()
+    elif kind == "unknown_trainee":
+        return "/nobody", data
+    return None, data
+
+
+HOSTILE = ("nan", "non_unit", "far", "jump", "untracked", "old_seq", "session", "trainee", "schema", "no_client_time",
+           "negative_client_time", "nonunit_small", "truncated", "unknown_field", "repeated_field", "oversized", "empty",
+           "garbage", "measured", "unknown_trainee")  # fmt: skip
+
+
+def record(
+    params: CoreParams, ticks: int, seed: int, hostile: float = 0.0, extras: bool = False, clock_step: bool = False
+) -> list[pb.RecordedInput]:
+    """A live core's recorded inputs: two trainees at ~90 Hz with jitter (``hostile``: the share of their
+    messages spoiled), and with ``extras`` a silence (stale, released, re-anchored), a flood, a receive
+    clock stepped back, a kick, a pause, a reset and a parameter change; ``clock_step``: the receive
+    clock steps back 1.5 s for a while (the rate window's cut is then Python's)."""
+    rng = np.random.default_rng(seed)
+    core = SessionCore(default_config(2), S, params)
+    events: list[tuple[int, int, str, bytes]] = []  # (tick, receive ns, key, payload)
+    spoiled = seed  # every kind in turn
+    for i in range(2):
+        tick, seq = 3 + 4 * i, 0
+        while tick < ticks:
+            if extras and i == 1 and 700 <= tick < 1100:  # silent past the release timeout
+                tick += 13
+                continue
+            seq += 1
+            receive = tick * 1_000_000 + int(rng.integers(0, 900_000))
+            if extras and i == 0 and 1500 <= tick < 1600:  # a flood: one a tick
+                msg = _pose_msg(core, i, seq, tick)
+                events.append((tick, receive, keys.handle_key(S, NAMES[i]), msg.SerializeToString()))
+                tick += 1
+                continue
+            if (extras or clock_step) and i == 0 and 1800 <= tick < 1830:
+                receive -= 1_500_000_000  # the server's clock stepped back
+            msg = _pose_msg(core, i, seq, tick)
+            leaf, data = None, msg.SerializeToString()
+            if hostile and rng.random() < hostile:
+                leaf, data = _hostile(msg, HOSTILE[spoiled % len(HOSTILE)], rng)
+                spoiled += 1
+            key = keys.handle_key(S, NAMES[i])
+            if leaf == "/nobody":
+                key = keys.handle_key(S, "nobody")
+            elif leaf is not None:
+                key = key.rsplit("/", 1)[0] + "/" + leaf
+            events.append((tick, receive, key, data))
+            tick += int(rng.integers(9, 14))
+    if extras:
+        def command(tick: int, **action) -> None:  # noqa: ANN003
+            events.append((tick, tick * 1_000_000, keys.control_key(S), pb.Command(schema_version=1, **action).SerializeToString()))
+
+        command(400, kick=pb.Kick(wrench=frames.wrench_to_msg(np.array([40.0, 0, 0, 0, 0, 5.0])), duration=0.05))
+        command(1200, pause=True)
+        command(1260, resume=True)
+        command(2100, set_parameter=pb.SetParameter(key="runtime.max_extrapolation_s", value=0.02))
+        command(2500, reset=True)
+    recs = []
+    for tick, receive, key, payload in sorted(events, key=lambda e: (e[0], e[1])):
+        core.advance(tick - core.tick)
+        if key.endswith("/control"):
+            recs.append(core.command(payload, receive)[1])
+        else:
+            recs.append(core.submit(key, payload, receive))
+    return recs
+
+
+def _deferred_core(params: CoreParams) -> SessionCore:
+    core = SessionCore(default_config(2), S, params)
+    core.collect_wrench_rows()
+    core.collect_state_rows()
+    core.defer_physics()
+    return core
+
+
+def _outputs(core: SessionCore, messages: list) -> dict[str, list[bytes]]:
+    fields = state_fields(SCHEMA_VERSION, S, NAMES, [ROLE_OF_CONFIG[s.role] for s in core.slots], core.model.flat_offsets)
+    out: dict[str, list[bytes]] = {}
+    for key, msg in messages:
+        out.setdefault(key, []).append(msg.SerializeToString())
+    rows = core.take_wrench_rows()
+    if rows is not None:
+        for i in range(len(rows)):
+            name = NAMES[int(rows.slot[i])]
+            msg = rows.message(i, S, name, f"proxy/{name}")
+            out.setdefault(core.wrench_keys[name], []).append(msg.SerializeToString())
+    states = core.take_state_rows()
+    if states is not None:
+        out.setdefault(core.state_key, []).extend(
+            encode_session_states(states, fields) if not isinstance(states, list) else [m.SerializeToString() for m in states]
+        )
+    return out
+
+
+def compare(recs: list[pb.RecordedInput], params: CoreParams, run: int = 97) -> float:
+    """Replay ``recs`` both ways, checking after every run of ``run`` inputs; the share taken compiled."""
+    one, runs = _deferred_core(params), _deferred_core(params)
+    compiled = 0
+    for k in range(0, len(recs), run):
+        chunk = recs[k : k + run]
+        out_one: list = []
+        for rec in chunk:
+            out_one += one.advance(rec.apply_tick - one.tick)
+            one.apply_recorded(rec)
+        out_runs: list = []
+        batch = runs.input_batch(chunk)
+        i = 0
+        while i < len(chunk):
+            j = runs.take_recorded(batch, i)
+            compiled += j - i
+            if j == len(chunk):
+                break
+            out_runs += runs.advance(chunk[j].apply_tick - runs.tick)
+            runs.apply_recorded(chunk[j])
+            i = j + 1
+        assert runs.tick == one.tick
+        assert runs.checkpoint_json() == one.checkpoint_json(), f"core state differs after input {k + len(chunk)}"
+        assert _outputs(runs, out_runs) == _outputs(one, out_one), f"outputs differ before input {k + len(chunk)}"
+    end = recs[-1].apply_tick + 300  # and on past the last input: timeouts, the schedule
+    assert _outputs(runs, runs.advance(end - runs.tick)) == _outputs(one, one.advance(end - one.tick))
+    assert runs.checkpoint_json() == one.checkpoint_json()
+    return compiled / len(recs)
+
+
+def test_a_clean_stream_is_taken_compiled_and_is_the_python_path():
+    recs = record(CoreParams(), 3000, seed=1)
+    assert len(recs) > 400 and all(r.accepted for r in recs)
+    assert compare(recs, CoreParams()) > 0.98
+
+
+def test_a_receive_clock_stepping_back_is_the_python_path():
+    """Python cuts the one-second window of receive times message by message: the compiled path
+    leaves a clock stepped back to it (a run ending right after the step shows the difference)."""
+    recs = record(CoreParams(), 3000, seed=1, clock_step=True)
+    assert all(r.accepted for r in recs)
+    back = next(i for i in range(1, len(recs)) if recs[i].receive_time_ns < recs[i - 1].receive_time_ns - 10**9)
+    assert 0.9 < compare(recs, CoreParams(), run=back + 2) < 1.0
+
+
+@pytest.mark.parametrize("seed", [2, 3, 4])
+def test_rejections_silences_and_commands_are_left_to_python_with_the_same_result(seed: int):
+    params = CoreParams(release_timeout_s=0.3, stale_after_s=0.05, error_interval_s=0.05)
+    recs = record(params, 2800, seed=seed, hostile=0.12, extras=True)
+    rejected = {r.rejection for r in recs if not r.accepted}
+    assert {pb.ERROR_NOT_FINITE, pb.ERROR_STALE_SEQUENCE, pb.ERROR_RATE_LIMITED, pb.ERROR_TRUNCATED} <= rejected
+    share = compare(recs, params)
+    assert 0.3 < share < 0.95  # both paths had work
+
+
+@pytest.mark.parametrize(
+    "params",
+    [
+        CoreParams(answer_promptly=False),
+        CoreParams(wrench_every_ticks=3, state_rate_hz=182.9268292652439),
+        CoreParams(max_extrapolation_speed=0.05, max_extrapolation_rate=0.01, max_jump_m=0.02),
+    ],
+    ids=["not_prompt", "awkward_rates", "clamped_extrapolation"],
+)
+def test_other_parameters_are_the_python_path_too(params: CoreParams):
+    recs = record(params, 1500, seed=5, hostile=0.05)
+    assert compare(recs, params, run=41) > 0.5
+
+
+def test_its_status_codes_are_the_protocols():
+    assert (ci._ACTIVE, ci._STALE, ci._RELEASED) == (
+        pb.TRAINEE_STATUS_ACTIVE, pb.TRAINEE_STATUS_STALE, pb.TRAINEE_STATUS_RELEASED,
+    )  # fmt: skip
+
+
+# ---- the decoder -----------------------------------------------------------------------
+_SESSION = np.frombuffer(S.encode(), dtype=np.uint8)
+_TRAINEE = np.frombuffer(NAMES[0].encode(), dtype=np.uint8)
+
+
+def _decode(data: bytes) -> tuple[bool, np.ndarray, np.ndarray]:
+    ints, pose = np.zeros(4, dtype=np.int64), np.zeros(7)
+    bits = np.zeros(1, dtype=np.uint64)
+    buf = np.frombuffer(data, dtype=np.uint8) if data else np.zeros(0, dtype=np.uint8)
+    ok = ci.decode_handle_pose(buf, 0, len(data), _SESSION, _TRAINEE, len(_TRAINEE), ints, pose, bits, bits.view(np.float64))
+    return ok, ints, pose
+
+
+_doubles = st.floats(allow_nan=True, allow_infinity=True) | st.sampled_from([0.0, -0.0, 1.0, 1e-310])
+
+
+@st.composite
+def _messages(draw: st.DrawFn) -> bytes:
+    msg = pb.HandlePose(
+        schema_version=draw(st.integers(0, 2**32 - 1) | st.just(1)),
+        session=draw(st.sampled_from(["", S, "other", "ci2"])),
+        trainee=draw(st.sampled_from(["", NAMES[0], NAMES[1], "é"])),
+        seq=draw(st.integers(0, 2**64 - 1)),
+        client_time_ns=draw(st.integers(-(2**63), 2**63 - 1)),
+        tracking_valid=draw(st.booleans()),
+    )
+    if draw(st.booleans()):
+        msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = (draw(_doubles) for _ in range(3))
+        msg.pose.orientation.w, msg.pose.orientation.x = draw(_doubles), draw(_doubles)
+        msg.pose.orientation.y, msg.pose.orientation.z = draw(_doubles), draw(_doubles)
+        if draw(st.booleans()):
+            msg.pose.SetInParent()
+    data = msg.SerializeToString()
+    edit = draw(st.sampled_from(["none", "none", "cut", "append", "flip", "splice"]))
+    if edit == "cut" and data:
+        data = data[: draw(st.integers(0, len(data) - 1))]
+    elif edit == "append":
+        data += draw(st.binary(max_size=12))
+    elif edit == "flip" and data:
+        i = draw(st.integers(0, len(data) - 1))
+        data = data[:i] + bytes([data[i] ^ (1 << draw(st.integers(0, 7)))]) + data[i + 1 :]
+    elif edit == "splice":
+        i = draw(st.integers(0, len(data)))
+        data = data[:i] + draw(st.binary(max_size=8)) + data[i:]
+    return data
+
+
+@settings(max_examples=600, deadline=None)
+@given(_messages())
+def test_what_the_decoder_accepts_protobuf_parses_to_the_same_values(data: bytes):
+    ok, ints, pose = _decode(data)
+    try:
+        msg = pb.HandlePose.FromString(data)
+    except Exception:  # noqa: BLE001 - protobuf refuses it: so must the decoder
+        assert not ok
+        return
+    if not ok:
+        return  # left to protobuf: always allowed
+    assert msg.HasField("pose")
+    assert ints[ci.F_SCHEMA] == msg.schema_version
+    assert int(np.uint64(ints[ci.F_SEQ])) == msg.seq  # (the uint64's bits)
+    assert ints[ci.F_CLIENT] == msg.client_time_ns
+    assert bool(ints[ci.F_TRACKING]) == msg.tracking_valid
+    assert msg.session in ("", S) and msg.trainee in ("", NAMES[0])
+    p, q = msg.pose.position, msg.pose.orientation
+    want = [p.x, p.y, p.z, q.w, q.x, q.y, q.z]
+    assert [struct.pack("<d", v) for v in pose] == [struct.pack("<d", v) for v in want]
+
+
+def test_the_decoder_takes_the_messages_clients_send():
+    core = SessionCore(default_config(2), S)
+    for seq in (1, 2**63 + 5, 2**64 - 1):
+        msg = _pose_msg(core, 0, seq, 100)
+        ok, ints, pose = _decode(msg.SerializeToString())
+        assert ok and int(np.uint64(ints[ci.F_SEQ])) == seq and ints[ci.F_TRACKING] == 1
+        assert pose[3] == msg.pose.orientation.w
+
+
+@pytest.mark.parametrize(
+    "data",
+    [
+        b"",
+        pb.HandlePose(schema_version=1, seq=3).SerializeToString(),  # no pose
+        pb.HandlePose(schema_version=1, pose=pb.Pose()).SerializeToString() + b"\x40\x01",  # unknown field 8
+        pb.HandlePose(schema_version=1, pose=pb.Pose()).SerializeToString() * 2,  # every field twice
+        b"\x08\x81\x80\x80\x80\x10" + pb.HandlePose(pose=pb.Pose()).SerializeToString(),  # schema_version past uint32
+        b"\x38\x02" + pb.HandlePose(pose=pb.Pose()).SerializeToString(),  # tracking_valid = 2
+        pb.HandlePose(session="elsewhere", pose=pb.Pose()).SerializeToString(),
+        pb.HandlePose(trainee=NAMES[1], pose=pb.Pose()).SerializeToString(),
+    ],
+    ids=["empty", "no_pose", "unknown_field", "repeated", "wide_uint32", "bool_2", "other_session", "other_trainee"],
+)
+def test_the_decoder_leaves_the_unusual_to_protobuf(data: bytes):
+    assert not _decode(data)[0]
