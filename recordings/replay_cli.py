@@ -92,10 +92,12 @@ def run(args: argparse.Namespace) -> int:
     out = sys.stderr if args.json else sys.stdout
     exact_possible = not (result.inputs_missing or result.inputs_out_of_order)
     verdict = "IDENTICAL" if result.ok else "DIVERGED" if result.first_mismatch and exact_possible else "NOT EXACT"
+    after_setup = result.wall_seconds - result.setup_seconds
     print(
         f"{verdict}: {result.outputs_compared} outputs compared over {result.ticks} ticks "
         f"({result.sim_seconds:.3f} s simulated in {result.wall_seconds:.3f} s, {result.speed_x_real_time:.1f}x real time; "
-        f"{result.setup_seconds:.3f} s of it set-up)",
+        f"{result.setup_seconds:.3f} s of it set-up"
+        + (f", {result.sim_seconds / after_setup:.0f}x after it" if after_setup > 0 and result.sim_seconds > 0 else "") + ")",
         file=out,
     )
     if result.checkpoints_verified or len(result.segments) > 1:
