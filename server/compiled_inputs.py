@@ -46,18 +46,25 @@ F_SCHEMA, F_SEQ, F_CLIENT, F_TRACKING = 0, 1, 2, 3
 
 
 @njit(cache=True)
-def _varint(buf, pos, end):  # noqa: ANN001, ANN202
-    """(value, position after it); position -1 if it runs past ``end`` or over 10 bytes."""
+def _varint(buf, pos, end, limit):  # noqa: ANN001, ANN202
+    """(value, position after it); position -1 if it runs past ``end`` or over ``limit`` bytes.
+    protobuf takes tags and lengths of at most 5 bytes (32 bits) and values of 10; the 10th byte of
+    a value is taken only as 0 or 1 (the 64th bit), anything odder is left to protobuf."""
     value = np.uint64(0)
-    shift = 0
-    while pos < end and shift < 64:
+    for k in range(limit):
+        if pos >= end:
+            return value, -1
         b = buf[pos]
         pos += 1
-        value |= np.uint64(b & 0x7F) << np.uint64(shift)
+        if k == 9 and b > 1:
+            return value, -1
+        value |= np.uint64(b & 0x7F) << np.uint64(7 * k)
         if b < 0x80:
             return value, pos
-        shift += 7
     return value, -1
+
+
+_TAG, _VALUE = 5, 10  # the longest varints protobuf takes for a tag or length, and for a value
 
 
 @njit(cache=True)
@@ -87,7 +94,7 @@ def _decode_doubles(buf, pos, end, count, out, o, bits, as_float):  # noqa: ANN0
     for i in range(count):
         out[o + i] = 0.0
     while pos < end:
-        tag, pos = _varint(buf, pos, end)
+        tag, pos = _varint(buf, pos, end, _TAG)
         if pos < 0:
             return False
         field = int(tag >> np.uint64(3))
@@ -113,7 +120,7 @@ def decode_handle_pose(buf, start, end, session, trainee, trainee_len, ints, pos
     ints[F_CLIENT] = 0
     ints[F_TRACKING] = 0
     while pos < end:
-        tag, pos = _varint(buf, pos, end)
+        tag, pos = _varint(buf, pos, end, _TAG)
         if pos < 0:
             return False
         field = int(tag >> np.uint64(3))
@@ -124,7 +131,7 @@ def decode_handle_pose(buf, start, end, session, trainee, trainee_len, ints, pos
         if field == 1 or field == 4 or field == 5 or field == 7:
             if wire != 0:
                 return False
-            value, pos = _varint(buf, pos, end)
+            value, pos = _varint(buf, pos, end, _VALUE)
             if pos < 0:
                 return False
             if field == 1:
@@ -142,7 +149,7 @@ def decode_handle_pose(buf, start, end, session, trainee, trainee_len, ints, pos
             continue
         if wire != 2:
             return False
-        n, pos = _varint(buf, pos, end)
+        n, pos = _varint(buf, pos, end, _TAG)
         if pos < 0 or n > np.uint64(end - pos):
             return False
         m = int(n)
@@ -158,14 +165,14 @@ def decode_handle_pose(buf, start, end, session, trainee, trainee_len, ints, pos
             for i in range(7):
                 pose[i] = 0.0
             while p < p_end:
-                t, p = _varint(buf, p, p_end)
+                t, p = _varint(buf, p, p_end, _TAG)
                 if p < 0:
                     return False
                 f = int(t >> np.uint64(3))
                 if (t & np.uint64(7)) != 2 or f < 1 or f > 2 or (inner >> f) & 1:
                     return False
                 inner |= 1 << f
-                k, p = _varint(buf, p, p_end)
+                k, p = _varint(buf, p, p_end, _TAG)
                 if p < 0 or k > np.uint64(p_end - p):
                     return False
                 if f == 1:

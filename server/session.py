@@ -1186,12 +1186,15 @@ class SessionCore:
     def input_batch(self, recs: list[pb.RecordedInput]) -> InputBatch:
         """Recorded inputs, in order, as :meth:`take_recorded` reads them."""
         handle_slots = self._handle_key_slots
+        ticks = np.array([r.apply_tick for r in recs], dtype=np.int64)
+        if ticks.size > 1 and np.any(ticks[1:] < ticks[:-1]):
+            raise ValueError("input_batch(): the recorded inputs are not in the order of their apply ticks")
         lengths = [len(r.payload) for r in recs]
         offsets = np.zeros(len(recs) + 1, dtype=np.int64)
         np.cumsum(lengths, out=offsets[1:])
         return InputBatch(
             recs=recs,
-            apply_tick=np.array([r.apply_tick for r in recs], dtype=np.int64),
+            apply_tick=ticks,
             slot_of=np.array([handle_slots.get(r.key, -1) for r in recs], dtype=np.int64),
             receive_ns=np.array([r.receive_time_ns for r in recs], dtype=np.int64),
             payload=np.frombuffer(b"".join([r.payload for r in recs]), dtype=np.uint8),
@@ -1226,7 +1229,7 @@ class SessionCore:
         n = len(self.slots)
         span = int(batch.apply_tick[-1]) - self.tick + 1
         inputs = len(batch.recs) - start
-        states = int(span * self.cfg.dt * self.params.state_rate_hz) + 2
+        states = min(span, int(span * self.cfg.dt * self.params.state_rate_hz)) + 2  # (at most one a tick)
         st_cap = inputs + states + 4
         w_cap = n * (inputs + span // max(1, self.params.wrench_every_ticks) + 2)
         fast = self._compiled_slots()
@@ -1260,10 +1263,11 @@ class SessionCore:
             self._wrench_traces.append((wrenches, saturated))
             self._wrench_trace_rows += tick - tick0
             w_ticks = w_tick[:n_w]
-            self._wrench_blocks.append((
-                w_slot[:n_w], w_ticks.astype(np.uint64), (w_ticks + offset) * dt, w_seq[:n_w], w_client[:n_w], w_status[:n_w],
-                w_row[:n_w] + base,
-            ))  # fmt: skip
+            if n_w:
+                self._wrench_blocks.append((
+                    w_slot[:n_w], w_ticks.astype(np.uint64), (w_ticks + offset) * dt, w_seq[:n_w], w_client[:n_w], w_status[:n_w],
+                    w_row[:n_w] + base,
+                ))  # fmt: skip
             rows, recording, wrench_to_lc = self._state_rows, self.recording, self.model.wrench_to_lc
             for j in range(n_s):
                 t = int(s_tick[j])

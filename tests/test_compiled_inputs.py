@@ -244,6 +244,33 @@ def test_other_parameters_are_the_python_path_too(params: CoreParams):
     assert compare(recs, params, run=41) > 0.5
 
 
+def test_a_huge_state_rate_costs_no_more_than_a_state_a_tick():
+    params = CoreParams(state_rate_hz=1e9)
+    recs = record(params, 400, seed=6)
+    assert compare(recs, params) > 0.9
+
+
+def test_inputs_out_of_order_are_refused_before_anything_is_applied():
+    recs = record(CoreParams(), 300, seed=7)
+    core = _deferred_core(CoreParams())
+    with pytest.raises(ValueError, match="order"):
+        core.input_batch([*recs[:10], recs[3]])
+    first = core.input_batch(recs[:20])
+    i = 0
+    while i < 20:  # (the first poses anchor: Python's)
+        i = core.take_recorded(first, i)
+        if i < 20:
+            core.advance(recs[i].apply_tick - core.tick)
+            core.apply_recorded(recs[i])
+            i += 1
+    assert core.inputs_compiled > 10
+    batch = core.input_batch(recs[5:20])
+    before = core.checkpoint_json()
+    with pytest.raises(ValueError, match="applied at tick"):
+        core.take_recorded(batch, 0)
+    assert core.checkpoint_json() == before
+
+
 def test_its_status_codes_are_the_protocols():
     assert (ci._ACTIVE, ci._STALE, ci._RELEASED) == (
         pb.TRAINEE_STATUS_ACTIVE, pb.TRAINEE_STATUS_STALE, pb.TRAINEE_STATUS_RELEASED,
@@ -283,7 +310,7 @@ def _messages(draw: st.DrawFn) -> bytes:
         if draw(st.booleans()):
             msg.pose.SetInParent()
     data = msg.SerializeToString()
-    edit = draw(st.sampled_from(["none", "none", "cut", "append", "flip", "splice"]))
+    edit = draw(st.sampled_from(["none", "none", "cut", "append", "flip", "splice", "pad_varint"]))
     if edit == "cut" and data:
         data = data[: draw(st.integers(0, len(data) - 1))]
     elif edit == "append":
@@ -294,6 +321,10 @@ def _messages(draw: st.DrawFn) -> bytes:
     elif edit == "splice":
         i = draw(st.integers(0, len(data)))
         data = data[:i] + draw(st.binary(max_size=8)) + data[i:]
+    elif edit == "pad_varint" and data:  # a varint (tag, length or value) written in more bytes than it needs
+        i = draw(st.integers(0, len(data) - 1))
+        if data[i] < 0x80:
+            data = data[:i] + bytes([data[i] | 0x80]) + b"\x80" * draw(st.integers(0, 9)) + b"\x00" + data[i + 1 :]
     return data
 
 
@@ -339,8 +370,13 @@ def test_the_decoder_takes_the_messages_clients_send():
         b"\x38\x02" + pb.HandlePose(pose=pb.Pose()).SerializeToString(),  # tracking_valid = 2
         pb.HandlePose(session="elsewhere", pose=pb.Pose()).SerializeToString(),
         pb.HandlePose(trainee=NAMES[1], pose=pb.Pose()).SerializeToString(),
+        b"\xa0\x80\x80\x80\x80\x00\x07" + pb.HandlePose(pose=pb.Pose()).SerializeToString(),  # a 6-byte tag
+        b"\x32\x80\x80\x80\x80\x80\x00",  # the pose's length in 6 bytes
+        b"\x32\x08\x8a\x80\x80\x80\x80\x00\x08\x00",  # a 6-byte tag inside the pose
+        b"\x20" + b"\xff" * 9 + b"\x02" + pb.HandlePose(pose=pb.Pose()).SerializeToString(),  # a 10th varint byte > 1
     ],
-    ids=["empty", "no_pose", "unknown_field", "repeated", "wide_uint32", "bool_2", "other_session", "other_trainee"],
+    ids=["empty", "no_pose", "unknown_field", "repeated", "wide_uint32", "bool_2", "other_session", "other_trainee",
+         "tag_6_bytes", "length_6_bytes", "inner_tag_6_bytes", "tenth_byte"],
 )
 def test_the_decoder_leaves_the_unusual_to_protobuf(data: bytes):
     assert not _decode(data)[0]
