@@ -290,6 +290,10 @@ def _output_tick(msg: Message, default: int) -> int:
 INPUT_RUN = 256
 """Recorded inputs handed to the core at once when its physics is deferred (``SessionCore.take_recorded``)."""
 
+RUN_TICKS = 4096
+"""The most ticks the core runs in one ``take_recorded`` call: the outputs in between are compared
+before it goes on (a long silence between two inputs is not held in memory all at once)."""
+
 LOOKAHEAD = 20000
 """Recorded outputs read ahead, at most, looking for the counterpart of a replayed one.
 File order is production order, so a counterpart more than this far ahead means
@@ -761,7 +765,8 @@ def _replay_segment_once(
         i, n = 0, len(waiting)
         while True:
             t0 = time.perf_counter()
-            i = core.take_recorded(batch, i)
+            tick = core.tick
+            i = core.take_recorded(batch, i, max_ticks=RUN_TICKS)
             physics_s += time.perf_counter() - t0
             if core.wrench_rows_pending >= BULK_ROWS:
                 compare_rows()
@@ -769,6 +774,8 @@ def _replay_segment_once(
                 progress(core.tick - first_tick)
             if i == n:
                 break
+            if core.tick > tick and core.tick < batch.apply_tick[i]:
+                continue  # stopped for RUN_TICKS: the outputs so far compared, on
             rec = waiting[i]
             if not run_to(rec.apply_tick):
                 return False

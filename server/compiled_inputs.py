@@ -12,9 +12,10 @@ accepted, in-order poses of tracked handles, and the ticks between them, exactly
 - the WrenchOuts due (as the columns of ``session.WrenchRows``, the wrench taken from the traces);
 - the ticks SessionStates are due at, and the stretch whose end state each shows.
 
-It stops, before touching anything, at the first input that is not of that kind (a rejection of any
-sort, a lost track, a re-anchoring, another key) and at the first status change; the core then
-goes on in Python from there. The decoder accepts only what protobuf parses to the same values:
+Trainees going stale and being let go (the status changes of ``SessionCore._update_status``) happen
+here too. It stops, before touching anything, at the first input that is not of that kind (a
+rejection of any sort, a lost track, a re-anchoring, another key); the core then goes on in
+Python from there. The decoder accepts only what protobuf parses to the same values:
 known fields, each at most once, with their wire types; anything else is left to protobuf.
 Bit for bit with the Python path: ``tests/test_compiled_inputs.py``.
 """
@@ -34,8 +35,7 @@ from cocarry.server.kernels import drop_stale_cache, pack_commands_into
 # why run_handle_poses stopped
 STOP_END = 0  # every input taken
 STOP_INPUT = 1  # at an input the Python path must take
-STOP_STATUS = 2  # a trainee's status changes at the tick reached
-STOP_FULL = 3  # an output buffer is full (call again)
+STOP_FULL = 2  # the ticks asked for run, or an output buffer full (call again)
 
 _ACTIVE = pb.TRAINEE_STATUS_ACTIVE  # (numba takes these as constants when it compiles)
 _STALE = pb.TRAINEE_STATUS_STALE
@@ -208,7 +208,8 @@ def run_handle_poses(
 
     ``fparams``: dt, max_jump_m, max_extrapolation_speed, max_extrapolation_rate, burst, refill per s,
     max_extrapolation_s, state_rate_hz, quaternion tolerance, max position. ``iparams``: stale
-    ticks, release ticks, wrench_every_ticks, answer_promptly, kick_until, max payload bytes.
+    ticks, release ticks, wrench_every_ticks, answer_promptly, kick_until, max payload bytes, the
+    most ticks to run in this call.
     The per-trainee arrays are the slots' fields, updated in place; ``state_slot`` (1 element) too.
     Returns (inputs taken up to, tick reached, stretches, WrenchOut rows, SessionState rows, why
     stopped). A stretch's ticks are its rows in the traces, in order; a WrenchOut row's ``w_row``
@@ -219,6 +220,7 @@ def run_handle_poses(
     dt, max_jump, max_speed, max_rate, burst, refill = fparams[0], fparams[1], fparams[2], fparams[3], fparams[4], fparams[5]
     max_h, state_rate, q_tol, max_pos = fparams[6], fparams[7], fparams[8], fparams[9]
     stale_ticks, release_ticks, every, promptly, kick_until, max_bytes = iparams[0], iparams[1], iparams[2], iparams[3], iparams[4], iparams[5]
+    max_ticks = iparams[6]
     ints = np.zeros(4, dtype=np.int64)
     pose = np.zeros(7)
     bits = np.zeros(1, dtype=np.uint64)
@@ -346,13 +348,17 @@ def run_handle_poses(
             break
         if i == m_inputs:
             break
-        # as _update_status before tick t is stepped: a status change is Python's
+        # SessionCore._update_status before tick t is stepped
         for s in range(n):
-            if has_input_tick[s] and _status_of(t - last_input_tick[s], stale_ticks, release_ticks) != status[s]:
-                stop = STOP_STATUS
-        if stop != STOP_END:
-            break
-        if n_w + n > cap_w or n_s >= cap_s or n_st + 2 > cap_st:
+            if has_input_tick[s]:
+                now = _status_of(t - last_input_tick[s], stale_ticks, release_ticks)
+                if now != status[s]:
+                    if now == _RELEASED:  # let go: the next pose re-anchors; a restarted client may number from scratch
+                        needs_anchor[s] = True
+                        has_seq[s] = False
+                    status[s] = now
+                    changed = True
+        if t - tick0 >= max_ticks or n_w + n > cap_w or n_s >= cap_s or n_st + 2 > cap_st:
             stop = STOP_FULL
             break
         if changed:

@@ -1207,27 +1207,29 @@ class SessionCore:
         return (self._deferred is not None and not self.paused and not self._errors and not self._error_pending
                 and self.model.fused)  # fmt: skip
 
-    def take_recorded(self, batch: InputBatch, start: int) -> int:
+    def take_recorded(self, batch: InputBatch, start: int, max_ticks: int = 1 << 62) -> int:
         """Apply ``batch``'s inputs from ``start`` on as far as the compiled path goes, running the ticks
-        up to each; returns the index of the first input not applied (its tick may not be reached yet:
-        :meth:`advance` to it and :meth:`apply_recorded` it). The same state and outputs as
-        :meth:`advance` and :meth:`apply_recorded` input by input (``tests/test_compiled_inputs.py``)."""
+        up to each (at most ``max_ticks`` of them); returns the index of the first input not applied.
+        Stopped short of its tick (``tick < batch.apply_tick[i]``) only by ``max_ticks`` (call again);
+        at its tick, the input is the Python path's (:meth:`apply_recorded` it). The same state and
+        outputs as :meth:`advance` and :meth:`apply_recorded` input by input (``tests/test_compiled_inputs.py``)."""
         from cocarry.server import compiled_inputs as ci
 
         n_inputs = len(batch.recs)
         i = start
-        while i < n_inputs and self.takes_recorded:
+        tick0 = self.tick
+        while i < n_inputs and self.takes_recorded and self.tick - tick0 < max_ticks:
             if batch.apply_tick[i] < self.tick:
                 raise ValueError(f"recorded input for tick {batch.apply_tick[i]} applied at tick {self.tick}")
-            taken, (i, why) = i, self._take_recorded_once(batch, i, ci)
+            taken, (i, why) = i, self._take_recorded_once(batch, i, max_ticks - (self.tick - tick0), ci)
             self.inputs_compiled += i - taken
             if why != ci.STOP_FULL:
                 break
         return i
 
-    def _take_recorded_once(self, batch: InputBatch, start: int, ci: Any) -> tuple[int, int]:
+    def _take_recorded_once(self, batch: InputBatch, start: int, max_ticks: int, ci: Any) -> tuple[int, int]:
         n = len(self.slots)
-        span = int(batch.apply_tick[-1]) - self.tick + 1
+        span = min(int(batch.apply_tick[-1]) - self.tick, max_ticks) + 1
         inputs = len(batch.recs) - start
         states = min(span, int(span * self.cfg.dt * self.params.state_rate_hz)) + 2  # (at most one a tick)
         st_cap = inputs + states + 4
@@ -1243,8 +1245,8 @@ class SessionCore:
         tick0 = self.tick
         i, tick, n_st, n_w, n_s, why = ci.run_handle_poses(
             batch.apply_tick, batch.slot_of, batch.receive_ns, batch.payload, batch.offsets, start, tick0,
-            self._session_bytes, self._trainee_bytes, self._trainee_lengths, self._compiled_fparams(), self._compiled_iparams(),
-            *fast, self._kick, state_slot,
+            self._session_bytes, self._trainee_bytes, self._trainee_lengths, self._compiled_fparams(),
+            self._compiled_iparams(max_ticks), *fast, self._kick, state_slot,
             st_tick, st_k, st_packed, w_slot, w_tick, w_row, w_seq, w_client, w_status, s_tick, s_stretch, s_status, s_seq,
         )  # fmt: skip
         self._sync_compiled_slots(fast, batch, start, i)
@@ -1310,19 +1312,23 @@ class SessionCore:
 
     def _sync_compiled_slots(self, fast: tuple[np.ndarray, ...], batch: InputBatch, start: int, stop: int) -> None:
         """Write back what :func:`compiled_inputs.run_handle_poses` changed of the slots (inputs ``start:stop`` taken)."""
-        (last_seq, has_seq, accepted, status, last_input_tick, has_input_tick, _needs_anchor, _has_raw, last_client,
+        (last_seq, has_seq, accepted, status, last_input_tick, has_input_tick, needs_anchor, has_raw, last_client,
          last_receive, answer_pending, tokens, bucket_tick, bucket_time, _appended, raw_T, raw_quat, raw_time, velocity,
          omega, _anchor) = fast  # fmt: skip
         taken = batch.slot_of[start:stop]
         for s in self.slots:
             k = s.index
             s.answer_pending = bool(answer_pending[k])
+            if s.status != status[k]:  # gone stale or let go (_update_status), or back
+                if status[k] == pb.TRAINEE_STATUS_RELEASED:
+                    s.measured = np.zeros(6)
+                s.status, s.needs_anchor = int(status[k]), bool(needs_anchor[k])
+                s.last_seq = int(last_seq[k]) if has_seq[k] else None
             mine = batch.receive_ns[start:stop][taken == k]
             if not mine.size:
                 continue
             s.last_seq = int(last_seq[k]) if has_seq[k] else None
             s.accepted = int(accepted[k])
-            s.status = int(status[k])
             s.last_input_tick = int(last_input_tick[k]) if has_input_tick[k] else None
             s.last_client_time_ns, s.last_receive_time_ns = int(last_client[k]), int(last_receive[k])
             s.tokens, s.bucket_tick, s.bucket_time_ns = float(tokens[k]), int(bucket_tick[k]), int(bucket_time[k])
@@ -1341,11 +1347,11 @@ class SessionCore:
             p.max_extrapolation_s, p.state_rate_hz, codec.QUATERNION_NORM_TOLERANCE, codec.MAX_POSITION_M,
         ], dtype=np.float64)  # fmt: skip
 
-    def _compiled_iparams(self) -> np.ndarray:
+    def _compiled_iparams(self, max_ticks: int) -> np.ndarray:
         p = self.params
         return np.array([
             self._stale_ticks, self._release_ticks, p.wrench_every_ticks, int(p.answer_promptly), self._kick_until,
-            codec.MAX_MESSAGE_BYTES,
+            codec.MAX_MESSAGE_BYTES, max_ticks,
         ], dtype=np.int64)  # fmt: skip
 
     def _wrench_ticks(self, tick0: int, k: int) -> tuple[int, ...]:

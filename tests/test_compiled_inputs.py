@@ -175,10 +175,11 @@ def _outputs(core: SessionCore, messages: list) -> dict[str, list[bytes]]:
     return out
 
 
-def compare(recs: list[pb.RecordedInput], params: CoreParams, run: int = 97) -> float:
-    """Replay ``recs`` both ways, checking after every run of ``run`` inputs; the share taken compiled."""
+def compare(recs: list[pb.RecordedInput], params: CoreParams, run: int = 97, max_ticks: int | None = None) -> float:
+    """Replay ``recs`` both ways, checking after every run of ``run`` inputs (and, with ``max_ticks``,
+    taking at most that many ticks a call, as replay does); the share taken compiled."""
     one, runs = _deferred_core(params), _deferred_core(params)
-    compiled = 0
+    compiled = early = 0
     for k in range(0, len(recs), run):
         chunk = recs[k : k + run]
         out_one: list = []
@@ -189,10 +190,16 @@ def compare(recs: list[pb.RecordedInput], params: CoreParams, run: int = 97) -> 
         batch = runs.input_batch(chunk)
         i = 0
         while i < len(chunk):
-            j = runs.take_recorded(batch, i)
+            tick = runs.tick
+            j = runs.take_recorded(batch, i) if max_ticks is None else runs.take_recorded(batch, i, max_ticks=max_ticks)
             compiled += j - i
             if j == len(chunk):
                 break
+            if runs.tick > tick and runs.tick < chunk[j].apply_tick:
+                assert max_ticks is not None and runs.tick - tick == max_ticks
+                early += 1
+                i = j
+                continue
             out_runs += runs.advance(chunk[j].apply_tick - runs.tick)
             runs.apply_recorded(chunk[j])
             i = j + 1
@@ -202,6 +209,7 @@ def compare(recs: list[pb.RecordedInput], params: CoreParams, run: int = 97) -> 
     end = recs[-1].apply_tick + 300  # and on past the last input: timeouts, the schedule
     assert _outputs(runs, runs.advance(end - runs.tick)) == _outputs(one, one.advance(end - one.tick))
     assert runs.checkpoint_json() == one.checkpoint_json()
+    assert max_ticks is None or early > 0
     return compiled / len(recs)
 
 
@@ -242,6 +250,23 @@ def test_rejections_silences_and_commands_are_left_to_python_with_the_same_resul
 def test_other_parameters_are_the_python_path_too(params: CoreParams):
     recs = record(params, 1500, seed=5, hostile=0.05)
     assert compare(recs, params, run=41) > 0.5
+
+
+def test_silences_and_let_go_trainees_run_compiled_and_in_pieces_of_max_ticks():
+    """Both trainees go stale and are let go in a silence; the status changes run compiled, and
+    ``max_ticks`` cuts the long run there into pieces (replay compares the outputs in between)."""
+    params = CoreParams(release_timeout_s=0.2, stale_after_s=0.05)
+    recs = [r for r in record(params, 4000, seed=8) if not 1000 <= r.apply_tick < 3000]
+    statuses = set()
+    core = _deferred_core(params)
+    share = compare(recs, params, run=300, max_ticks=150)
+    for rec in recs:  # (what the statuses went through, from the Python path)
+        core.advance(rec.apply_tick - core.tick)
+        core.apply_recorded(rec)
+        rows = core.take_wrench_rows()
+        statuses |= set(rows.status.tolist()) if rows is not None else set()
+    assert {pb.TRAINEE_STATUS_STALE, pb.TRAINEE_STATUS_RELEASED} <= statuses
+    assert share > 0.97  # all but the anchoring poses (at the start and after being let go)
 
 
 def test_a_huge_state_rate_costs_no_more_than_a_state_a_tick():
