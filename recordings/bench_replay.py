@@ -344,9 +344,11 @@ def run_replay_bench(args: argparse.Namespace) -> dict[str, Any]:
         out["replay_costs_us"] = measure_replay_costs(path)
         from cocarry.recordings.grade import grade
 
-        t0 = time.perf_counter()
-        report = grade(path)
-        wall = time.perf_counter() - t0
+        wall = math.inf
+        for _ in range(repeats):  # the fastest, as for the replays
+            t0 = time.perf_counter()
+            report = grade(path)
+            wall = min(wall, time.perf_counter() - t0)
         sim = float(report["team"].get("duration_s") or result.sim_seconds)
         out["grade"] = {"wall_seconds": wall, "speed_x_real_time": sim / wall if wall > 0 else None}
     return out

@@ -89,6 +89,7 @@ def load_series(recording: Recording, progress: Callable[[int], None] | None = N
     per_state: dict[str, list[tuple]] = {}
     per_wrench: dict[str, list[tuple]] = {}
     order: list[str] = []
+    parse_wrench_out = pb.WrenchOut.FromString
     for msg in recording.messages(prefixes=[OUTPUT_PREFIX], progress=progress):
         if msg.schema == "cocarry.v1.SessionState":
             st = pb.SessionState()
@@ -104,12 +105,15 @@ def load_series(recording: Recording, progress: Callable[[int], None] | None = N
                     per_state[tr.trainee] = []
                     order.append(tr.trainee)
                 per_state[tr.trainee].append((st.sim_time, *_w6(tr.wrench), tr.saturation, tr.status))
-        elif msg.schema == "cocarry.v1.WrenchOut":
-            w = pb.WrenchOut()
-            w.ParseFromString(msg.data)
-            if w.trainee not in per_wrench and w.trainee not in per_state:
-                order.append(w.trainee)
-            per_wrench.setdefault(w.trainee, []).append((w.sim_time, *_w6(w.wrench), w.saturation, w.status))
+        elif msg.schema == "cocarry.v1.WrenchOut":  # (~700 a simulated second: attributes read once each)
+            w = parse_wrench_out(msg.data)
+            rows = per_wrench.get(w.trainee)
+            if rows is None:
+                if w.trainee not in per_state:
+                    order.append(w.trainee)
+                rows = per_wrench[w.trainee] = []
+            f, tau = w.wrench.force, w.wrench.torque
+            rows.append((w.sim_time, f.x, f.y, f.z, tau.x, tau.y, tau.z, w.saturation, w.status))
     a = np.array(st_rows, dtype=float).reshape(-1, 26)
     if len(a):
         a = a[np.argsort(a[:, 0], kind="stable")]
