@@ -223,6 +223,7 @@ def test_bench_replay_reports_figures(recording: Path) -> None:
     assert out["replay"]["ok"] is True
     assert out["replay"]["speed_x_real_time"] > 0
     assert 0 < out["replay"]["physics_fraction"] < 1
+    assert out["replay"]["bulk"] is True and out["replay"]["inputs_compiled_fraction"] > 0.5
     assert 0 < out["replay"]["setup_seconds"] < out["replay"]["wall_seconds"]
     assert set(out["replay_costs_us"]) == {"read", "compare", "submit", "session_state"}
     assert all(us > 0 for us in out["replay_costs_us"].values())
