@@ -68,6 +68,28 @@ _TAG, _VALUE = 5, 10  # the longest varints protobuf takes for a tag or length, 
 
 
 @njit(cache=True)
+def _next_field(buf, pos, end, max_field, seen):  # noqa: ANN001, ANN202
+    """(field, wire type, position after its tag, ``seen`` with it); position -1 for a bad tag, a field
+    outside 1..``max_field`` or one ``seen`` before (repeated: protobuf's to merge)."""
+    tag, pos = _varint(buf, pos, end, _TAG)
+    if pos < 0 or tag > np.uint64(max_field << 3 | 7) or tag < np.uint64(8):
+        return np.int64(0), np.int64(0), np.int64(-1), seen
+    field = np.int64(tag >> np.uint64(3))  # (int64 in both returns: numba would make a mix of them float)
+    if (seen >> field) & 1:
+        return np.int64(0), np.int64(0), np.int64(-1), seen
+    return field, np.int64(tag & np.uint64(7)), pos, seen | (np.int64(1) << field)
+
+
+@njit(cache=True)
+def _length(buf, pos, end):  # noqa: ANN001, ANN202
+    """(length, position after it) of a length-delimited field; position -1 if it does not fit before ``end``."""
+    n, pos = _varint(buf, pos, end, _TAG)
+    if pos < 0 or n > np.uint64(end - pos):
+        return np.int64(0), np.int64(-1)
+    return np.int64(n), pos
+
+
+@njit(cache=True)
 def _double(buf, pos, bits):  # noqa: ANN001, ANN202
     """The little-endian float64 at ``pos`` (``bits``: a 1-element uint64 scratch with a float64 view)."""
     v = np.uint64(0)
@@ -94,13 +116,9 @@ def _decode_doubles(buf, pos, end, count, out, o, bits, as_float):  # noqa: ANN0
     for i in range(count):
         out[o + i] = 0.0
     while pos < end:
-        tag, pos = _varint(buf, pos, end, _TAG)
-        if pos < 0:
+        field, wire, pos, seen = _next_field(buf, pos, end, count, seen)
+        if pos < 0 or wire != 1 or pos + 8 > end:
             return False
-        field = int(tag >> np.uint64(3))
-        if (tag & np.uint64(7)) != 1 or field < 1 or field > count or (seen >> field) & 1 or pos + 8 > end:
-            return False
-        seen |= 1 << field
         _double(buf, pos, bits)
         out[o + field - 1] = as_float[0]
         pos += 8
@@ -120,14 +138,9 @@ def decode_handle_pose(buf, start, end, session, trainee, trainee_len, ints, pos
     ints[F_CLIENT] = 0
     ints[F_TRACKING] = 0
     while pos < end:
-        tag, pos = _varint(buf, pos, end, _TAG)
+        field, wire, pos, seen = _next_field(buf, pos, end, 7, seen)
         if pos < 0:
             return False
-        field = int(tag >> np.uint64(3))
-        wire = int(tag & np.uint64(7))
-        if field < 1 or field > 7 or (seen >> field) & 1:
-            return False
-        seen |= 1 << field
         if field == 1 or field == 4 or field == 5 or field == 7:
             if wire != 0:
                 return False
@@ -149,10 +162,9 @@ def decode_handle_pose(buf, start, end, session, trainee, trainee_len, ints, pos
             continue
         if wire != 2:
             return False
-        n, pos = _varint(buf, pos, end, _TAG)
-        if pos < 0 or n > np.uint64(end - pos):
+        m, pos = _length(buf, pos, end)
+        if pos < 0:
             return False
-        m = int(n)
         if field == 2:  # (any other text, valid UTF-8 or not, is protobuf's and the Python path's)
             if m != 0 and not _same_bytes(buf, pos, m, session, session.shape[0]):
                 return False
@@ -165,23 +177,15 @@ def decode_handle_pose(buf, start, end, session, trainee, trainee_len, ints, pos
             for i in range(7):
                 pose[i] = 0.0
             while p < p_end:
-                t, p = _varint(buf, p, p_end, _TAG)
+                f, w, p, inner = _next_field(buf, p, p_end, 2, inner)
+                if p < 0 or w != 2:
+                    return False
+                k, p = _length(buf, p, p_end)
                 if p < 0:
                     return False
-                f = int(t >> np.uint64(3))
-                if (t & np.uint64(7)) != 2 or f < 1 or f > 2 or (inner >> f) & 1:
+                if not _decode_doubles(buf, p, p + k, 3 if f == 1 else 4, pose, 0 if f == 1 else 3, bits, as_float):
                     return False
-                inner |= 1 << f
-                k, p = _varint(buf, p, p_end, _TAG)
-                if p < 0 or k > np.uint64(p_end - p):
-                    return False
-                if f == 1:
-                    ok = _decode_doubles(buf, p, p + int(k), 3, pose, 0, bits, as_float)
-                else:
-                    ok = _decode_doubles(buf, p, p + int(k), 4, pose, 3, bits, as_float)
-                if not ok:
-                    return False
-                p += int(k)
+                p += k
         pos += m
     return pos == end and (seen >> 6) & 1 == 1
 
