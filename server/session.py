@@ -314,6 +314,15 @@ class StateRows:
         """The rows at ``rows`` (indices), in that order."""
         return StateRows(*(getattr(self, f.name)[rows] for f in dataclasses.fields(self)))
 
+    def rows(self) -> list[tuple]:
+        """The rows as the tuples ``SessionCore`` collects (tick, sim_time, paused, recording, flat,
+        wrench_to_lc, ((status, last_seq) per trainee))."""
+        return [
+            (int(self.tick[i]), float(self.sim_time[i]), bool(self.paused[i]), bool(self.recording[i]), self.flat[i],
+             self.wrench_to_lc[i], tuple(zip(self.status[i].tolist(), self.last_seq[i].tolist())))  # fmt: skip
+            for i in range(len(self))
+        ]
+
 
 @dataclass(frozen=True)
 class InputBatch:
@@ -396,6 +405,7 @@ class SessionCore:
         self.session = session
         self.cfg = cfg
         self.params = params or CoreParams()
+        self._config_toml: tuple[Any, Any, str] = (None, None, "")  # (cfg, params, session_toml of them)
         self._inputs_cls = StepInputs
         if model is not None and model.cfg != cfg:
             raise ValueError("SessionCore(model=...): the model was built for another config")
@@ -433,7 +443,7 @@ class SessionCore:
         self._wrench_blocks: list[tuple[np.ndarray, ...]] = []  # runs of rows as columns, before the tuples above
         self._wrench_traces: list[tuple[np.ndarray, np.ndarray]] = []  # (wrenches, saturated) the rows index
         self._wrench_trace_rows = 0
-        self._state_rows: list[tuple | pb.SessionState] | None = None  # SessionStates as rows (collect_state_rows)
+        self._state_rows: list[tuple | StateRows | pb.SessionState] | None = None  # SessionStates as rows (collect_state_rows)
         self._packed: tuple[int, np.ndarray | None] = (-1, None)  # (commands version, pack_commands of them)
         self._input_keys = {  # what _split_key makes of each trainee's input keys, looked up instead
             f"{keys.PREFIX}/{session}/{s.name}/{leaf}": (session, s.name, leaf)
@@ -482,7 +492,11 @@ class SessionCore:
 
     def config_toml(self) -> str:
         """The full session TOML this core runs (physics config + ``[runtime]``)."""
-        return session_toml(self.cfg, self.params)
+        cfg, params, text = self._config_toml
+        if cfg is not self.cfg or params is not self.params:  # (both frozen: a change replaces them)
+            text = session_toml(self.cfg, self.params)
+            self._config_toml = (self.cfg, self.params, text)
+        return text
 
     def _derive(self) -> None:
         """Recompute everything derived from ``cfg``/``params`` (after set_parameter)."""
@@ -1270,11 +1284,14 @@ class SessionCore:
                     w_slot[:n_w], w_ticks.astype(np.uint64), (w_ticks + offset) * dt, w_seq[:n_w], w_client[:n_w], w_status[:n_w],
                     w_row[:n_w] + base,
                 ))  # fmt: skip
-            rows, recording, wrench_to_lc = self._state_rows, self.recording, self.model.wrench_to_lc
-            for j in range(n_s):
-                t = int(s_tick[j])
-                slots = tuple(zip(s_status[j].tolist(), s_seq[j].tolist()))
-                rows.append((t, (t + offset) * dt, False, recording, flats[s_stretch[j]], wrench_to_lc, slots))
+            if n_s:
+                s_ticks, wrench_to_lc = s_tick[:n_s], self.model.wrench_to_lc
+                self._state_rows.append(StateRows(
+                    tick=s_ticks.astype(np.uint64), sim_time=(s_ticks + offset) * dt, paused=np.zeros(n_s, dtype=bool),
+                    recording=np.full(n_s, self.recording), flat=flats[s_stretch[:n_s]],
+                    wrench_to_lc=np.broadcast_to(wrench_to_lc, (n_s, *wrench_to_lc.shape)), status=s_status[:n_s],
+                    last_seq=s_seq[:n_s],
+                ))  # fmt: skip
             self._flat, self._state = flats[-1], None
             self._physics_tick += tick - tick0
             self.tick = tick
@@ -1453,11 +1470,30 @@ class SessionCore:
             return None
         if self._deferred:
             self._settle()
-        # a row made while the physics was deferred holds the flat state in a list _settle filled
-        rows = [(*r[:4], r[4][0] if isinstance(r[4], list) else r[4], *r[5:]) if isinstance(r, tuple) else r for r in rows]
         self._state_rows = []
+        # rows are tuples (a row made while the physics was deferred holds the flat state in a list
+        # _settle filled), runs of them as StateRows (take_recorded), or messages
+        rows = [(*r[:4], r[4][0] if isinstance(r[4], list) else r[4], *r[5:]) if isinstance(r, tuple) else r for r in rows]
         if any(isinstance(r, pb.SessionState) for r in rows):
-            return [r if isinstance(r, pb.SessionState) else self._state_message(r) for r in rows]
+            tuples = [t for r in rows for t in (r.rows() if isinstance(r, StateRows) else [r])]
+            return [r if isinstance(r, pb.SessionState) else self._state_message(r) for r in tuples]
+        blocks: list[StateRows] = []
+        run: list[tuple] = []
+        for r in [*rows, None]:
+            if isinstance(r, tuple):
+                run.append(r)
+                continue
+            if run:
+                blocks.append(self._state_rows_of(run))
+                run = []
+            if r is not None:
+                blocks.append(r)
+        if len(blocks) == 1:
+            return blocks[0]
+        return StateRows(*(np.concatenate([getattr(b, f.name) for b in blocks]) for f in dataclasses.fields(StateRows)))
+
+    def _state_rows_of(self, rows: list[tuple]) -> StateRows:
+        """Collected row tuples as columns."""
         tick, sim_time, paused, recording, flat, wrench_to_lc, slots = zip(*rows)
         slots = np.array(slots, dtype=object).reshape(len(rows), len(self.slots), 2)
         return StateRows(

@@ -405,3 +405,34 @@ def test_the_decoder_takes_the_messages_clients_send():
 )
 def test_the_decoder_leaves_the_unusual_to_protobuf(data: bytes):
     assert not _decode(data)[0]
+
+
+def test_state_rows_of_compiled_runs_become_messages_when_the_model_leaves_the_compiled_path():
+    """A live change can leave the compiled path: the SessionStates collected as columns before it
+    come back as the messages the Python path makes, in order with those after it."""
+    import dataclasses
+
+    recs = record(CoreParams(), 700, seed=9)
+
+    def run(compiled: bool) -> list[bytes]:
+        core = _deferred_core(CoreParams())
+        batch, i = core.input_batch(recs), 0
+        while i < len(recs):
+            i = core.take_recorded(batch, i) if compiled else i
+            if i < len(recs):
+                core.advance(recs[i].apply_tick - core.tick)
+                core.apply_recorded(recs[i])
+                i += 1
+        assert (core.inputs_compiled > 0) == compiled
+        cfg = dataclasses.replace(core.cfg, robot=dataclasses.replace(core.cfg.robot, wrist_offsets=((0.0, 0.0, 0.01), (0, 0, 0), (0, 0, 0))))
+        state = core.state  # (the queued physics run by the model that queued it)
+        core.cfg, core.model = cfg, core.model.with_config(cfg)
+        assert not core.model.fused
+        core.state = state
+        core.advance(40)
+        taken = core.take_state_rows()
+        assert isinstance(taken, list)
+        return [m.SerializeToString() for m in taken]
+
+    compiled, python = run(True), run(False)
+    assert len(compiled) > 40 and compiled == python
