@@ -1335,16 +1335,13 @@ class SessionCore:
         taken = batch.slot_of[start:stop]
         for s in self.slots:
             k = s.index
-            s.answer_pending = bool(answer_pending[k])
-            if s.status != status[k]:  # gone stale or let go (_update_status), or back
-                if status[k] == pb.TRAINEE_STATUS_RELEASED:
-                    s.measured = np.zeros(6)
-                s.status, s.needs_anchor = int(status[k]), bool(needs_anchor[k])
-                s.last_seq = int(last_seq[k]) if has_seq[k] else None
+            if status[k] == pb.TRAINEE_STATUS_RELEASED and s.status != status[k]:  # let go (_update_status)
+                s.measured = np.zeros(6)
+            s.status, s.needs_anchor, s.answer_pending = int(status[k]), bool(needs_anchor[k]), bool(answer_pending[k])
+            s.last_seq = int(last_seq[k]) if has_seq[k] else None
             mine = batch.receive_ns[start:stop][taken == k]
             if not mine.size:
                 continue
-            s.last_seq = int(last_seq[k]) if has_seq[k] else None
             s.accepted = int(accepted[k])
             s.last_input_tick = int(last_input_tick[k]) if has_input_tick[k] else None
             s.last_client_time_ns, s.last_receive_time_ns = int(last_client[k]), int(last_receive[k])
