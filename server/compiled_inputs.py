@@ -352,6 +352,9 @@ def run_handle_poses(
             break
         if i == m_inputs:
             break
+        if t - tick0 >= max_ticks or n_w + n > cap_w or n_s >= cap_s or n_st + 2 > cap_st:
+            stop = STOP_FULL  # (before the status update: the core at tick t is where Python's advance would leave it)
+            break
         # SessionCore._update_status before tick t is stepped
         for s in range(n):
             if has_input_tick[s]:
@@ -362,9 +365,6 @@ def run_handle_poses(
                         has_seq[s] = False
                     status[s] = now
                     changed = True
-        if t - tick0 >= max_ticks or n_w + n > cap_w or n_s >= cap_s or n_st + 2 > cap_st:
-            stop = STOP_FULL
-            break
         if changed:
             if t > start:  # close the open stretch
                 st_tick[n_st], st_k[n_st] = start, t - start

@@ -436,3 +436,34 @@ def test_state_rows_of_compiled_runs_become_messages_when_the_model_leaves_the_c
 
     compiled, python = run(True), run(False)
     assert len(compiled) > 40 and compiled == python
+
+
+@pytest.mark.parametrize("what", ["stale", "released"])
+def test_a_run_cut_by_max_ticks_at_a_status_change_is_where_python_would_be(what: str):
+    """Cut at the tick a trainee goes stale (or is let go), the core is where advance() leaves it:
+    that tick's status update is the next call's, as it is the next advance's."""
+    params = CoreParams(stale_after_s=0.02, release_timeout_s=0.08)  # 20 and 80 ticks
+    core = SessionCore(default_config(2), S, params)
+    recs = []
+    for k, tick in enumerate([10, 20, 30, 40, 50, 400], 1):
+        core.advance(tick - core.tick)
+        for i in range(2):
+            recs.append(core.submit(keys.handle_key(S, NAMES[i]), _pose_msg(core, i, k, tick).SerializeToString(), tick * 10**6))
+    change = 50 + (21 if what == "stale" else 81)  # the first tick whose age is past the limit
+    compiled, python = _deferred_core(params), _deferred_core(params)
+    for core in (compiled, python):
+        core.advance(10)
+        core.apply_recorded(recs[0])
+        core.apply_recorded(recs[1])
+    batch = compiled.input_batch(recs)
+    i = compiled.take_recorded(batch, 2, max_ticks=change - compiled.tick)
+    assert compiled.tick == change and recs[i].apply_tick == 400
+    for rec in recs[2:i]:
+        python.advance(rec.apply_tick - python.tick)
+        python.apply_recorded(rec)
+    python.advance(change - python.tick)
+    assert compiled.checkpoint_json() == python.checkpoint_json()
+    j = compiled.take_recorded(batch, i, max_ticks=1)  # and on from there: the update, one tick
+    python.advance(1)
+    assert j == i and compiled.checkpoint_json() == python.checkpoint_json()
+    assert compiled.slots[0].status == (pb.TRAINEE_STATUS_STALE if what == "stale" else pb.TRAINEE_STATUS_RELEASED)
