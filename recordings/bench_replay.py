@@ -344,12 +344,9 @@ def run_replay_bench(args: argparse.Namespace) -> dict[str, Any]:
         out["replay_costs_us"] = measure_replay_costs(path)
         from cocarry.recordings.grade import grade
 
-        wall = math.inf
-        for _ in range(repeats):  # the fastest, as for the replays
-            t0 = time.perf_counter()
-            report = grade(path)
-            wall = min(wall, time.perf_counter() - t0)
-        sim = float(report["team"].get("duration_s") or result.sim_seconds)
+        reports: list[dict[str, Any]] = []
+        wall = _best_of(repeats, lambda: reports.append(grade(path)))  # the fastest, as for the replays
+        sim = float(reports[-1]["team"].get("duration_s") or result.sim_seconds)
         out["grade"] = {"wall_seconds": wall, "speed_x_real_time": sim / wall if wall > 0 else None}
     return out
 

@@ -339,6 +339,17 @@ class InputBatch:
     offsets: np.ndarray  # int64 (len(recs) + 1,)
 
 
+def _keep_last_second(times: deque) -> None:
+    """Drop the receive times (ns) more than a second before the newest: the rate's window, and small checkpoints.
+
+    >>> t = deque([0, 500_000_000, 1_200_000_000]); _keep_last_second(t); list(t)
+    [500000000, 1200000000]
+    """
+    newest = times[-1]
+    while newest - times[0] > 1_000_000_000:
+        times.popleft()
+
+
 @dataclass
 class _TraineeSlot:
     """Mutable per-trainee bookkeeping of a SessionCore (internal)."""
@@ -604,10 +615,8 @@ class SessionCore:
             )
         if leaf not in (keys.HANDLE, keys.MEASURED_WRENCH):
             return self._reject(slot, trainee, pb.ERROR_BAD_COMMAND, f"key {key!r}: clients publish only handle or measured_wrench")
-        times = slot.receive_times
-        times.append(receive_time_ns)
-        while receive_time_ns - times[0] > 1_000_000_000:  # keep the last second (the rate's window, and small checkpoints)
-            times.popleft()
+        slot.receive_times.append(receive_time_ns)
+        _keep_last_second(slot.receive_times)
         if not self._take_token(slot, receive_time_ns):
             nominal = self.params.nominal_rate_hz if slot.role == "vr" else self.params.real_nominal_rate_hz
             return self._reject(
@@ -1348,11 +1357,8 @@ class SessionCore:
             s.tokens, s.bucket_tick, s.bucket_time_ns = float(tokens[k]), int(bucket_tick[k]), int(bucket_time[k])
             s.raw_T, s.raw_quat, s.raw_time = raw_T[k].copy(), raw_quat[k].tolist(), float(raw_time[k])
             s.velocity, s.omega = velocity[k].copy(), omega[k].copy()
-            times = s.receive_times  # as _submit keeps it: the last second (the compiled path took them in order)
-            times.extend(mine.tolist())
-            last = times[-1]
-            while last - times[0] > 1_000_000_000:
-                times.popleft()
+            s.receive_times.extend(mine.tolist())  # (the compiled path took them in order: one cut at the end)
+            _keep_last_second(s.receive_times)
 
     def _compiled_fparams(self) -> np.ndarray:
         p = self.params
@@ -1711,10 +1717,8 @@ class SessionCore:
         times = s.receive_times
         if len(times) < 2:
             return 0.0
-        newest = times[-1]
-        while times and newest - times[0] > 1_000_000_000:
-            times.popleft()
-        span = (newest - times[0]) * 1e-9
+        _keep_last_second(times)
+        span = (times[-1] - times[0]) * 1e-9
         return (len(times) - 1) / span if span > 0 else 0.0
 
     def rejected_count(self, trainee: str | None, code: int) -> int:
