@@ -104,14 +104,17 @@ class SensorConfig:
     # settling (seen in our runs); 0.01 s still smooths the 1 kHz jitter. t4 is the paper's.
     t3: float = 0.01  # s: first-order output filter time constant
     t4: float = 0.15  # s: differential link on the end-effector feedback
-    # How a wrench outside the trainee's box is limited: "scale" shrinks the whole 6-D
-    # wrench until it fits (keeps its direction, so the payload still accelerates the way
-    # the trainee pushes); "clip" clips each component (the paper's literal box).
-    saturation: str = "scale"
+    # How a wrench outside the trainee's box is limited. "project": the wrench in the box
+    # nearest the sensor's in the payload's mobility metric G_p⁻¹ (each component held to its
+    # own limit, the others free to do what they can: stable and fair, see
+    # kernels.project_box_into). "clip" clips each component alone (the paper's literal box;
+    # not passive with a proxy off the centre of mass); "scale" shrinks the whole 6-D wrench
+    # (a twist then caps the trainee's force). The last two are kept to compare against.
+    saturation: str = "project"
 
     def __post_init__(self) -> None:
-        if self.saturation not in ("scale", "clip"):
-            raise ValueError(f"sensor.saturation must be 'scale' or 'clip', got {self.saturation!r}")
+        if self.saturation not in ("project", "clip", "scale"):
+            raise ValueError(f"sensor.saturation must be 'project', 'clip' or 'scale', got {self.saturation!r}")
         for name in ("dt1", "dt2", "t3"):
             _positive(getattr(self, name), f"sensor.{name}")
         if not (math.isfinite(self.t4) and self.t4 >= 0):

@@ -207,16 +207,142 @@ def _mtv6(A: np.ndarray, x: np.ndarray) -> np.ndarray:
 
 # ---- virtual force sensors ------------------------------------------------------------
 
+SATURATION_MODES = ("scale", "clip", "project")
+"""``sensor.saturation`` by its number in the compiled constants (the index in this tuple)."""
+
+
+@njit(cache=True, inline="always")
+def _solve_spd_into(A: np.ndarray, b: np.ndarray, free: np.ndarray, nf: int, L: np.ndarray, x: np.ndarray) -> None:
+    """x[free[:nf]] = A[free, free]⁻¹ b[free] by Cholesky (A SPD, so every principal block is);
+    L is an (6, 6) scratch."""
+    for i in range(nf):
+        for j in range(i + 1):
+            acc = A[free[i], free[j]]
+            for k in range(j):
+                acc -= L[i, k] * L[j, k]
+            if i == j:
+                L[i, i] = math.sqrt(acc)
+            else:
+                L[i, j] = acc / L[j, j]
+    for i in range(nf):  # forward: y = L⁻¹ b, kept in x's free slots
+        acc = b[free[i]]
+        for k in range(i):
+            acc -= L[i, k] * x[free[k]]
+        x[free[i]] = acc / L[i, i]
+    for i in range(nf - 1, -1, -1):  # backward: x = L⁻ᵀ y, in place
+        acc = x[free[i]]
+        for k in range(i + 1, nf):
+            acc -= L[k, i] * x[free[k]]
+        x[free[i]] = acc / L[i, i]
+
+
+@njit(cache=True, inline="always")
+def project_box_into(raw: np.ndarray, W: np.ndarray, limits: np.ndarray, out: np.ndarray, at_limit: np.ndarray,
+                     L: np.ndarray) -> None:
+    """The wrench F in the box |F_j| ≤ limits_j nearest ``raw`` in the metric W:
+    ``argmin (F − raw)ᵀ W (F − raw)``; ``at_limit[j]`` says whether component j ends on its bound.
+
+    Why this saturation (and not the per-component clip or a uniform scaling): the sensor's
+    raw wrench is a spring and damper of stiffness K = G_p/(2·dt1·dt2), F = K·e with e the
+    pose gap led by the differential link. With W = K⁻¹ (∝ G_p⁻¹, the payload's mobility at the
+    proxy) the projected wrench is F = K·Π(e), Π the K-orthogonal projection onto the convex set
+    {e : K e in the box}, which is the gradient of the convex potential ψ(e) = ½eᵀKe − ½‖e − Π(e)‖²_K.
+    A gradient of a convex potential is a monotone, conservative force: with the handles held
+    still, d/dt(kinetic energy + Σψ) ≤ 0 (the lead of the differential link only adds damping,
+    by monotonicity of ∇ψ), so saturation can neither pump energy into the payload nor trade one
+    trainee's limit for another's. A per-component clip of K·e is not a gradient when K couples
+    force and torque (a proxy off the centre of mass): it can circulate energy and run away. A
+    uniform scaling is a gradient only of nothing at all, and caps a twisting trainee's force
+    by its torque ratio. In words: of the wrenches the trainee can apply, the one that gives
+    the payload the acceleration nearest the sensor's, in the kinetic-energy norm.
+
+    Primal-dual active set (exact in a few passes for 6 unknowns); should it ever cycle, projected
+    Gauss–Seidel finishes from the last point (it converges for any SPD W).
+
+    >>> import numpy as np
+    >>> F, at = np.empty(6), np.empty(6, dtype=np.bool_)
+    >>> project_box_into(np.array([3.0, 0, 0, 0, 0, 0]), np.eye(6), np.ones(6), F, at, np.empty((6, 6)))
+    >>> F.tolist(), at.tolist()
+    ([1.0, 0.0, 0.0, 0.0, 0.0, 0.0], [True, False, False, False, False, False])
+    """
+    inside = True
+    for j in range(6):
+        if abs(raw[j]) > limits[j]:
+            inside = False
+    if inside:
+        for j in range(6):
+            out[j] = raw[j]
+            at_limit[j] = False
+        return
+    side = np.empty(6, dtype=np.int64)  # +1 at the upper bound, −1 at the lower, 0 free
+    free = np.empty(6, dtype=np.int64)
+    rhs = np.empty(6)
+    for j in range(6):
+        side[j] = 1 if raw[j] > limits[j] else (-1 if raw[j] < -limits[j] else 0)
+    converged = False
+    for _ in range(24):
+        nf = 0
+        for j in range(6):
+            if side[j] == 0:
+                free[nf] = j
+                nf += 1
+            else:
+                out[j] = side[j] * limits[j]
+        # free part: W_II F_I = W_I raw − W_IA F_A, i.e. the gradient W (F − raw) vanishes on I
+        for a in range(nf):
+            i = free[a]
+            acc = 0.0
+            for j in range(6):
+                acc += W[i, j] * raw[j]
+                if side[j] != 0:
+                    acc -= W[i, j] * out[j]
+            rhs[i] = acc
+        _solve_spd_into(W, rhs, free, nf, L, out)
+        changed = False
+        for j in range(6):
+            g = 0.0
+            for c in range(6):
+                g += W[j, c] * (out[c] - raw[c])
+            if side[j] == 0:
+                if out[j] > limits[j]:
+                    side[j], changed = 1, True
+                elif out[j] < -limits[j]:
+                    side[j], changed = -1, True
+            elif side[j] * g > 0.0:  # the bound pushes the wrong way: release it
+                side[j], changed = 0, True
+        if not changed:
+            converged = True
+            break
+    if not converged:
+        for j in range(6):
+            out[j] = min(max(out[j], -limits[j]), limits[j])
+        for _ in range(200):
+            for j in range(6):
+                g = 0.0
+                for c in range(6):
+                    g += W[j, c] * (out[c] - raw[c])
+                out[j] = min(max(out[j] - g / W[j, j], -limits[j]), limits[j])
+    for j in range(6):
+        at_limit[j] = abs(out[j]) >= limits[j]
+
 
 @njit(cache=True, inline="always")
 def sensor_wrenches_into(
-    ee_T: np.ndarray, V_E: np.ndarray, handle_T: np.ndarray, G_p: np.ndarray, limits: np.ndarray,
-    previous: np.ndarray, active: np.ndarray, dt1: float, dt2: float, t4: float, alpha: float, scale: bool,
+    ee_T: np.ndarray, V_E: np.ndarray, handle_T: np.ndarray, G_p: np.ndarray, W_p: np.ndarray, limits: np.ndarray,
+    previous: np.ndarray, active: np.ndarray, dt1: float, dt2: float, t4: float, alpha: float, mode: int,
     out: np.ndarray, over: np.ndarray, S4: np.ndarray, S6: np.ndarray,
 ) -> None:
-    """:func:`sensor_wrenches` into ``out``, ``over`` (M, 6), with scratch S4 (3, 4, 4) and S6 (5, 6)."""
+    """:func:`sensor_wrenches` into ``out``, ``over`` (M, 6), with scratch S4 (3, 4, 4) and S6 (12, 6)."""
     E, T_fb_inv, T_ph = S4[0], S4[1], S4[2]
     V_t, V_dot, GV, adGV, raw = S6[0], S6[1], S6[2], S6[3], S6[4]
+    L = S6[6:12]
+    holding = 0
+    for k in range(V_E.shape[0]):
+        if active[k]:
+            holding += 1
+    # The payload's gyroscopic wrench ad(V)ᵀ G V is one body's: each of the trainees holding it
+    # takes an equal share, so the payload meets it once however many hold it.
+    share = 1.0 / holding if holding > 0 else 0.0
     for k in range(V_E.shape[0]):
         if not active[k]:  # released: zero wrench, filter restarts from zero
             for i in range(6):
@@ -237,19 +363,22 @@ def sensor_wrenches_into(
         _mv6_into(G_p[k], V_E[k], GV)
         _adT_into(V_E[k], GV, adGV)
         _mv6_into(G_p[k], V_dot, raw)
-        factor = 1.0
         for i in range(6):
-            raw[i] = raw[i] - adGV[i]
-            a = abs(raw[i])
-            over[k, i] = a > limits[k, i]
-            if a > 0.0:
-                factor = min(factor, limits[k, i] / a)
+            raw[i] = raw[i] - share * adGV[i]
+        lim = S6[5]
+        if mode == 2:
+            project_box_into(raw, W_p[k], limits[k], lim, over[k], L)
+        else:
+            factor = 1.0
+            for i in range(6):
+                a = abs(raw[i])
+                over[k, i] = a > limits[k, i]
+                if a > 0.0:
+                    factor = min(factor, limits[k, i] / a)
+            for i in range(6):
+                lim[i] = raw[i] * factor if mode == 0 else min(max(raw[i], -limits[k, i]), limits[k, i])
         for i in range(6):
-            if scale:
-                lim = raw[i] * factor
-            else:
-                lim = min(max(raw[i], -limits[k, i]), limits[k, i])
-            out[k, i] = previous[k, i] + alpha * (lim - previous[k, i])
+            out[k, i] = previous[k, i] + alpha * (lim[i] - previous[k, i])
 
 
 @njit(cache=True)
@@ -258,6 +387,7 @@ def sensor_wrenches(
     V_E: np.ndarray,
     handle_T: np.ndarray,
     G_p: np.ndarray,
+    W_p: np.ndarray,
     limits: np.ndarray,
     previous: np.ndarray,
     active: np.ndarray,
@@ -265,14 +395,15 @@ def sensor_wrenches(
     dt2: float,
     t4: float,
     alpha: float,
-    scale: bool,
+    mode: int,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """:class:`cocarry.server.physics.VirtualForceSensors` raw → limit → filter, all trainees."""
+    """:class:`cocarry.server.physics.VirtualForceSensors` raw → limit → filter, all trainees.
+    ``W_p``: the metric of the projection onto the box (G_p⁻¹); ``mode``: :data:`SATURATION_MODES`."""
     m = V_E.shape[0]
     out = np.empty((m, 6))
     over = np.empty((m, 6), dtype=np.bool_)
-    sensor_wrenches_into(ee_T, V_E, handle_T, G_p, limits, previous, active, dt1, dt2, t4, alpha, scale,
-                         out, over, np.empty((3, 4, 4)), np.empty((5, 6)))  # fmt: skip
+    sensor_wrenches_into(ee_T, V_E, handle_T, G_p, W_p, limits, previous, active, dt1, dt2, t4, alpha, mode,
+                         out, over, np.empty((3, 4, 4)), np.empty((12, 6)))  # fmt: skip
     return out, over
 
 
@@ -533,8 +664,8 @@ def warm_up() -> None:
     trans_inv(eye)
     one6 = np.ones((1, 6))
     sensor_wrenches(
-        eye[None], np.zeros((1, 6)), eye[None], np.eye(6)[None], one6, np.zeros((1, 6)), np.ones(1, dtype=np.bool_),
-        0.02, 0.5, 0.15, 0.1, True,
+        eye[None], np.zeros((1, 6)), eye[None], np.eye(6)[None], np.eye(6)[None], one6, np.zeros((1, 6)),
+        np.ones(1, dtype=np.bool_), 0.02, 0.5, 0.15, 0.1, 2,
     )
     payload_rkmk4(eye, z6, z6, 1.0, 1.0, 1.0, 1.0, 1e-3)
     ik_references(eye[None], eye[None], np.zeros((1, 3, 6)), 0.05, 1e-3)
@@ -581,25 +712,25 @@ def integrate_joints(q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, dt: float, 
 @njit(cache=True, inline="always")
 def stage_outputs(
     q: np.ndarray, qd: np.ndarray, J: np.ndarray, T_bs: np.ndarray, handle_T: np.ndarray, G_p: np.ndarray,
-    limits: np.ndarray, previous: np.ndarray, active: np.ndarray, scalars: np.ndarray, wrench_to_lc: np.ndarray,
+    W_p: np.ndarray, limits: np.ndarray, previous: np.ndarray, active: np.ndarray, scalars: np.ndarray, wrench_to_lc: np.ndarray,
     kick: np.ndarray, T_blc: np.ndarray, V: np.ndarray, T_lcp: np.ndarray, payload: np.ndarray,
     ee: np.ndarray, V_E: np.ndarray, wrench: np.ndarray, over: np.ndarray, T_new: np.ndarray, V_new: np.ndarray,
     proxy: np.ndarray, S4: np.ndarray, S6: np.ndarray,
 ) -> None:
     """End effectors, sensor wrenches, the net wrench at the CoM, the payload step and the new proxies,
-    into ee, V_E, wrench, over, T_new, V_new, proxy (T_new, V_new alias not T_blc, V); scratch S4 (5, 4, 4), S6 (8, 6).
+    into ee, V_E, wrench, over, T_new, V_new, proxy (T_new, V_new alias not T_blc, V); scratch S4 (5, 4, 4), S6 (15, 6).
     ``scalars`` and ``payload`` as in :func:`unpack_constants` (fewer than 30 arguments: numba inlines
     no call that Python passes as a tuple)."""
-    dt1, dt2, t4, alpha, scale, dt = scalars[1], scalars[2], scalars[3], scalars[4], scalars[5] != 0.0, scalars[6]
+    dt1, dt2, t4, alpha, mode, dt = scalars[1], scalars[2], scalars[3], scalars[4], int(scalars[5]), scalars[6]
     end_effectors_into(q, qd, J, T_bs, ee, V_E, S4[3])
-    sensor_wrenches_into(ee, V_E, handle_T, G_p, limits, previous, active, dt1, dt2, t4, alpha, scale, wrench, over, S4[:3], S6[:5])
-    F, xi = S6[5], S6[6]
+    sensor_wrenches_into(ee, V_E, handle_T, G_p, W_p, limits, previous, active, dt1, dt2, t4, alpha, mode, wrench, over, S4[:3], S6[:12])
+    F, xi = S6[12], S6[13]
     for i in range(6):
         F[i] = kick[i]
     for k in range(wrench.shape[0]):
-        _mv6_into(wrench_to_lc[k], wrench[k], S6[7])
+        _mv6_into(wrench_to_lc[k], wrench[k], S6[14])
         for i in range(6):
-            F[i] += S6[7, i]
+            F[i] += S6[14, i]
     payload_rkmk4_into(T_blc, V, F, payload[0], payload[1], payload[2], payload[3], dt, T_new, V_new, S4[4], xi)
     for k in range(T_lcp.shape[0]):
         matmul4_into(T_new, T_lcp[k], proxy[k])
@@ -639,10 +770,11 @@ def exp3(w: np.ndarray) -> np.ndarray:
 
 @njit(cache=True, inline="always")
 def handle_commands(
-    tick: int, dt: float, proxy_T: np.ndarray, active: np.ndarray, anchor: np.ndarray, raw_T: np.ndarray,
+    tick: int, dt: float, proxy_T: np.ndarray, active: np.ndarray, grip: np.ndarray, raw_T: np.ndarray,
     velocity: np.ndarray, omega: np.ndarray, since_tick: np.ndarray, max_h: float, out: np.ndarray, S4: np.ndarray,
 ) -> None:
-    """Each trainee's handle command at ``tick`` into ``out``: ``anchor · raw`` with the raw pose
+    """Each trainee's handle command at ``tick`` into ``out``: ``raw · grip`` (the grasp, a fixed
+    offset in the hand's frame) with the raw pose
     extrapolated ``h = min(age, max_h)`` along its velocity (position ``p + v h``, orientation
     ``R exp([ω] h)``); an inactive trainee's handle is its own proxy (it holds nothing). S4: (2, 4, 4) scratch."""
     T, E = S4[0], S4[1]
@@ -662,9 +794,9 @@ def handle_commands(
                 T[i, 3] = raw_T[k, i, 3] + velocity[k, i] * h
                 for j in range(3):
                     T[i, j] = raw_T[k, i, 0] * E[0, j] + raw_T[k, i, 1] * E[1, j] + raw_T[k, i, 2] * E[2, j]
-            matmul4_into(anchor[k], T, out[k])  # (matmul4 reads no bottom row)
+            matmul4_into(T, grip[k], out[k])  # (matmul4 reads no bottom row)
         else:
-            matmul4_into(anchor[k], raw_T[k], out[k])
+            matmul4_into(raw_T[k], grip[k], out[k])
 
 
 # numba's reshape costs ~20 ns and every view a reference count: the constants, the state and the
@@ -677,8 +809,8 @@ def unpack_constants(cf: np.ndarray, n: int, nj: int):  # noqa: ANN201
     ``SessionModel._pack_fused_constants`` writes them: ``rows`` (19, nj) = mass (2), armature (2),
     motor (2 × 6), gains (3); ``vec3`` (4, nj, 3) = placement (2), com (2); ``inertia`` (2, nj, 3, 3);
     ``ends`` (4, 3) = ee_offset (2), gravity (2); ``T4`` (3, n, 4, 4) = T_sb, T_bs, T_lcp; ``T6``
-    (2, n, 6, 6) = G_p, wrench_to_lc; limits (n, 6); payload (4,) = (mass, Ix, Iy, Iz); scalars (7,) =
-    (min_cos, dt1, dt2, t4, alpha, scale, dt). Pairs are [0] estimated, [1] true; motor rows damping,
+    (3, n, 6, 6) = G_p, wrench_to_lc, G_p⁻¹; limits (n, 6); payload (4,) = (mass, Ix, Iy, Iz); scalars (7,) =
+    (min_cos, dt1, dt2, t4, alpha, saturation mode, dt). Pairs are [0] estimated, [1] true; motor rows damping,
     La, Ra, i·Cm, Ce·i, current decay; gains kp, kd, ka."""
     rows = cf[: 19 * nj].reshape((19, nj))
     o = 19 * nj
@@ -690,8 +822,8 @@ def unpack_constants(cf: np.ndarray, n: int, nj: int):  # noqa: ANN201
     o += 12
     T4 = cf[o : o + 48 * n].reshape((3, n, 4, 4))
     o += 48 * n
-    T6 = cf[o : o + 72 * n].reshape((2, n, 6, 6))
-    o += 72 * n
+    T6 = cf[o : o + 108 * n].reshape((3, n, 6, 6))
+    o += 108 * n
     limits = cf[o : o + 6 * n].reshape((n, 6))
     o += 6 * n
     return rows, vec3, inertia, ends, T4, T6, limits, cf[o : o + 4], cf[o + 4 : o + 11]
@@ -822,7 +954,7 @@ def session_ticks_batch(ks, tick0s, packed, cf, ints, s_in, s_outs, trace_wrench
     kind, axis = ints[0], ints[1]
     nj = kind.shape[0]
     rows, vec3, inertia, ends, T4, T6, limits, payload, scalars = unpack_constants(cf, n, nj)
-    T_sb, T_bs, T_lcp, G_p, wrench_to_lc = T4[0], T4[1], T4[2], T6[0], T6[1]
+    T_sb, T_bs, T_lcp, G_p, wrench_to_lc, W_p = T4[0], T4[1], T4[2], T6[0], T6[1], T6[2]
     min_cos, dt = scalars[0], scalars[6]
     est_d, est_La, est_Ra, est_kt, est_emf = rows[4], rows[5], rows[6], rows[7], rows[8]
     tr_d, tr_Ra, tr_kt, tr_emf, decay = rows[10], rows[12], rows[13], rows[14], rows[15]
@@ -834,7 +966,7 @@ def session_ticks_batch(ks, tick0s, packed, cf, ints, s_in, s_outs, trace_wrench
     # One scratch buffer: two flat states (this tick's start and its end, swapped after each tick),
     # then J, dJ/dt at both, M and its factor, the joint vectors, the references, V_E, 4×4 and 6-vector scratch.
     size, m6, mJ = s_in.shape[0], 6 * n, 6 * n * nj
-    buf = np.zeros(2 * size + 4 * mJ + 2 * nj * nj + 4 * nj + 6 * m6 + 80 + 48 + 6)
+    buf = np.zeros(2 * size + 4 * mJ + 2 * nj * nj + 4 * nj + 6 * m6 + 80 + 90 + 6)
     for i in range(size):
         buf[i] = s_in[i]
     s_c, s_n = buf[:size], buf[size : 2 * size]
@@ -852,8 +984,8 @@ def session_ticks_batch(ks, tick0s, packed, cf, ints, s_in, s_outs, trace_wrench
     o += 6 * m6
     V_E = refs[5]
     S4 = buf[o : o + 80].reshape((5, 4, 4))
-    S6 = buf[o + 80 : o + 128].reshape((8, 6))
-    kick_off = buf[o + 128 : o + 134]  # zeros: the kick once it has ended
+    S6 = buf[o + 80 : o + 170].reshape((15, 6))
+    kick_off = buf[o + 170 : o + 176]  # zeros: the kick once it has ended
     T_c, V_c, W_c, P_c, Q_c, hist, ik = unpack_state(s_c, n)
     T_n, V_n, W_n, P_n, Q_n, new_hist, ik_n = unpack_state(s_n, n)
     for k in range(n):
@@ -918,7 +1050,7 @@ def session_ticks_batch(ks, tick0s, packed, cf, ints, s_in, s_outs, trace_wrench
             F_kick = kick if tick < kick_until else kick_off
             over = trace_saturated[t]
             stage_outputs(
-                q_n, qd_n, J_new, T_bs, handle, G_p, limits, w_c, active, scalars, wrench_to_lc, F_kick, T_c, V_c, T_lcp,
+                q_n, qd_n, J_new, T_bs, handle, G_p, W_p, limits, w_c, active, scalars, wrench_to_lc, F_kick, T_c, V_c, T_lcp,
                 payload, P_n[1], V_E, W_n[0], over, T_n, V_n, P_n[0], S4, S6,
             )  # fmt: skip
             for k in range(n):

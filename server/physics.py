@@ -235,8 +235,9 @@ class VirtualForceSensors:
         self.dt1, self.dt2, self.t4 = s.dt1, s.dt2, s.t4
         self.alpha = 1.0 - np.exp(-cfg.dt / s.t3)  # exact discretisation of the first-order filter
         self.G_p = G_p  # (M, 6, 6) payload inertia at each proxy
+        self.W_p = np.linalg.inv(G_p) if len(G_p) else G_p  # the metric of the saturation: the mobility G_p⁻¹
         self.limits = limits  # (M, 6)
-        self.scale = s.saturation == "scale"
+        self.mode = kernels.SATURATION_MODES.index(s.saturation)
 
     def wrenches(
         self, ee_T: np.ndarray, V_E: np.ndarray, handle_T: np.ndarray, previous: np.ndarray, active: np.ndarray
@@ -249,8 +250,8 @@ class VirtualForceSensors:
         ``V̇ = (V_t − V_E) / (2 dt2)``, ``F = G_p V̇ − ad(V_E)ᵀ G_p V_E``, then limit and filter.
         """
         return kernels.sensor_wrenches(
-            ee_T, V_E, handle_T, self.G_p, self.limits, previous, active,
-            self.dt1, self.dt2, self.t4, self.alpha, self.scale,
+            ee_T, V_E, handle_T, self.G_p, self.W_p, self.limits, previous, active,
+            self.dt1, self.dt2, self.t4, self.alpha, self.mode,
         )
 
 
@@ -455,8 +456,8 @@ class SessionModel:
         pairs = {f: [getattr(c, f) for c in chains] for f in ("mass", "armature", "placement", "com", "inertia", "ee_offset", "gravity")}
         parts = [*pairs["mass"], *pairs["armature"], motor, np.array([g.kp, g.kd, g.ka]), *pairs["placement"], *pairs["com"],
                  *pairs["inertia"], *pairs["ee_offset"], *pairs["gravity"], self.T_sb, self.T_bs, self.T_lcp, s.G_p,
-                 self.wrench_to_lc, s.limits, np.array([self.payload.mass, *self.payload.principal_inertia]),
-                 np.array([self.kin.min_cos, s.dt1, s.dt2, s.t4, s.alpha, float(s.scale), self.dt])]  # fmt: skip
+                 self.wrench_to_lc, s.W_p, s.limits, np.array([self.payload.mass, *self.payload.principal_inertia]),
+                 np.array([self.kin.min_cos, s.dt1, s.dt2, s.t4, s.alpha, float(s.mode), self.dt])]  # fmt: skip
         cf = np.concatenate([np.asarray(p, dtype=float).ravel() for p in parts])
         import threading  # (only here: the lock of the Jacobian cache)
 

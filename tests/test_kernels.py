@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import pinocchio as pin
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -47,11 +48,22 @@ def test_transform_helpers():
     np.testing.assert_allclose(K.trans_inv(A), S.TransInv(A), atol=1e-14)
 
 
+def _box_projection_reference(raw, W, limits):
+    """argmin (F − raw)ᵀ W (F − raw) over the box, by scipy's bounded least squares (W = CᵀC)."""
+    from scipy.optimize import lsq_linear
+
+    C = np.linalg.cholesky(W).T
+    return lsq_linear(C, C @ raw, bounds=(-limits, limits), method="bvls", tol=1e-14).x
+
+
 def test_sensor_kernel_matches_the_reference_formula():
+    """Raw wrench (eq. 17–19, the gyroscopic term shared by the trainees holding on), then each
+    saturation mode against its own reference, then the t3 filter."""
     rng = np.random.default_rng(5)
     m = 3
     G = S.SpatialInertia(500.0, np.diag([130.0, 208.0, 260.0]))
     G_p = np.array([S.InertiaAtFrame(G, S.MatrixExp6(rng.normal(size=6) * 0.5)) for _ in range(m)])
+    W_p = np.linalg.inv(G_p)
     ee = np.array([S.MatrixExp6(rng.normal(size=6) * 0.3) for _ in range(m)])
     handle = np.array([T @ S.MatrixExp6(rng.normal(size=6) * 0.01) for T in ee])
     V_E = rng.normal(size=(m, 6)) * 0.1
@@ -59,19 +71,61 @@ def test_sensor_kernel_matches_the_reference_formula():
     previous = rng.normal(size=(m, 6))
     active = np.array([True, True, False])
     dt1, dt2, t4, alpha = 0.02, 0.5, 0.15, 0.1
-    out, over = K.sensor_wrenches(ee, V_E, handle, G_p, limits, previous, active, dt1, dt2, t4, alpha, True)
+    outputs = {mode: K.sensor_wrenches(ee, V_E, handle, G_p, W_p, limits, previous, active, dt1, dt2, t4, alpha, i)
+               for i, mode in enumerate(K.SATURATION_MODES)}
     for k in range(m):
         if not active[k]:
-            assert not out[k].any() and not over[k].any()
+            for out, over in outputs.values():
+                assert not out[k].any() and not over[k].any()
             continue
         T_fb = ee[k] @ S.MatrixExp6(t4 * V_E[k])
         V_t = S.MatrixLog6(S.TransInv(T_fb) @ handle[k]) / dt1
-        raw = G_p[k] @ ((V_t - V_E[k]) / (2 * dt2)) - S.ad(V_E[k]).T @ (G_p[k] @ V_E[k])
+        raw = G_p[k] @ ((V_t - V_E[k]) / (2 * dt2)) - 0.5 * S.ad(V_E[k]).T @ (G_p[k] @ V_E[k])  # two hold on
+        assert np.any(np.abs(raw) > limits[k])  # the case is one that saturates
         factor = min(1.0, float(np.min(limits[k] / np.abs(raw))))
-        np.testing.assert_allclose(out[k], previous[k] + alpha * (raw * factor - previous[k]), rtol=1e-10, atol=1e-9)
-        np.testing.assert_array_equal(over[k], np.abs(raw) > limits[k])
-    clipped, _ = K.sensor_wrenches(ee, V_E, handle, G_p, limits, previous, active, dt1, dt2, t4, alpha, False)
-    assert np.all(np.abs(clipped[:2] - previous[:2] * (1 - alpha)) <= alpha * limits[:2] + 1e-9)
+        expected = {
+            "scale": raw * factor,
+            "clip": np.clip(raw, -limits[k], limits[k]),
+            "project": _box_projection_reference(raw, W_p[k], limits[k]),
+        }
+        for mode, (out, over) in outputs.items():
+            np.testing.assert_allclose(out[k], previous[k] + alpha * (expected[mode] - previous[k]), rtol=1e-8, atol=1e-6)
+        # the projection's flags name exactly the components that end on their limit
+        at_limit = np.isclose(np.abs(expected["project"]), limits[k], rtol=1e-9)
+        np.testing.assert_array_equal(outputs["project"][1][k], at_limit)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_the_projection_onto_the_box_is_monotone_and_clipping_is_not(seed):
+    """Why the default saturation is stable: the projection P in the mobility metric W = G_p⁻¹
+    satisfies (P(r₁) − P(r₂))ᵀ W (r₁ − r₂) ≥ ‖P(r₁) − P(r₂)‖²_W (firm non-expansiveness), so
+    F = P(K e) is a monotone, conservative force in the pose gap e = W r (up to the constant
+    2·dt1·dt2) and cannot pump energy. The per-component clip fails this for a proxy off the CoM."""
+    rng = np.random.default_rng(seed)
+    mass = float(rng.uniform(50, 5000))
+    a, b, c = rng.uniform(0.5, 2.5, 3)
+    G = S.SpatialInertia(mass, np.diag([mass * (b * b + c * c), mass * (a * a + c * c), mass * (a * a + b * b)]) / 12)
+    lever = rng.normal(size=3)
+    lever *= rng.uniform(0.5, 1.5) / np.linalg.norm(lever)
+    T_lcp = S.RpToTrans(S.RotZYX(*rng.uniform(-np.pi, np.pi, 3)), lever)
+    W = np.linalg.inv(S.InertiaAtFrame(G, T_lcp))
+    limits = np.array([400.0] * 3 + [60.0] * 3) * rng.uniform(0.3, 1.0)
+    F, at, L = np.empty(6), np.empty(6, dtype=np.bool_), np.empty((6, 6))
+
+    def project(r):
+        K.project_box_into(r, W, limits, F, at, L)
+        return F.copy()
+
+    worst_clip = np.inf
+    for _ in range(300):
+        r1, r2 = rng.normal(size=(2, 6)) * limits * rng.uniform(0.1, 20.0)
+        p1, p2 = project(r1), project(r2)
+        assert np.all(np.abs(p1) <= limits * (1 + 1e-12))
+        d = p1 - p2
+        assert d @ W @ (r1 - r2) >= d @ W @ d - 1e-9 * (1 + abs(d @ W @ d))
+        c1, c2 = np.clip(r1, -limits, limits), np.clip(r2, -limits, limits)
+        worst_clip = min(worst_clip, (c1 - c2) @ W @ (r1 - r2))
+    assert worst_clip < 0.0  # clipping a coupled stiffness is not monotone: it can generate energy
 
 
 def test_ik_and_fk_kernels_match_the_kinematics():

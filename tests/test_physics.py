@@ -219,13 +219,19 @@ def antagonism():
     return cfg, sc.simulate(cfg, sc.payload_goal(sc.ANTAGONISM_GOAL), 30.0, stride=10)
 
 
-def test_antagonism_settles_between_nearer_the_stronger(antagonism):
+def test_antagonism_settles_nearer_the_stronger_where_its_box_can_hold_the_weaker(antagonism):
+    """The paper's Fig. 12 (goal 0.4 on all six, proxies ±1 m on x): the payload settles, nearer
+    trainee 1 on x, z, θy, θx. On y and θz it cannot: a y-force of trainee 2 at +1 m is a moment
+    of 2 m × f about trainee 1's grip, which trainee 1's ±60 N m box holds only for |f| ≤ 45 N, so
+    at any rest trainee 2's grip keeps its y (|y + θz·1 m| small) — the lever, not the limits,
+    decides that pair (tests/test_physics_6d.py checks the rule on random sets)."""
     cfg, tr = antagonism
     late = tr.window(27.0)
     pose = np.concatenate([tr.payload_position[late], tr.payload_zyx[late]], axis=1).mean(axis=0)
     goal = sc.ANTAGONISM_GOAL
-    assert np.all(pose > 0) and np.all(pose < goal + 1e-9), pose  # between trainee 2 (0) and trainee 1 (goal)
-    assert np.all(np.abs(goal - pose) < np.abs(pose)), pose  # nearer trainee 1
+    free = [0, 2, 4, 5]  # x, z, θy, θx
+    assert np.all(np.abs(goal[free] - pose[free]) < np.abs(pose[free])), pose  # nearer trainee 1
+    assert abs(pose[1] + pose[3] * 1.0) < 0.02, pose  # trainee 2's grip holds its y
     assert np.linalg.norm(tr.payload_V[late], axis=1).max() < 1e-3  # settled
 
 
