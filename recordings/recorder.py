@@ -161,7 +161,9 @@ def simulation_source_digest() -> str:
 def build_fingerprint() -> dict[str, str]:
     """Versions of the packages that determine the simulation, a digest of the
     simulation's own source, plus platform."""
-    out: dict[str, str] = {"simulation_source_sha256": simulation_source_digest()}
+    from cocarry.server.physics import PHYSICS_VERSION
+
+    out: dict[str, str] = {"simulation_source_sha256": simulation_source_digest(), "physics_version": str(PHYSICS_VERSION)}
     for name in FINGERPRINT_PACKAGES:
         try:
             out[name] = importlib_metadata.version(name)

@@ -978,6 +978,10 @@ def replay(
         result.notes.append(str(exc))
         result.issues = [str(i) for i in recording.issues]
         return result
+    refusal = physics_version_refusal(recording)
+    if refusal:
+        result.notes.append(refusal)
+        return result
     start_tick = _start_tick(recording)
     first_part = _first_part(recording)
     late = start_tick != 0 or first_part > 1  # begun mid-session, or the earlier parts are missing
@@ -1079,6 +1083,22 @@ def _run_parallel(
             answer = failed
         results.append(answer)
     return results
+
+
+def physics_version_refusal(recording: Recording) -> str | None:
+    """Why this build cannot replay ``recording`` exactly, if its physics version is not this one's
+    (recordings made before versions were recorded are version 1)."""
+    from cocarry.server.physics import PHYSICS_VERSION
+
+    try:
+        then = recording.build.get("physics_version", "1")
+    except ValueError:
+        return None
+    if then == str(PHYSICS_VERSION):
+        return None
+    return (f"recorded with physics version {then}; this build runs physics version {PHYSICS_VERSION}, whose "
+            "outputs differ for the same inputs, so it cannot be replayed exactly. Replay it with the cocarry "
+            "release that recorded it (its cocarry.build metadata names the packages); grading it needs no replay.")
 
 
 def _compare_builds(recording: Recording, notes: list[str]) -> None:

@@ -184,7 +184,10 @@ class RobotConfig:
     )
     estimate_mass: float = 1.10  # link masses and inertias
     estimate_damping: float = 0.9
-    singular_min_cos: float = 0.05  # IK refuses targets with |cos θ2| below this
+    singular_min_cos: float = 0.05  # |cos θ2| below this counts as near the wrist singularity
+    # The fastest a wrist joint's reference may turn (rad/s): at θ2 = ±π/2 the IK's θ1 would race
+    # (kernels.ik_references_into); a hand turns a payload at ~1 rad/s, a flick at ~10.
+    max_wrist_rate: float = 20.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "carriage_masses", _vec(self.carriage_masses, 3, "robot.carriage_masses"))
@@ -211,6 +214,8 @@ class RobotConfig:
         _positive(self.estimate_damping, "robot.estimate_damping")
         if not 0 < self.singular_min_cos < 1:
             raise ValueError("robot.singular_min_cos must be in (0, 1)")
+        if not (math.isfinite(self.max_wrist_rate) and 1.0 <= self.max_wrist_rate <= 1000.0):
+            raise ValueError(f"robot.max_wrist_rate must be in [1, 1000] rad/s, got {self.max_wrist_rate!r}")
 
     def exact(self) -> "RobotConfig":
         """The same robot with estimated = true parameters (paper eq. 15: exact following)."""

@@ -494,45 +494,68 @@ def payload_rkmk4(
 
 
 @njit(cache=True, inline="always")
+def _nearest_turn(angle: float, reference: float) -> float:
+    """``angle`` + 2πk nearest ``reference`` (joint angles unwrap onto the last reference)."""
+    return angle + 2.0 * math.pi * np.round((reference - angle) / (2.0 * math.pi))
+
+
+@njit(cache=True, inline="always")
 def ik_references_into(
-    T_sb: np.ndarray, proxy_T: np.ndarray, hist: np.ndarray, min_cos: float, dt: float,
+    T_sb: np.ndarray, proxy_T: np.ndarray, hist: np.ndarray, min_cos: float, max_step: float, dt: float,
     q_ref: np.ndarray, qd: np.ndarray, qdd: np.ndarray, qddd: np.ndarray, singular: np.ndarray, T: np.ndarray,
 ) -> None:
-    """:func:`ik_references` into its five outputs, with a 4×4 scratch T."""
+    """:func:`ik_references` into its five outputs, with a 4×4 scratch T.
+
+    The wrist R = Rz(θ1) Ry(θ2) Rx(θ3) has two solutions, (θ1, θ2, θ3) and (θ1 + π, π − θ2, θ3 + π),
+    which meet at θ2 = ±π/2 where only θ1 ∓ θ3 is defined. θ1 is taken from the solution nearest
+    the last reference (no flip of the branch), moved at most ``max_step`` per tick (so near the
+    singularity it cannot race), and θ2, θ3 are then solved exactly for that θ1 from
+    Rz(θ1)ᵀ R = Ry(θ2) Rx(θ3): the end effector keeps the target's orientation but for the one
+    component a 3-R wrist cannot give there, cos θ2 · sin(θ1,target − θ1), which is small exactly
+    where θ1 is held back. ``singular`` flags |cos θ2| < ``min_cos`` (counted, not refused).
+    The reference derivatives are backward differences, bounded by the rate limit."""
     for k in range(proxy_T.shape[0]):
         matmul4_into(T_sb[k], proxy_T[k], T)
         cos_y = math.hypot(T[0, 0], T[1, 0])
         singular[k] = cos_y < min_cos
-        if singular[k]:
-            for i in range(6):
-                q_ref[k, i] = hist[k, 0, i]
-        else:
-            z = math.atan2(T[1, 0], T[0, 0])
-            y = math.atan2(-T[2, 0], cos_y)
-            x = math.atan2(T[2, 1], T[2, 2])
-            z += 2.0 * math.pi * np.round((hist[k, 0, 3] - z) / (2.0 * math.pi))
-            x += 2.0 * math.pi * np.round((hist[k, 0, 5] - x) / (2.0 * math.pi))
-            q_ref[k, 0], q_ref[k, 1], q_ref[k, 2] = T[0, 3], T[1, 3], T[2, 3]
-            q_ref[k, 3], q_ref[k, 4], q_ref[k, 5] = z, y, x
+        z0 = hist[k, 0, 3]
+        z_a = _nearest_turn(math.atan2(T[1, 0], T[0, 0]), z0)  # branch with cos θ2 ≥ 0
+        z_b = _nearest_turn(math.atan2(-T[1, 0], -T[0, 0]), z0)  # branch with cos θ2 ≤ 0
+        z = z_a if abs(z_a - z0) <= abs(z_b - z0) else z_b
+        z = z0 + min(max(z - z0, -max_step), max_step)
+        cz, sz = math.cos(z), math.sin(z)
+        # R' = Rz(z)ᵀ R = Ry(y) Rx(x): R'00 = cos y, R'20 = −sin y, R'11 = cos x, R'12 = −sin x
+        r00 = cz * T[0, 0] + sz * T[1, 0]
+        r11 = -sz * T[0, 1] + cz * T[1, 1]
+        r12 = -sz * T[0, 2] + cz * T[1, 2]
+        y = _nearest_turn(math.atan2(-T[2, 0], r00), hist[k, 0, 4])
+        x = _nearest_turn(math.atan2(-r12, r11), hist[k, 0, 5])
+        q_ref[k, 0], q_ref[k, 1], q_ref[k, 2] = T[0, 3], T[1, 3], T[2, 3]
+        q_ref[k, 3], q_ref[k, 4], q_ref[k, 5] = z, y, x
         for i in range(6):
             q, h0, h1, h2 = q_ref[k, i], hist[k, 0, i], hist[k, 1, i], hist[k, 2, i]
             qd[k, i] = (q - h0) / dt
             qdd[k, i] = (q - 2.0 * h0 + h1) / (dt * dt)
             qddd[k, i] = (q - 3.0 * h0 + 3.0 * h1 - h2) / (dt * dt * dt)
+        for i in range(3, 6):  # a wrist joint's rate is bounded by max_step: so are its changes
+            rate = max_step / dt
+            qd[k, i] = min(max(qd[k, i], -rate), rate)
+            qdd[k, i] = min(max(qdd[k, i], -rate / dt), rate / dt)
+            qddd[k, i] = min(max(qddd[k, i], -rate / (dt * dt)), rate / (dt * dt))
 
 
 @njit(cache=True)
 def ik_references(
-    T_sb: np.ndarray, proxy_T: np.ndarray, hist: np.ndarray, min_cos: float, dt: float
+    T_sb: np.ndarray, proxy_T: np.ndarray, hist: np.ndarray, min_cos: float, max_step: float, dt: float
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Spherical-wrist IK of each proxy target and the backward-difference reference derivatives.
 
-    Returns (q_ref, q̇_ref, q̈_ref, q⃛_ref, singular); a singular row holds its last reference.
+    Returns (q_ref, q̇_ref, q̈_ref, q⃛_ref, singular); see :func:`ik_references_into` for the singularity.
     """
     m = proxy_T.shape[0]
     q_ref, qd, qdd, qddd = np.empty((m, 6)), np.empty((m, 6)), np.empty((m, 6)), np.empty((m, 6))
     singular = np.empty(m, dtype=np.bool_)
-    ik_references_into(T_sb, proxy_T, hist, min_cos, dt, q_ref, qd, qdd, qddd, singular, np.empty((4, 4)))
+    ik_references_into(T_sb, proxy_T, hist, min_cos, max_step, dt, q_ref, qd, qdd, qddd, singular, np.empty((4, 4)))
     return q_ref, qd, qdd, qddd, singular
 
 
@@ -668,7 +691,7 @@ def warm_up() -> None:
         np.ones(1, dtype=np.bool_), 0.02, 0.5, 0.15, 0.1, 2,
     )
     payload_rkmk4(eye, z6, z6, 1.0, 1.0, 1.0, 1.0, 1e-3)
-    ik_references(eye[None], eye[None], np.zeros((1, 3, 6)), 0.05, 1e-3)
+    ik_references(eye[None], eye[None], np.zeros((1, 3, 6)), 0.05, 0.02, 1e-3)
     m6 = np.zeros((1, 6, 6))
     inverse_system(*(np.zeros((1, 6)),), m6, m6, m6, m6, m6, *(np.zeros((1, 6)),) * 9, *(np.ones(6),) * 8)
     plant_torques(np.zeros((1, 6)), np.zeros((1, 6)), np.zeros((1, 6)), m6, np.zeros((1, 6)), *(np.ones(6),) * 5)
@@ -681,12 +704,12 @@ def warm_up() -> None:
 @njit(cache=True, inline="always")
 def stage_references(
     T_sb: np.ndarray, proxy_T: np.ndarray, hist: np.ndarray, wrench: np.ndarray, wrench_prev: np.ndarray,
-    min_cos: float, dt: float, refs: np.ndarray, new_hist: np.ndarray, singular: np.ndarray, T: np.ndarray,
+    min_cos: float, max_step: float, dt: float, refs: np.ndarray, new_hist: np.ndarray, singular: np.ndarray, T: np.ndarray,
 ) -> int:
     """IK references and their derivatives into ``refs`` (≥ 5, M, 6: q, q̇, q̈, q⃛; then Ḟ_tip as refs[4]),
     the new reference history (newest first) into ``new_hist``; returns how many targets were singular.
     T: a 4×4 scratch."""
-    ik_references_into(T_sb, proxy_T, hist, min_cos, dt, refs[0], refs[1], refs[2], refs[3], singular, T)
+    ik_references_into(T_sb, proxy_T, hist, min_cos, max_step, dt, refs[0], refs[1], refs[2], refs[3], singular, T)
     count = 0
     for k in range(proxy_T.shape[0]):
         for i in range(6):
@@ -810,7 +833,7 @@ def unpack_constants(cf: np.ndarray, n: int, nj: int):  # noqa: ANN201
     motor (2 × 6), gains (3); ``vec3`` (4, nj, 3) = placement (2), com (2); ``inertia`` (2, nj, 3, 3);
     ``ends`` (4, 3) = ee_offset (2), gravity (2); ``T4`` (3, n, 4, 4) = T_sb, T_bs, T_lcp; ``T6``
     (3, n, 6, 6) = G_p, wrench_to_lc, G_p⁻¹; limits (n, 6); payload (4,) = (mass, Ix, Iy, Iz); scalars (7,) =
-    (min_cos, dt1, dt2, t4, alpha, saturation mode, dt). Pairs are [0] estimated, [1] true; motor rows damping,
+    (min_cos, dt1, dt2, t4, alpha, saturation mode, dt, wrist step limit). Pairs are [0] estimated, [1] true; motor rows damping,
     La, Ra, i·Cm, Ce·i, current decay; gains kp, kd, ka."""
     rows = cf[: 19 * nj].reshape((19, nj))
     o = 19 * nj
@@ -826,7 +849,7 @@ def unpack_constants(cf: np.ndarray, n: int, nj: int):  # noqa: ANN201
     o += 108 * n
     limits = cf[o : o + 6 * n].reshape((n, 6))
     o += 6 * n
-    return rows, vec3, inertia, ends, T4, T6, limits, cf[o : o + 4], cf[o + 4 : o + 11]
+    return rows, vec3, inertia, ends, T4, T6, limits, cf[o : o + 4], cf[o + 4 : o + 12]
 
 
 STATE_FIELDS = (
@@ -955,7 +978,7 @@ def session_ticks_batch(ks, tick0s, packed, cf, ints, s_in, s_outs, trace_wrench
     nj = kind.shape[0]
     rows, vec3, inertia, ends, T4, T6, limits, payload, scalars = unpack_constants(cf, n, nj)
     T_sb, T_bs, T_lcp, G_p, wrench_to_lc, W_p = T4[0], T4[1], T4[2], T6[0], T6[1], T6[2]
-    min_cos, dt = scalars[0], scalars[6]
+    min_cos, dt, max_step = scalars[0], scalars[6], scalars[7]
     est_d, est_La, est_Ra, est_kt, est_emf = rows[4], rows[5], rows[6], rows[7], rows[8]
     tr_d, tr_Ra, tr_kt, tr_emf, decay = rows[10], rows[12], rows[13], rows[14], rows[15]
     kp, kd, ka = rows[16], rows[17], rows[18]
@@ -1014,7 +1037,7 @@ def session_ticks_batch(ks, tick0s, packed, cf, ints, s_in, s_outs, trace_wrench
             handle = P_n[2]
             handle_commands(tick, dt, prox, active, anchor, raw_T, velocity, omega, since_tick, max_h, handle, S4)
             # 1. references from the proxies
-            stage_references(T_sb, prox, hist, w_c, w_prev, min_cos, dt, refs, new_hist, singular, S4[0])
+            stage_references(T_sb, prox, hist, w_c, w_prev, min_cos, max_step, dt, refs, new_hist, singular, S4[0])
             for k in range(n):
                 ik_n[k] = ik[k] + 1 if singular[k] else ik[k]
                 # 2. inverse system with the estimated chain (paper eq. 3), then the true motors

@@ -27,6 +27,11 @@ import numpy as np
 from numba import njit
 
 from cocarry.server import kernels
+
+PHYSICS_VERSION = 2
+"""Bumped whenever the same inputs give other outputs. 2: wrenches limited by the projection onto
+the box, the gyroscopic term shared, the grasp fixed in the hand's frame, the wrist IK without branch
+flips. A recording of another version cannot be replayed exactly (recordings/replay.py says so)."""
 from cocarry.server.chain import ChainArrays
 from cocarry.server.config import SessionConfig
 from cocarry.server.robot import Kinematics, RobotDynamics, controller_gains, inverse_system_voltages, plant_steps
@@ -380,7 +385,7 @@ class SessionModel:
             hist = state.q_ref_hist[vr]
             if self.kin.spherical:
                 q_ref, qd_ref, qdd_ref, qddd_ref, singular = kernels.ik_references(
-                    self.T_sb[vr], proxy_T[vr], hist, self.kin.min_cos, dt
+                    self.T_sb[vr], proxy_T[vr], hist, self.kin.min_cos, self.cfg.robot.max_wrist_rate * dt, dt
                 )
             else:
                 q_ref, singular = self.kin.inverse_many(self.T_sb[vr] @ proxy_T[vr], hist[:, 0])
@@ -457,7 +462,8 @@ class SessionModel:
         parts = [*pairs["mass"], *pairs["armature"], motor, np.array([g.kp, g.kd, g.ka]), *pairs["placement"], *pairs["com"],
                  *pairs["inertia"], *pairs["ee_offset"], *pairs["gravity"], self.T_sb, self.T_bs, self.T_lcp, s.G_p,
                  self.wrench_to_lc, s.W_p, s.limits, np.array([self.payload.mass, *self.payload.principal_inertia]),
-                 np.array([self.kin.min_cos, s.dt1, s.dt2, s.t4, s.alpha, float(s.mode), self.dt])]  # fmt: skip
+                 np.array([self.kin.min_cos, s.dt1, s.dt2, s.t4, s.alpha, float(s.mode), self.dt,
+                           self.cfg.robot.max_wrist_rate * self.dt])]  # fmt: skip
         cf = np.concatenate([np.asarray(p, dtype=float).ravel() for p in parts])
         import threading  # (only here: the lock of the Jacobian cache)
 

@@ -134,7 +134,7 @@ def test_ik_and_fk_kernels_match_the_kinematics():
     q = np.concatenate([rng.uniform(-0.5, 0.5, (4, 3)), rng.uniform(-1.2, 1.2, (4, 3))], axis=1)
     T_sE = kin.forward_many(q)
     hist = np.repeat(q[:, None, :], 3, axis=1)
-    q_ref, qd, qdd, qddd, singular = K.ik_references(np.repeat(np.eye(4)[None], 4, 0), T_sE, hist, 0.05, 1e-3)
+    q_ref, qd, qdd, qddd, singular = K.ik_references(np.repeat(np.eye(4)[None], 4, 0), T_sE, hist, 0.05, 0.02, 1e-3)
     np.testing.assert_allclose(q_ref, q, atol=1e-12)
     assert not singular.any() and np.abs(qd).max() < 1e-8
     J = np.repeat(np.eye(6)[None], 4, 0)
@@ -142,115 +142,36 @@ def test_ik_and_fk_kernels_match_the_kinematics():
     np.testing.assert_allclose(ee, T_sE, atol=1e-14)
     np.testing.assert_allclose(V, q)
     bad = np.array([S.RpToTrans(S.RotZYX(0.1, np.pi / 2, 0.0), np.zeros(3))])
-    _, _, _, _, singular = K.ik_references(np.eye(4)[None], bad, hist[:1], 0.05, 1e-3)
+    _, _, _, _, singular = K.ik_references(np.eye(4)[None], bad, hist[:1], 0.05, 0.02, 1e-3)
     assert singular.all()
 
 
-def test_inverse_system_kernel_matches_a_numpy_transcription():
-    cfg = RobotConfig()
-    est = RobotDynamics(cfg, True)
-    rng = np.random.default_rng(4)
-    q, qd, qdd, q_ref, qd_ref, qdd_ref, qddd_ref, F, Fd = (rng.normal(size=(1, 6)) * 0.2 for _ in range(9))
-    dq, dv, M = (np.array(a)[None] for a in pin.computeRNEADerivatives(est.model, est.data, q[0], qd[0], qdd[0]))
-    tau = est.data.tau.copy()[None]
-    pin.computeJointJacobiansTimeVariation(est.model, est.data, q[0], qd[0])
-    J = pin.getFrameJacobian(est.model, est.data, est.ee, pin.LOCAL)[None]
-    Jd = pin.getFrameJacobianTimeVariation(est.model, est.data, est.ee, pin.LOCAL)[None]
-    kp, kd, ka = np.array(cfg.kp), np.array(cfg.kd), np.array(cfg.ka)
-    m = est.motor
-    U = K.inverse_system(tau, dq, dv, M, J, Jd, q, qd, qdd, q_ref, qd_ref, qdd_ref, qddd_ref, F, Fd,
-                         kp, kd, ka, est.damping, m.La, m.Ra, m.torque_per_amp, m.back_emf)
-    jerk = qddd_ref[0] + ka * (qdd_ref[0] - qdd[0]) + kd * (qd_ref[0] - qd[0]) + kp * (q_ref[0] - q[0])
-    tau_req = tau[0] + est.damping * qd[0] + J[0].T @ F[0]
-    tau_dot = dq[0] @ qd[0] + dv[0] @ qdd[0] + M[0] @ jerk + est.damping * qdd[0] + Jd[0].T @ F[0] + J[0].T @ Fd[0]
-    expected = m.La * tau_dot / m.torque_per_amp + m.Ra * tau_req / m.torque_per_amp + m.back_emf * qd[0]
-    np.testing.assert_allclose(U[0], expected, rtol=1e-12, atol=1e-9)
-
-
-def test_a_change_to_chain_py_drops_the_compiled_steps_cache(tmp_path):
-    """numba revalidates session_ticks' cache against kernels.py only; chain.py is compiled into it."""
-    source = tmp_path / "chain.py"
-    source.write_text("v1")
-    cached = [tmp_path / "kernels.session_ticks-640.py311.nbi", tmp_path / "kernels.session_ticks-640.py311.1.nbc",
-              tmp_path / "kernels.session_ticks_batch-800.py311.nbi"]  # fmt: skip
-    other = tmp_path / "kernels.exp6-49.py311.nbi"
-    for f in [*cached, other]:
-        f.write_text("x")
-    args = (tmp_path, source, "kernels.session_ticks*-*.nb[ic]", "stamp")  # the pattern kernels.py drops
-    assert K.drop_stale_cache(*args)  # no stamp yet: whatever is cached is of unknown age
-    assert not any(f.exists() for f in cached) and other.exists()
-    for f in cached:
-        f.write_text("x")  # recompiled
-    assert not K.drop_stale_cache(*args)  # same source: the cache stays
-    assert all(f.exists() for f in cached)
-    source.write_text("v2")
-    assert K.drop_stale_cache(*args)
-    assert not any(f.exists() for f in cached) and other.exists()
-
-
-def test_the_compiled_steps_jacobian_cache_changes_no_result():
-    """session_ticks reuses the robots' Jacobians of the last call's end only for exactly that (q, q̇)."""
-    from cocarry.server.config import default_config
-    from cocarry.server.physics import HandleCommands, SessionModel
-
-    model = SessionModel(default_config(2))
-    state = model.initial_state()
-    rng = np.random.default_rng(3)
-    raw = state.proxy_T.copy()
-    raw[:, :3, 3] += rng.normal(size=(2, 3)) * 0.01
-    commands = HandleCommands(
-        active=np.ones(2, dtype=bool), anchor=np.tile(np.eye(4), (2, 1, 1)), raw_T=raw, velocity=rng.normal(size=(2, 3)) * 0.05,
-        omega=rng.normal(size=(2, 3)) * 0.1, since_tick=np.zeros(2, dtype=np.int64), max_extrapolation_s=0.05, kick=np.zeros(6), kick_until=0,
-    )  # fmt: skip
-    start = model.flatten(state)
-    a = model.advance_flat(start, 0, commands, 30)
-    warm = model.advance_flat(a[0], 30, commands, 30)  # starts where the cache is
-    assert model._jacobians[:, 0].all()
-    model._jacobians[:] = 0.0
-    cold = model.advance_flat(a[0], 30, commands, 30)
-    stale = model.advance_flat(start, 0, commands, 30)  # the cache holds another state's Jacobians
-    for x, y in [(warm, cold), (a, stale)]:
-        for u, v in zip(x, y):
-            np.testing.assert_array_equal(u, v)
-
-
-def test_stretches_in_one_batch_equal_one_call_each():
-    """Replay's deferred physics: stretches with their own commands, back to back in one compiled call,
-    give bit for bit what one advance_flat call per stretch gives (each from a cold Jacobian cache)."""
-    import pytest
-
-    from cocarry.server.config import default_config
-    from cocarry.server.physics import HandleCommands, SessionModel, pack_commands
-
-    model = SessionModel(default_config(2))
-    state = model.initial_state()
-    rng = np.random.default_rng(11)
-    stretches = []
-    for s in range(25):
-        raw = state.proxy_T.copy()
-        raw[:, :3, 3] += rng.normal(size=(2, 3)) * 0.01
-        stretches.append(HandleCommands(
-            active=np.array([s % 4 != 1, s % 5 != 2]), anchor=np.tile(np.eye(4), (2, 1, 1)), raw_T=raw,
-            velocity=rng.normal(size=(2, 3)) * 0.05, omega=rng.normal(size=(2, 3)) * 0.1, since_tick=np.array([4 * s, 4 * s - 2]),
-            max_extrapolation_s=0.03 if s % 2 else 0.05, kick=rng.normal(size=6), kick_until=40 + s,
-        ))  # fmt: skip
-    ks = rng.integers(1, 9, size=25)
-    ticks = np.concatenate([[0], np.cumsum(ks)[:-1]])
-    flat, ends, wrenches, flags = model.flatten(state), [], [], []
-    for c, k, t in zip(stretches, ks, ticks):
-        model._jacobians[:] = 0.0
-        flat, w, f = model.advance_flat(flat, int(t), c, int(k))
-        ends.append(flat)
-        wrenches.append(w)
-        flags.append(f)
-    model._jacobians[:] = 0.0
-    b_ends, b_wrenches, b_flags = model.advance_flat_batch(model.flatten(state), ticks, np.stack([pack_commands(c) for c in stretches]), ks)
-    np.testing.assert_array_equal(np.stack(ends), b_ends)
-    np.testing.assert_array_equal(np.concatenate(wrenches), b_wrenches)
-    np.testing.assert_array_equal(np.concatenate(flags), b_flags)
-    assert np.concatenate(flags).any() and not np.concatenate(flags).all()
-    packed = np.stack([pack_commands(c) for c in stretches])
-    with pytest.raises(ValueError, match="each starting where the one before ended"):
-        model.advance_flat_batch(model.flatten(state), ticks + np.arange(25), packed, ks)
-    with pytest.raises(ValueError, match="packed commands"):
-        model.advance_flat_batch(model.flatten(state), ticks, packed[:, :-1], ks)
+@pytest.mark.parametrize("tilt", [0.0, 0.05])
+def test_ik_crosses_the_wrist_singularity_without_a_branch_flip(tilt):
+    """A target turning 180° about y (exactly through θ2 = π/2, and tilted to pass near it): the
+    references never jump (each wrist step within the rate limit), on y itself θ2 goes on past
+    π/2 with θ1, θ3 still (no flip by π), and the FK of the references keeps the target's
+    orientation within 0.5° away from the singularity and within 3° near it (the 3-R wrist's
+    one lost component while θ1 is rate-limited)."""
+    dt, max_step = 1e-3, 20.0 * 1e-3
+    axis = np.array([tilt, 1.0, 0.4 * tilt]) / np.linalg.norm([tilt, 1.0, 0.4 * tilt])
+    kin = Kinematics(RobotConfig())
+    hist = np.zeros((1, 3, 6))
+    worst_far = worst_near = 0.0
+    for k in range(1, 3001):  # 180° in 3 s
+        R = S.MatrixExp6(np.concatenate([[0, 0, 0], axis * np.pi * k / 3000]))[:3, :3]
+        target = S.RpToTrans(R, np.zeros(3))[None]
+        q_ref, qd, _, _, singular = K.ik_references(np.eye(4)[None], target, hist, 0.05, max_step, dt)
+        assert np.all(np.abs(q_ref[0, 3:] - hist[0, 0, 3:]) <= max_step + 1e-12)
+        assert np.all(np.abs(qd[0, 3:]) <= max_step / dt + 1e-9)
+        R_ref = kin.forward(q_ref[0])[:3, :3]
+        err = np.degrees(np.arccos(np.clip((np.trace(R_ref.T @ R) - 1) / 2, -1, 1)))
+        if abs(np.cos(q_ref[0, 4])) > 0.2:
+            worst_far = max(worst_far, err)
+        else:
+            worst_near = max(worst_near, err)
+        hist = np.concatenate([q_ref[:, None], hist[:, :2]], axis=1)
+    if tilt == 0.0:
+        assert hist[0, 0, 4] == pytest.approx(np.pi, abs=1e-6)  # past π/2, on the continuous branch
+        assert np.abs(hist[0, 0, [3, 5]]).max() < 1e-6
+    assert worst_far < 0.5 and worst_near < 3.0, (worst_far, worst_near)

@@ -229,3 +229,20 @@ def test_bench_replay_reports_figures(recording: Path) -> None:
     assert all(us > 0 for us in out["replay_costs_us"].values())
     parallel = out["replay_parallel"]  # 0.6 s holds one checkpoint (at tick 0): nothing to cut at
     assert parallel["ok"] is True and parallel["segments"] == 1 and parallel["speed_x_real_time"] > 0
+
+
+def test_a_recording_of_another_physics_version_is_refused_by_name(recording: Path, tmp_path: Path, monkeypatch) -> None:
+    """A file recorded before physics versions were recorded (version 1) is not replayed as if it
+    were this physics: replay says which version recorded it and what to do, and exits non-zero."""
+    from cocarry.recordings import recorder
+    from cocarry.server.physics import PHYSICS_VERSION
+
+    real = recorder.build_fingerprint
+    monkeypatch.setattr(recorder, "build_fingerprint", lambda: {k: v for k, v in real().items() if k != "physics_version"})
+    old = tmp_path / "old.mcap"
+    rewrite(recording, old, lambda m: m.data)
+    monkeypatch.setattr(recorder, "build_fingerprint", real)
+    result = replay(old)
+    assert not result.ok and result.outputs_compared == 0
+    assert any(f"recorded with physics version 1; this build runs physics version {PHYSICS_VERSION}" in n for n in result.notes)
+    assert replay(recording).ok  # this build's own recording replays
