@@ -48,6 +48,7 @@ class ErrorCode(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     ERROR_WRONG_ROLE: _ClassVar[ErrorCode]
     ERROR_BAD_COMMAND: _ClassVar[ErrorCode]
     ERROR_OUT_OF_RANGE: _ClassVar[ErrorCode]
+    ERROR_ROTATION_JUMP: _ClassVar[ErrorCode]
 ROLE_UNSPECIFIED: Role
 ROLE_VR_HANDLE: Role
 ROLE_REAL_ROBOT: Role
@@ -78,6 +79,7 @@ ERROR_RATE_LIMITED: ErrorCode
 ERROR_WRONG_ROLE: ErrorCode
 ERROR_BAD_COMMAND: ErrorCode
 ERROR_OUT_OF_RANGE: ErrorCode
+ERROR_ROTATION_JUMP: ErrorCode
 
 class Vec3(_message.Message):
     __slots__ = ("x", "y", "z")

@@ -14,9 +14,10 @@ accepted, in-order poses of tracked handles, and the ticks between them, exactly
 
 Trainees going stale and being let go (the status changes of ``SessionCore._update_status``) happen
 here too. It stops, before touching anything, at the first input that is not of that kind (a
-rejection of any sort, a lost track, a re-anchoring, another key); the core then goes on in
-Python from there. The decoder accepts only what protobuf parses to the same values:
-known fields, each at most once, with their wire types; anything else is left to protobuf.
+rejection of any sort, a turn within a hair of the rotation-jump limit, a lost track, a
+re-anchoring, another key); the core then goes on in Python from there. The decoder accepts only
+what protobuf parses to the same values: known fields, each at most once, with their wire types;
+anything else is left to protobuf.
 Bit for bit with the Python path: ``tests/test_compiled_inputs.py``.
 """
 
@@ -40,6 +41,8 @@ STOP_FULL = 2  # the ticks asked for run, or an output buffer full (call again)
 _ACTIVE = pb.TRAINEE_STATUS_ACTIVE  # (numba takes these as constants when it compiles)
 _STALE = pb.TRAINEE_STATUS_STALE
 _RELEASED = pb.TRAINEE_STATUS_RELEASED
+
+_TURN_MARGIN = 1e-9  # rad: how near max_rotation_jump_rad a turn is left to Python
 
 # HandlePose fields, as the decoder returns them
 F_SCHEMA, F_SEQ, F_CLIENT, F_TRACKING = 0, 1, 2, 3
@@ -205,16 +208,17 @@ def run_handle_poses(
     session, trainee_names, trainee_lens, fparams, iparams,
     last_seq, has_seq, accepted, status, last_input_tick, has_input_tick, needs_anchor, has_raw,
     last_client_ns, last_receive_ns, answer_pending, tokens, bucket_tick, bucket_time_ns, last_appended_ns,
-    raw_T, raw_quat, raw_time, velocity, omega, anchor, kick, state_slot,
+    raw_T, raw_quat, raw_time, velocity, omega, grip, kick, state_slot,
     st_tick, st_k, st_packed, w_slot, w_tick, w_row, w_seq, w_client, w_status, s_tick, s_stretch, s_status, s_seq,
 ):  # noqa: ANN001, ANN201
     """Take the inputs from ``i0`` at the core's tick ``tick0`` (see the module docstring).
 
     ``fparams``: dt, max_jump_m, max_extrapolation_speed, max_extrapolation_rate, burst, refill per s,
-    max_extrapolation_s, state_rate_hz, quaternion tolerance, max position. ``iparams``: stale
-    ticks, release ticks, wrench_every_ticks, answer_promptly, kick_until, max payload bytes, the
-    most ticks to run in this call.
-    The per-trainee arrays are the slots' fields, updated in place; ``state_slot`` (1 element) too.
+    max_extrapolation_s, state_rate_hz, quaternion tolerance, max position, max_rotation_jump_rad.
+    ``iparams``: stale ticks, release ticks, wrench_every_ticks, answer_promptly, kick_until, max
+    payload bytes, the most ticks to run in this call.
+    The per-trainee arrays are the slots' fields, updated in place (``grip`` only read: a grasp is
+    made only in Python, at a re-anchoring); ``state_slot`` (1 element) too.
     Returns (inputs taken up to, tick reached, stretches, WrenchOut rows, SessionState rows, why
     stopped). A stretch's ticks are its rows in the traces, in order; a WrenchOut row's ``w_row``
     is the trace row of its tick; a SessionState shows the end state of stretch ``s_stretch``.
@@ -223,6 +227,9 @@ def run_handle_poses(
     m_inputs = apply_tick.shape[0]
     dt, max_jump, max_speed, max_rate, burst, refill = fparams[0], fparams[1], fparams[2], fparams[3], fparams[4], fparams[5]
     max_h, state_rate, q_tol, max_pos = fparams[6], fparams[7], fparams[8], fparams[9]
+    # a turn within a hair of the limit is left to Python: whatever a libm's last bit, this path
+    # never accepts a pose SessionCore._submit_handle refuses with ERROR_ROTATION_JUMP
+    max_turn = fparams[10] - _TURN_MARGIN
     stale_ticks, release_ticks, every, promptly, kick_until, max_bytes = iparams[0], iparams[1], iparams[2], iparams[3], iparams[4], iparams[5]
     max_ticks = iparams[6]
     ints = np.zeros(4, dtype=np.int64)
@@ -286,6 +293,24 @@ def run_handle_poses(
             if math.sqrt(dx * dx + dy * dy + dz * dz) > max_jump:
                 stop = STOP_INPUT
                 break
+            w, x, y, z = qw / norm, qx / norm, qy / norm, qz / norm
+            # spatial.RotationVectorBetween(raw_quat, (w, x, y, z)): the rotation checked, then the rate
+            wa, xa, ya, za = raw_quat[s, 0], raw_quat[s, 1], raw_quat[s, 2], raw_quat[s, 3]
+            rw = wa * w + xa * x + ya * y + za * z
+            rx = wa * x - xa * w - ya * z + za * y
+            ry = wa * y + xa * z - ya * w - za * x
+            rz = wa * z - xa * y + ya * x - za * w
+            if rw < 0.0:
+                rw, rx, ry, rz = -rw, -rx, -ry, -rz
+            sn = math.sqrt(rx * rx + ry * ry + rz * rz)
+            if sn == 0.0:
+                wx, wy, wz = 0.0, 0.0, 0.0
+            else:
+                kk = 2.0 * math.atan2(sn, rw) / sn
+                wx, wy, wz = kk * rx, kk * ry, kk * rz
+            if not math.sqrt(wx * wx + wy * wy + wz * wz) <= max_turn:  # (ERROR_ROTATION_JUMP, or nearly)
+                stop = STOP_INPUT
+                break
             # accepted: what _take_token, _mark_accepted, _submit_handle and _mark_fresh do
             tokens[s] = new_tokens - 1.0
             bucket_tick[s] = t
@@ -298,26 +323,11 @@ def run_handle_poses(
             accepted[s] += 1
             last_client_ns[s] = client
             last_receive_ns[s] = r
-            w, x, y, z = qw / norm, qx / norm, qy / norm, qz / norm
             sample_time = client * 1e-9 if client > 0 else t * dt
             dt_s = sample_time - raw_time[s]
             if client <= 0 or not (1e-4 <= dt_s <= 0.25):
                 dt_s = (t - (last_input_tick[s] if has_input_tick[s] else 0)) * dt
             if 1e-4 <= dt_s <= 0.25:
-                # spatial.RotationVectorBetween(raw_quat, (w, x, y, z))
-                wa, xa, ya, za = raw_quat[s, 0], raw_quat[s, 1], raw_quat[s, 2], raw_quat[s, 3]
-                rw = wa * w + xa * x + ya * y + za * z
-                rx = wa * x - xa * w - ya * z + za * y
-                ry = wa * y + xa * z - ya * w - za * x
-                rz = wa * z - xa * y + ya * x - za * w
-                if rw < 0.0:
-                    rw, rx, ry, rz = -rw, -rx, -ry, -rz
-                sn = math.sqrt(rx * rx + ry * ry + rz * rz)
-                if sn == 0.0:
-                    wx, wy, wz = 0.0, 0.0, 0.0
-                else:
-                    kk = 2.0 * math.atan2(sn, rw) / sn
-                    wx, wy, wz = kk * rx, kk * ry, kk * rz
                 v0, v1, v2 = dx / dt_s, dy / dt_s, dz / dt_s
                 w0, w1, w2 = wx / dt_s, wy / dt_s, wz / dt_s
                 speed = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
@@ -373,7 +383,7 @@ def run_handle_poses(
             for s in range(n):
                 active[s] = (status[s] == _ACTIVE or status[s] == _STALE) and has_raw[s]
                 since[s] = last_input_tick[s]
-            pack_commands_into(st_packed[n_st], active, anchor, raw_T, velocity, omega, since, max_h, kick, kick_until)
+            pack_commands_into(st_packed[n_st], active, grip, raw_T, velocity, omega, since, max_h, kick, kick_until)
             changed = False
         t += 1  # tick t − 1 stepped: its outputs
         periodic = t % every == 0

@@ -20,6 +20,10 @@ what the physics sees:
   return after a release (or a reset) the trainee is *re-anchored*: the first
   new pose is mapped onto the pose the physics holds now, so the grip resumes
   without a jump (like letting go of a box and grabbing it again where it is).
+  The grasp is a fixed offset in the hand's frame: ``command = raw · grip`` with
+  ``grip = first⁻¹ · held``, so the handle moves as the hand does (by the same
+  station-frame displacement, whatever the controller's yaw when it grabbed) and
+  turns with it, about the hand.
 
 All times are counted in ticks of ``cfg.dt`` since the last accepted input, so
 replay is exact. Stateful rejections (``codec`` does the stateless ones):
@@ -31,6 +35,8 @@ replay is exact. Stateful rejections (``codec`` does the stateless ones):
 * ERROR_STALE_SEQUENCE: ``seq`` not greater than the last accepted one
   (a Join, or a release, lets a restarted client start its numbering again).
 * ERROR_POSE_JUMP: a handle more than ``max_jump_m`` from the last accepted one.
+* ERROR_ROTATION_JUMP: a handle turned more than ``max_rotation_jump_rad`` from the
+  last accepted one (checked after ERROR_POSE_JUMP).
 * ERROR_UNKNOWN_TRAINEE, ERROR_UNKNOWN_SESSION (key or payload naming another
   session), ERROR_WRONG_ROLE (a measured wrench from a VR trainee or a handle
   pose from a real robot).
@@ -72,7 +78,7 @@ from google.protobuf.message import Message
 from cocarry.protocol import codec, frames, keys
 from cocarry.protocol import cocarry_pb2 as pb
 from cocarry.server.config import SessionConfig
-from cocarry.server.spatial import RotationVectorBetween
+from cocarry.server.spatial import RotationVectorBetween, TransInv
 
 ROLE_OF_CONFIG = {"vr": pb.ROLE_VR_HANDLE, "real": pb.ROLE_REAL_ROBOT}
 SATURATION_BITS = (1, 2, 4, 8, 16, 32)  # SaturationBit values in wrench order [fx fy fz tx ty tz]
@@ -109,6 +115,13 @@ class CoreParams:
     stale_after_s: float = 0.03  # ACTIVE -> STALE after this silence (~3 VR frames)
     release_timeout_s: float = 0.5  # STALE -> RELEASED (zero wrench) after this silence
     max_jump_m: float = 0.5  # largest handle displacement between two accepted samples
+    # Largest handle rotation between two accepted samples. A hand turning a held handle fast
+    # (~10 rad/s, more than a wrist does while carrying) turns it 0.33 rad between two samples at
+    # 30 Hz, 0.11 rad at 90 Hz; a tracking flip (an axis swapped or mirrored, a controller
+    # mistaken for the other) turns it by 90° (1.57 rad) or 180° in one sample. 1 rad lies well
+    # between. Like max_jump_m it compares with the last accepted pose, however old (a pose after
+    # a tracking gap included); a trainee refused for it is re-anchored after release_timeout_s.
+    max_rotation_jump_rad: float = 1.0
     nominal_rate_hz: float = 90.0  # expected VR pose rate
     real_nominal_rate_hz: float = 250.0  # expected real-robot measured-wrench rate
     rate_limit_factor: float = 3.0  # sustained rate above factor x nominal is rejected
@@ -140,6 +153,9 @@ class CoreParams:
                 raise ValueError(f"runtime.{name} must be >= 0, got {value!r}")
         if not (math.isfinite(self.burst) and self.burst >= 1):
             raise ValueError(f"runtime.burst must be >= 1 message, got {self.burst!r}")
+        value = self.max_rotation_jump_rad
+        if not (isinstance(value, (int, float)) and math.isfinite(value) and 0 < value <= math.pi):
+            raise ValueError(f"runtime.max_rotation_jump_rad must be a finite angle in (0, π] rad, got {value!r}")
         if self.stale_after_s > self.release_timeout_s:
             raise ValueError("runtime.stale_after_s must not exceed runtime.release_timeout_s")
 
@@ -368,7 +384,7 @@ class _TraineeSlot:
     raw_time: float = 0.0
     velocity: np.ndarray = field(default_factory=lambda: np.zeros(3))  # m/s, station frame
     omega: np.ndarray = field(default_factory=lambda: np.zeros(3))  # rad/s, body frame of the handle
-    anchor: np.ndarray = field(default_factory=lambda: np.eye(4))  # command = anchor @ raw
+    grip: np.ndarray = field(default_factory=lambda: np.eye(4))  # command = raw @ grip (fixed in the hand's frame)
     needs_anchor: bool = True
     measured: np.ndarray = field(default_factory=lambda: np.zeros(6))
     last_client_time_ns: int = 0
@@ -381,7 +397,8 @@ class _TraineeSlot:
     receive_times: deque = field(default_factory=lambda: deque(maxlen=4096))
 
     def command_at(self, tick: int, dt: float, params: CoreParams) -> np.ndarray:
-        """Handle command for the physics at ``tick``: anchored, boundedly extrapolated raw pose.
+        """Handle command for the physics at ``tick``: the boundedly extrapolated raw pose, gripped
+        (``T · grip``: the grasp is a fixed offset in the hand's frame).
 
         Extrapolation: position ``p + v h``, orientation ``R exp([ω] h)`` with
         ``h = min(age, max_extrapolation_s)``, ``v``/``ω`` from the last two
@@ -394,7 +411,7 @@ class _TraineeSlot:
             T = T.copy()
             T[:3, 3] += self.velocity * h
             T[:3, :3] = T[:3, :3] @ pin.exp3(self.omega * h)
-        return self.anchor @ T
+        return T @ self.grip
 
 
 class SessionCore:
@@ -676,7 +693,7 @@ class SessionCore:
         slot.last_input_tick = self.tick
         slot.status = pb.TRAINEE_STATUS_ACTIVE
         slot.answer_pending = True
-        self._commands_stale.add(slot.index)  # a new pose (and velocity, maybe anchor) to hold
+        self._commands_stale.add(slot.index)  # a new pose (and velocity, maybe grip) to hold
 
     def _submit_handle(self, slot: _TraineeSlot, payload: bytes, receive_time_ns: int) -> int | None:
         msg = self._decode_input(
@@ -701,6 +718,17 @@ class SessionCore:
                     f"{self.params.max_jump_m:g} m per sample); check tracking, or stop sending for "
                     f"{self.params.release_timeout_s:g} s to be re-anchored",
                 )
+            # the rotation from the last accepted pose (its frame): the jump check and the velocity
+            # estimate; compiled_inputs.run_handle_poses computes the same floats the same way
+            wx, wy, wz = RotationVectorBetween(slot.raw_quat, quat)
+            turn = math.sqrt(wx * wx + wy * wy + wz * wz)
+            if turn > self.params.max_rotation_jump_rad:
+                return self._reject(
+                    slot, slot.name, pb.ERROR_ROTATION_JUMP,
+                    f"HandlePose seq {msg.seq} turned {math.degrees(turn):.3g}° from the last accepted pose "
+                    f"(limit {math.degrees(self.params.max_rotation_jump_rad):.3g}° per sample); check tracking "
+                    f"(a flipped or swapped axis?), or stop sending for {self.params.release_timeout_s:g} s to be re-anchored",
+                )
         self._mark_accepted(slot, msg, receive_time_ns)
         if not fresh:
             # Tracker lost the handle: the message proves the client is alive but carries
@@ -713,7 +741,6 @@ class SessionCore:
                 dt_s = (self.tick - (slot.last_input_tick or 0)) * self.cfg.dt
             if 1e-4 <= dt_s <= 0.25:
                 # in Python floats: a pose a trainee sends is worth ~10 numpy calls otherwise
-                wx, wy, wz = RotationVectorBetween(slot.raw_quat, quat)
                 v = [dx / dt_s, dy / dt_s, dz / dt_s]
                 w = [wx / dt_s, wy / dt_s, wz / dt_s]
                 speed = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
@@ -732,9 +759,9 @@ class SessionCore:
         if slot.needs_anchor:
             if self.params.reanchor:
                 hold_T = self.model.hold_inputs(self.state).handle_T[slot.index]
-                slot.anchor = hold_T @ np.linalg.inv(T)
+                slot.grip = TransInv(T) @ hold_T  # the grasp, in the hand's frame: T @ grip = hold_T
             else:
-                slot.anchor = np.eye(4)
+                slot.grip = np.eye(4)
             slot.needs_anchor = False
         slot.raw_T, slot.raw_quat = T, list(quat)
         slot.raw_time = sample_time
@@ -846,11 +873,11 @@ class SessionCore:
         return False, f"unsupported action {action!r}", pb.ERROR_BAD_COMMAND  # pragma: no cover (proto grew)
 
     def _regrab(self) -> None:
-        """Re-anchor every held handle on its proxy: hands moved during a pause must not yank the payload."""
+        """Re-grip every held handle on its proxy: hands moved during a pause must not yank the payload."""
         self._commands_stale.update(range(len(self.slots)))
         for s in self.slots:
             if s.role == "vr" and s.raw_T is not None:
-                s.anchor = self.state.proxy_T[s.index] @ np.linalg.inv(s.raw_T)
+                s.grip = TransInv(s.raw_T) @ self.state.proxy_T[s.index]
                 s.velocity, s.omega = np.zeros(3), np.zeros(3)
 
     def _reset(self) -> None:
@@ -1003,6 +1030,8 @@ class SessionCore:
         defaults = _TraineeSlot(0, "", "vr")
         for s, entry in zip(core.slots, data["slots"]):
             for name, value in entry.items():
+                if not hasattr(defaults, name):  # e.g. "anchor": the grasp before it was kept in the hand's frame
+                    raise ValueError(f"checkpoint slot field {name!r} is unknown here (a checkpoint of another server version)")
                 old = getattr(defaults, name)
                 if isinstance(old, np.ndarray) or name == "raw_T":
                     value = None if value is None else np.array(value, dtype=float)
@@ -1129,7 +1158,7 @@ class SessionCore:
     # ---- deferred physics ---------------------------------------------------------------
     # Replay knows every input ahead, and most of what an input does needs no physics state: the
     # core can run ahead of the physics, queueing each quiet stretch's commands, and run the queue
-    # in one compiled call when something needs the state (an anchor, a command, a checkpoint,
+    # in one compiled call when something needs the state (a grip, a command, a checkpoint,
     # the rows). The outputs are the same, byte for byte (tests/test_session_batching.py).
     def defer_physics(self) -> None:
         """Run the compiled physics only when its state is needed (for replay). Needs
@@ -1333,14 +1362,14 @@ class SessionCore:
             np.array([s.raw_time for s in slots], dtype=np.float64),
             np.array([s.velocity for s in slots], dtype=np.float64).reshape(n, 3),
             np.array([s.omega for s in slots], dtype=np.float64).reshape(n, 3),
-            np.array([s.anchor for s in slots], dtype=np.float64).reshape(n, 4, 4),
+            np.array([s.grip for s in slots], dtype=np.float64).reshape(n, 4, 4),
         )
 
     def _sync_compiled_slots(self, fast: tuple[np.ndarray, ...], batch: InputBatch, start: int, stop: int) -> None:
         """Write back what :func:`compiled_inputs.run_handle_poses` changed of the slots (inputs ``start:stop`` taken)."""
         (last_seq, has_seq, accepted, status, last_input_tick, has_input_tick, needs_anchor, has_raw, last_client,
          last_receive, answer_pending, tokens, bucket_tick, bucket_time, _appended, raw_T, raw_quat, raw_time, velocity,
-         omega, _anchor) = fast  # fmt: skip
+         omega, _grip) = fast  # fmt: skip
         taken = batch.slot_of[start:stop]
         for s in self.slots:
             k = s.index
@@ -1365,6 +1394,7 @@ class SessionCore:
         return np.array([
             self.cfg.dt, p.max_jump_m, p.max_extrapolation_speed, p.max_extrapolation_rate, p.burst, self._refill_per_s["vr"],
             p.max_extrapolation_s, p.state_rate_hz, codec.QUATERNION_NORM_TOLERANCE, codec.MAX_POSITION_M,
+            p.max_rotation_jump_rad,
         ], dtype=np.float64)  # fmt: skip
 
     def _compiled_iparams(self, max_ticks: int) -> np.ndarray:
@@ -1579,8 +1609,8 @@ class SessionCore:
         if c is None or c.active.shape[0] != n:
             from cocarry.server.physics import HandleCommands
 
-            c = self._commands = HandleCommands(
-                active=np.zeros(n, dtype=bool), anchor=np.tile(np.eye(4), (n, 1, 1)), raw_T=np.tile(np.eye(4), (n, 1, 1)),
+            c = self._commands = HandleCommands(  # (active, grip, raw_T: positional, whatever the grip field is named)
+                np.zeros(n, dtype=bool), np.tile(np.eye(4), (n, 1, 1)), np.tile(np.eye(4), (n, 1, 1)),
                 velocity=np.zeros((n, 3)), omega=np.zeros((n, 3)), since_tick=np.zeros(n, dtype=np.int64),
                 max_extrapolation_s=0.0, kick=np.zeros(6), kick_until=0,
             )  # fmt: skip
@@ -1590,7 +1620,7 @@ class SessionCore:
             active = (slot.status == _ACTIVE or slot.status == _STALE) and slot.role == "vr" and slot.raw_T is not None
             c.active[i] = active
             if active:
-                c.anchor[i], c.raw_T[i], c.velocity[i], c.omega[i] = slot.anchor, slot.raw_T, slot.velocity, slot.omega
+                c.anchor[i], c.raw_T[i], c.velocity[i], c.omega[i] = slot.grip, slot.raw_T, slot.velocity, slot.omega  # (HandleCommands.anchor: the grip)
                 c.since_tick[i] = slot.last_input_tick
         self._commands_stale.clear()
         if (c.kick_until, c.max_extrapolation_s) != (self._kick_until, self.params.max_extrapolation_s) or self._kick is not self._kick_source:

@@ -133,6 +133,15 @@ def jump(rig: Rig) -> None:
     rig.put(key, pose_bytes(rig, far))
 
 
+def rotation_jump(rig: Rig) -> None:
+    """A tracking flip: the handle turned 90° about its own x in one sample."""
+    key = keys.handle_key(S, "trainee1")
+    flipped = T1()
+    flipped[:3, :3] = flipped[:3, :3] @ np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+    rig.put(key, pose_bytes(rig))
+    rig.put(key, pose_bytes(rig, flipped))
+
+
 def stale_sequence(rig: Rig) -> None:
     key = keys.handle_key(S, "trainee1")
     rig.seq += 10
@@ -193,6 +202,7 @@ CASES = [
     ("inf", non_finite(math.inf), "trainee1", pb.ERROR_NOT_FINITE, 1),
     ("non_unit_quaternion", non_unit_quaternion, "trainee1", pb.ERROR_NON_UNIT_QUATERNION, 1),
     ("jump", jump, "trainee1", pb.ERROR_POSE_JUMP, 1),
+    ("rotation_jump", rotation_jump, "trainee1", pb.ERROR_ROTATION_JUMP, 1),
     ("stale_sequence", stale_sequence, "trainee1", pb.ERROR_STALE_SEQUENCE, 1),
     ("out_of_order_sequence", out_of_order_sequence, "trainee1", pb.ERROR_STALE_SEQUENCE, 1),
     ("unknown_session", unknown_session, None, pb.ERROR_UNKNOWN_SESSION, 1),

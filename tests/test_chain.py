@@ -129,7 +129,7 @@ def test_chain_arrays_refuse_a_model_they_cannot_run():
 
 
 def test_advance_with_extrapolating_commands_equals_steps_with_the_same_handles():
-    """advance(n) moves the handles itself (anchor · extrapolated raw pose); stepping with those
+    """advance(n) moves the handles itself (extrapolated raw pose · grip); stepping with those
     poses computed here in numpy gives the same state."""
     cfg = sc.antagonism_config()
     model = SessionModel(cfg)
@@ -137,12 +137,13 @@ def test_advance_with_extrapolating_commands_equals_steps_with_the_same_handles(
     start = model.initial_state()
     n = model.n
     raw = start.proxy_T.copy()
-    anchor = np.tile(np.eye(4), (n, 1, 1))
-    anchor[1, :3, 3] = [0.01, 0.0, -0.02]
+    grip = np.tile(np.eye(4), (n, 1, 1))
+    grip[1, :3, 3] = [0.01, 0.0, -0.02]
+    grip[1, :3, :3] = pin.exp3(np.array([0.0, 0.0, 0.1]))  # turned too: raw · grip and grip · raw differ
     velocity = np.array([[0.05, 0.0, 0.02], [0.0, -0.03, 0.0]])
     omega = np.array([[0.0, 0.1, 0.0], [0.2, 0.0, -0.1]])
-    commands = HandleCommands(
-        active=np.array([True, True]), anchor=anchor, raw_T=raw, velocity=velocity, omega=omega,
+    commands = HandleCommands(  # (active, grip, raw_T: positional, whatever HandleCommands names the grip)
+        np.array([True, True]), grip, raw, velocity=velocity, omega=omega,
         since_tick=np.zeros(n, dtype=np.int64), max_extrapolation_s=0.05, kick=np.array([3.0, 0, 0, 0, 0, 0.5]), kick_until=20,
     )
     batched = model.advance(start, commands, 80)
@@ -154,7 +155,7 @@ def test_advance_with_extrapolating_commands_equals_steps_with_the_same_handles(
             T = raw[k].copy()
             T[:3, 3] += velocity[k] * h
             T[:3, :3] = T[:3, :3] @ pin.exp3(omega[k] * h)
-            handles[k] = anchor[k] @ T
+            handles[k] = T @ grip[k]
         inputs = model.hold_inputs(state)
         inputs = type(inputs)(handle_T=handles, handle_active=inputs.handle_active, measured_wrench=inputs.measured_wrench,
                               kick_wrench=commands.kick if tick < 20 else np.zeros(6))  # fmt: skip

@@ -268,6 +268,7 @@ def test_spec_states_the_numbers_the_code_uses() -> None:
         f"|position| ≤ {codec.MAX_POSITION_M:g} m",
         f"±{codec.MAX_FORCE_N:g} N for force and ±{codec.MAX_TORQUE_NM:g} N m",
         f"at most {p.max_jump_m:g} m from the\nlast accepted pose",
+        f"turn at most {p.max_rotation_jump_rad:g} rad ({math.degrees(p.max_rotation_jump_rad):.3g}°) from the last accepted pose",
         f"release timeout (default {p.release_timeout_s:g} s)",
         f"no input for {p.stale_after_s * 1000:g} ms",
         f"first {p.max_extrapolation_s * 1000:g} ms of silence",

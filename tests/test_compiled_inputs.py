@@ -40,6 +40,20 @@ def _pose_msg(core: SessionCore, i: int, seq: int, tick: int, **fields) -> pb.Ha
     return msg
 
 
+def _turned(q_wxyz, angle: float, axis: np.ndarray) -> pb.Quaternion:  # noqa: ANN001
+    """``q ⊗ exp(angle/2 · axis)``: ``q`` turned by ``angle`` about the unit ``axis`` of its own frame."""
+    w, x, y, z = q_wxyz
+    c, s = math.cos(angle / 2), math.sin(angle / 2)
+    a, b, d = s * axis[0], s * axis[1], s * axis[2]
+    return pb.Quaternion(w=w * c - x * a - y * b - z * d, x=w * a + x * c + y * d - z * b,
+                         y=w * b - x * d + y * c + z * a, z=w * d + x * b - y * a + z * c)  # fmt: skip
+
+
+def _axis(rng: np.random.Generator) -> np.ndarray:
+    v = rng.normal(size=3)
+    return v / np.linalg.norm(v)
+
+
 def _hostile(msg: pb.HandlePose, kind: str, rng: np.random.Generator) -> tuple[str | None, bytes]:
     """One of the things the compiled path must leave to Python: (key leaf or None for the handle key, payload)."""
     if kind == "nan":
@@ -50,6 +64,11 @@ def _hostile(msg: pb.HandlePose, kind: str, rng: np.random.Generator) -> tuple[s
         msg.pose.position.x = 150.0
     elif kind == "jump":
         msg.pose.position.z += 0.9
+    elif kind in ("flip", "half_turn", "twist"):  # turned in one sample about some axis: a tracking flip
+        # (90°, or 180° where the relative quaternion's w is ~0) is a rotation jump; a 0.6 rad twist is not
+        o = msg.pose.orientation
+        angle = {"flip": math.pi / 2, "half_turn": math.pi, "twist": 0.6}[kind]
+        msg.pose.orientation.CopyFrom(_turned((o.w, o.x, o.y, o.z), angle, _axis(rng)))
     elif kind == "untracked":
         msg.tracking_valid = False
     elif kind == "old_seq":
@@ -86,9 +105,9 @@ def _hostile(msg: pb.HandlePose, kind: str, rng: np.random.Generator) -> tuple[s
     return None, data
 
 
-HOSTILE = ("nan", "non_unit", "far", "jump", "untracked", "old_seq", "session", "trainee", "schema", "no_client_time",
-           "negative_client_time", "nonunit_small", "truncated", "unknown_field", "repeated_field", "oversized", "empty",
-           "garbage", "measured", "unknown_trainee")  # fmt: skip
+HOSTILE = ("nan", "non_unit", "far", "jump", "flip", "untracked", "old_seq", "session", "trainee", "schema",
+           "no_client_time", "negative_client_time", "nonunit_small", "half_turn", "truncated", "unknown_field",
+           "repeated_field", "oversized", "twist", "empty", "garbage", "measured", "unknown_trainee")  # fmt: skip
 
 
 def record(
@@ -233,7 +252,8 @@ def test_rejections_silences_and_commands_are_left_to_python_with_the_same_resul
     params = CoreParams(release_timeout_s=0.3, stale_after_s=0.05, error_interval_s=0.05)
     recs = record(params, 2800, seed=seed, hostile=0.12, extras=True)
     rejected = {r.rejection for r in recs if not r.accepted}
-    assert {pb.ERROR_NOT_FINITE, pb.ERROR_STALE_SEQUENCE, pb.ERROR_RATE_LIMITED, pb.ERROR_TRUNCATED} <= rejected
+    assert {pb.ERROR_NOT_FINITE, pb.ERROR_STALE_SEQUENCE, pb.ERROR_RATE_LIMITED, pb.ERROR_TRUNCATED,
+            pb.ERROR_POSE_JUMP, pb.ERROR_ROTATION_JUMP} <= rejected  # fmt: skip
     share = compare(recs, params)
     assert 0.3 < share < 0.95  # both paths had work
 
@@ -267,6 +287,40 @@ def test_silences_and_let_go_trainees_run_compiled_and_in_pieces_of_max_ticks():
         statuses |= set(rows.status.tolist()) if rows is not None else set()
     assert {pb.TRAINEE_STATUS_STALE, pb.TRAINEE_STATUS_RELEASED} <= statuses
     assert share > 0.97  # all but the anchoring poses (at the start and after being let go)
+
+
+def test_a_turn_at_the_rotation_limit_is_left_to_python():
+    """Poses turned from the last accepted one by the limit + 1e-12 rad (refused: ERROR_ROTATION_JUMP),
+    the limit − 1e-12 (accepted by Python; within the compiled path's margin, so left to Python,
+    which takes it) and the limit − 1e-6 (accepted by both): the compiled path stops at the first
+    two, takes the third, and ends where the Python path does."""
+    params = CoreParams(max_rotation_jump_rad=0.8)
+    live = SessionCore(default_config(2), S, params)
+    rng = np.random.default_rng(21)
+    turns = {5: 1e-12, 8: -1e-12, 11: -1e-6}  # seq -> how far past the limit it turns
+    recs = []
+    for k in range(1, 16):
+        tick = 11 * k
+        live.advance(tick - live.tick)
+        msg = _pose_msg(live, 0, k, tick)
+        last = live.slots[0].raw_quat
+        msg.pose.orientation.CopyFrom(_turned(last, params.max_rotation_jump_rad + turns[k], _axis(rng)) if k in turns
+                                      else pb.Quaternion(w=last[0], x=last[1], y=last[2], z=last[3]) if last else msg.pose.orientation)  # fmt: skip
+        recs.append(live.submit(keys.handle_key(S, NAMES[0]), msg.SerializeToString(), tick * 10**6 + 3))
+    assert [r.rejection for r in recs if not r.accepted] == [pb.ERROR_ROTATION_JUMP]
+    assert not recs[4].accepted and recs[7].accepted and recs[10].accepted
+    core = _deferred_core(params)
+    batch, i, python = core.input_batch(recs), 0, []
+    while i < len(recs):
+        i = core.take_recorded(batch, i)
+        if i < len(recs):
+            python.append(i)
+            core.advance(recs[i].apply_tick - core.tick)
+            core.apply_recorded(recs[i])
+            i += 1
+    # the grab, the refusal (and, while its Error is pending, what follows), the hair below the limit
+    assert {0, 4, 7} <= set(python) and 10 not in python, python
+    assert compare(recs, params) == pytest.approx(1 - len(python) / len(recs))
 
 
 def test_a_huge_state_rate_costs_no_more_than_a_state_a_tick():

@@ -551,15 +551,18 @@ def fresh_real(real_server: str) -> str:
 def test_unity_motion_moves_the_server_handle_the_right_way(fresh_real: str) -> None:
     """Unity forward (+z) is server +x; a Unity yaw to the right is a rotation about server -z.
 
-    The tracker origin is arbitrary: the server re-anchors the first pose onto the held one.
+    The server re-anchors the first pose onto the held one, and the grasp is fixed in the hand's
+    frame (the handle turns about the hand): the hand starts where the handle is, as a tracker
+    calibrated to the station frame would put it, so the yaw swings nothing.
     """
     with TraineeClient(REAL, "trainee1", [fresh_real], unity=True) as c:
         assert c.join().accepted
         before = frames.pose_to_matrix(c.my_state(c.wait_for_state(3.0)).handle)
+        start = frames.server_to_unity_vector(before[:3, 3])
         n = 30
         for k in range(n):
             yaw = 0.2 * k / (n - 1)
-            c.publish_pose([0.1, 1.0, 0.3 + 0.001 * k], rotation_xyzw=[0.0, np.sin(yaw / 2), 0.0, np.cos(yaw / 2)])
+            c.publish_pose(start + [0.0, 0.0, 0.001 * k], rotation_xyzw=[0.0, np.sin(yaw / 2), 0.0, np.cos(yaw / 2)])
             time.sleep(1 / 90)
         c.wait_for_wrench(timeout=3.0, answering_seq=n)
         deadline = time.monotonic() + 3.0

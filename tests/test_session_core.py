@@ -5,12 +5,14 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import pinocchio as pin
 import pytest
 
 from cocarry.protocol import cocarry_pb2 as pb
 from cocarry.protocol import frames, keys
 from cocarry.server.config import TraineeConfig, default_config
 from cocarry.server.session import CoreParams, SessionCore, parse_session_toml, session_toml
+from cocarry.server.spatial import TransInv
 
 S = "unit"
 FAST = CoreParams(release_timeout_s=0.1, stale_after_s=0.03)
@@ -223,9 +225,10 @@ def test_extrapolation_is_bounded_then_held():
     core.advance(60)  # 90 ms after: capped at 50 ms of extrapolation
     y90 = core.state.handle_T[0][1, 3]
     core.advance(50)
-    anchor_shift = core.slots[0].anchor[1, 3]
-    assert y30 - anchor_shift == pytest.approx(last_y + 0.9 * 0.029, abs=1e-6)
-    assert y90 - anchor_shift == pytest.approx(last_y + 0.9 * 0.05, abs=1e-6)
+    slot = core.slots[0]
+    grip_shift = (slot.raw_T[:3, :3] @ slot.grip[:3, 3])[1]  # command = raw @ grip: the grasp offset, in the station frame
+    assert y30 - grip_shift == pytest.approx(last_y + 0.9 * 0.029, abs=1e-6)
+    assert y90 - grip_shift == pytest.approx(last_y + 0.9 * 0.05, abs=1e-6)
     assert core.state.handle_T[0][1, 3] == pytest.approx(y90)
 
 
@@ -256,6 +259,120 @@ def test_pose_jump_rejected_and_pose_held():
     small = submit_pose(core, "trainee1", 3, moved(T, dz=0.4))
     assert small.accepted
     assert core.rejected_count("trainee1", pb.ERROR_POSE_JUMP) == 1
+
+
+def rotated(T: np.ndarray, rotvec, about_station: bool = False) -> np.ndarray:
+    """``T`` turned by the rotation vector ``rotvec`` (rad) about its own origin: in its own frame
+    (``R exp([w])``), or with ``about_station`` about station axes (``exp([w]) R``)."""
+    out = T.copy()
+    E = pin.exp3(np.asarray(rotvec, dtype=float))
+    out[:3, :3] = E @ T[:3, :3] if about_station else T[:3, :3] @ E
+    return out
+
+
+def random_rotation(rng: np.random.Generator) -> np.ndarray:
+    q = rng.normal(size=4)
+    return frames.pose_to_matrix(pb.Pose(orientation=pb.Quaternion(w=q[0], x=q[1], y=q[2], z=q[3]), position=pb.Vec3()))[:3, :3]
+
+
+@pytest.mark.parametrize("relative", ["yaw_90", "random"])
+def test_the_grasp_is_fixed_in_the_hands_frame(relative: str):
+    """A trainee grabs with the controller turned against the proxy (90° of yaw about the proxy's
+    own z, or a random rotation), its tracker origin 0.4 m away. What this checks:
+
+    1. at the grab the command is the held pose (the proxy): no jump;
+    2. the hand moves 0.05 m along its own x axis (a station displacement d = 0.05 · R_hand x̂): the
+       command moves by exactly d in the station frame and keeps its orientation. Expressed in
+       the hand's frame that is (0.05, 0, 0), the hand's own displacement; in the proxy's frame
+       it is R_proxyᵀ R_hand (0.05, 0, 0), i.e. (0, 0.05, 0) for the 90° yaw: along the proxy's
+       own +y, not its x (the old ``anchor · raw`` moved it along the proxy's x, which is −y of
+       a hand moving along station +x);
+    3. the hand also moves 0.03 m along station +z: the command moves 0.03 m along station +z;
+    4. the hand turns 0.3 rad about its own z: the handle turns with it, rigidly, about the hand
+       (``hand⁻¹ · command`` is the same grasp offset at every pose);
+    5. the physics' handle (the compiled ``raw · grip``) is the Python ``command_at`` each time.
+    """
+    core = make_core(params=dataclasses.replace(FAST, release_timeout_s=1.0))
+    held = proxy(core, 0)
+    R_rel = pin.exp3(np.array([0.0, 0.0, np.pi / 2])) if relative == "yaw_90" else random_rotation(np.random.default_rng(13))
+    hand0 = np.eye(4)
+    hand0[:3, :3] = held[:3, :3] @ R_rel
+    hand0[:3, 3] = held[:3, 3] + [0.4, -0.3, 0.1]  # the tracker's origin is anywhere
+    slot, dt = core.slots[0], core.cfg.dt
+
+    def command(seq: int, hand: np.ndarray) -> np.ndarray:
+        assert submit_pose(core, "trainee1", seq, hand).accepted
+        cmd = slot.command_at(core.tick, dt, core.params)  # the tick of the pose: no extrapolation
+        core.advance(1)
+        np.testing.assert_allclose(core.state.handle_T[0], cmd, rtol=0, atol=1e-12)  # 5.
+        hand_used = frames.pose_to_matrix(frames.matrix_to_pose(hand))  # (as the wire carries it)
+        np.testing.assert_allclose(TransInv(hand_used) @ cmd, slot.grip, rtol=0, atol=1e-12)  # the grasp offset
+        core.advance(10)
+        return cmd
+
+    c0 = command(1, hand0)
+    np.testing.assert_allclose(c0, held, rtol=0, atol=1e-12)  # 1.
+    d = 0.05 * hand0[:3, 0]
+    c1 = command(2, moved(hand0, *d))
+    np.testing.assert_allclose(c1[:3, 3] - c0[:3, 3], d, rtol=0, atol=1e-12)  # 2.
+    np.testing.assert_allclose(c1[:3, :3], c0[:3, :3], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(hand0[:3, :3].T @ (c1[:3, 3] - c0[:3, 3]), [0.05, 0.0, 0.0], atol=1e-12)
+    in_proxy = held[:3, :3].T @ (c1[:3, 3] - c0[:3, 3])
+    np.testing.assert_allclose(in_proxy, R_rel @ [0.05, 0.0, 0.0], atol=1e-12)
+    if relative == "yaw_90":
+        np.testing.assert_allclose(in_proxy, [0.0, 0.05, 0.0], atol=1e-12)
+    c2 = command(3, moved(hand0, d[0], d[1], d[2] + 0.03))
+    np.testing.assert_allclose(c2[:3, 3] - c1[:3, 3], [0.0, 0.0, 0.03], rtol=0, atol=1e-12)  # 3.
+    hand3 = rotated(moved(hand0, d[0], d[1], d[2] + 0.03), [0.0, 0.0, 0.3])
+    c3 = command(4, hand3)  # 4.
+    np.testing.assert_allclose(c3, hand3 @ TransInv(hand0) @ held, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(c3[:3, :3], hand3[:3, :3] @ hand0[:3, :3].T @ held[:3, :3], atol=1e-9)
+
+
+def test_a_rotation_flip_is_rejected_and_normal_turning_is_not():
+    """At 90 Hz a hand turning at 3 rad/s (0.033 rad a sample, a radian in all) and at 30 Hz the
+    same (0.1 rad a sample) are accepted; a 90° flip in one sample is rejected with
+    ERROR_ROTATION_JUMP, counted once, announced with the angle and the limit, and leaves the
+    held pose as it was (the next sample, turned on from the last accepted one, is accepted);
+    a sample that jumps 0.6 m and flips is a POSE_JUMP (checked first)."""
+    core = make_core(params=dataclasses.replace(FAST, release_timeout_s=1.0))
+    axis = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
+    hand = rotated(proxy(core, 0), [0.2, 0.1, -0.4])
+    seq = 0
+    for rate_hz, n in ((90, 30), (30, 10)):
+        ticks = round(1000 / rate_hz)
+        for _ in range(n):
+            seq += 1
+            assert submit_pose(core, "trainee1", seq, hand).accepted, (rate_hz, seq)
+            core.advance(ticks)
+            hand = rotated(hand, axis * 3.0 * ticks * core.cfg.dt)
+    held = core.slots[0].raw_T.copy()
+    flip = submit_pose(core, "trainee1", seq + 1, rotated(held, [np.pi / 2, 0.0, 0.0]))  # 90° from the last accepted
+    assert (flip.accepted, flip.rejection) == (False, pb.ERROR_ROTATION_JUMP)
+    assert core.rejected_count("trainee1", pb.ERROR_ROTATION_JUMP) == 1
+    assert np.array_equal(core.slots[0].raw_T, held)
+    both = submit_pose(core, "trainee1", seq + 2, moved(rotated(hand, [0.0, np.pi / 2, 0.0]), dz=0.6))
+    assert both.rejection == pb.ERROR_POSE_JUMP
+    assert submit_pose(core, "trainee1", seq + 3, hand).accepted  # from the last accepted: 0.1 rad on
+    errs = [e for e in errors(core.advance(200)) if e.code == pb.ERROR_ROTATION_JUMP]
+    assert len(errs) == 1 and errs[0].count == 1 and errs[0].trainee == "trainee1"
+    assert "turned 90" in errs[0].message and "limit 57.3°" in errs[0].message and "re-anchored" in errs[0].message
+    report = core.status().trainees[0]
+    assert {r.reason: r.count for r in report.rejected} == {"ERROR_ROTATION_JUMP": 1, "ERROR_POSE_JUMP": 1}
+
+
+def test_the_rotation_jump_limit_is_a_finite_angle_up_to_pi():
+    assert CoreParams().max_rotation_jump_rad == 1.0
+    assert CoreParams(max_rotation_jump_rad=np.pi).max_rotation_jump_rad == np.pi
+    for bad in (0.0, -0.5, 3.2, float("nan"), float("inf"), "1"):
+        with pytest.raises(ValueError, match="runtime.max_rotation_jump_rad"):
+            CoreParams(max_rotation_jump_rad=bad)
+    assert CoreParams().with_value("max_rotation_jump_rad", 0.5).max_rotation_jump_rad == 0.5
+    # with the limit at π nothing is a rotation jump (a rotation is at most π the short way)
+    core = make_core(params=dataclasses.replace(FAST, max_rotation_jump_rad=np.pi))
+    T = proxy(core, 0)
+    assert submit_pose(core, "trainee1", 1, T).accepted
+    assert submit_pose(core, "trainee1", 2, rotated(T, [0.0, 0.0, np.pi - 1e-9])).accepted
 
 
 def test_unknown_trainee_wrong_role_and_session_mismatch():
