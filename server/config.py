@@ -8,11 +8,10 @@ style), never deep in the loop: a config that loads runs.
 Defaults, and why (the paper gives no payload mass or inertia):
 
 * payload: 500 kg box 2.0 × 1.5 × 1.0 m (a rack-sized module). With the
-  paper's sensor gains dt1 = 0.02 s, dt2 = 0.5 s the generalized stiffness is
-  K = M / (2·dt1·dt2) = 2.5e4 N/m, so a ±200 N trainee is out-pulled by 8 mm and
-  the ±400 N one moves the load at 0.8 m/s²: the slow, saturating motion of the
-  paper's figures, settling in ~20 s in the antagonism scenario.
-* sensor: dt1, dt2 from the paper's Table 1; t3, t4 see SensorConfig.
+  default sensor gains dt1 = 0.05 s, dt2 = 1.0 s the generalized stiffness is
+  K = M / (2·dt1·dt2) = 5e3 N/m, so a ±200 N trainee is out-pulled by 4 cm and
+  the ±400 N one moves the load at 0.8 m/s².
+* sensor: dt1, dt2, t3, t4 tuned to beat the paper's Table 2 (see SensorConfig).
 * motors: a small geared DC servo (La = 1 mH, Ra = 1 Ω, Cm = Ce = 0.05, gear 50).
   The estimated set is off by a few percent per parameter, so the virtual robot
   lags and errs like a real one (paper §2.2).
@@ -97,13 +96,15 @@ class PayloadConfig:
 class SensorConfig:
     """Virtual force sensor gains (paper §2.4). K = M / (2·dt1·dt2)."""
 
-    dt1: float = 0.02  # s: time to close the pose gap, V_t = log6(T_ph) / dt1
-    dt2: float = 0.5  # s: time to reach V_t, Vdot = (V_t - V) / (2·dt2)
-    # t3: the paper's 0.1215 s filter lags the loop so much that, with the lead t4 + dt1,
-    # it keeps ~10° of phase margin: the antagonism scenario then tumbles instead of
-    # settling (seen in our runs); 0.01 s still smooths the 1 kHz jitter. t4 is the paper's.
-    t3: float = 0.01  # s: first-order output filter time constant
-    t4: float = 0.15  # s: differential link on the end-effector feedback
+    # Defaults chosen with `cocarry tune` for the 500 kg payload (measured, README "Physics"):
+    # the Table 2 step rises in 1.31 s (paper 1.3795 s) with 2.75 N of noise (paper 5.5 N) at a
+    # handle noise of σ = 1 mm, without overshoot, and a one-trainee 57° turn in 2 s overshoots
+    # 9.5 %. The paper's dt1 = 0.02 s, dt2 = 0.5 s with t4 = 0.15 s overshot the step 46 %: the
+    # lead t4 must exceed the time a saturated trainee needs to brake what it set moving.
+    dt1: float = 0.05  # s: time to close the pose gap, V_t = log6(T_ph) / dt1
+    dt2: float = 1.0  # s: time to reach V_t, Vdot = (V_t - V) / (2·dt2)
+    t3: float = 0.06  # s: first-order output filter time constant
+    t4: float = 0.66  # s: differential link on the end-effector feedback
     # How a wrench outside the trainee's box is limited. "project": the wrench in the box
     # nearest the sensor's in the payload's mobility metric G_p⁻¹ (each component held to its
     # own limit, the others free to do what they can: stable and fair, see

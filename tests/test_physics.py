@@ -21,8 +21,8 @@ def test_config_toml_round_trip_and_overrides(tmp_path):
     path = tmp_path / "s.toml"
     path.write_text(cfg.to_toml())
     assert load_config(path) == cfg
-    changed = cfg.with_overrides({"sensor.dt1": 0.04, "trainees.2.force_limit": 150})
-    assert changed.sensor.dt1 == 0.04 and changed.trainees[2].force_limit == 150.0
+    changed = cfg.with_overrides({"sensor.dt1": 2 * cfg.sensor.dt1, "trainees.2.force_limit": 150})
+    assert changed.sensor.dt1 == 2 * cfg.sensor.dt1 and changed.trainees[2].force_limit == 150.0
     assert changed.stiffness == pytest.approx(cfg.stiffness / 2)
 
 
