@@ -34,6 +34,12 @@ Vec3 = tuple[float, float, float]
 Vec6 = tuple[float, float, float, float, float, float]
 
 
+MAX_ROTATIONAL_STIFFNESS = 2e5
+"""N m/rad: the stiffest the virtual sensor may be about a proxy. Measured with the default robot after a
+shove while both trainees hold still (dt2 1 s): 1.19e5 (2 t, 1.5 m, dt1 0.02 s) and 1.44e5 (5 t, 1.5 m,
+dt1 0.04 s) decay, 2.88e5 (5 t, 1.5 m, dt1 0.02 s) limit-cycles at ~95 N p-p."""
+
+
 def _vec(value: Any, n: int, name: str) -> tuple[float, ...]:
     if isinstance(value, (int, float)):
         value = (float(value),) * n
@@ -168,10 +174,13 @@ class RobotConfig:
     joint_damping: Vec6 = (5.0, 5.0, 5.0, 0.05, 0.05, 0.05)  # N s/m, N m s/rad
     gravity: Vec3 = (0.0, 0.0, 0.0)  # weightless station
     # Loop closure on the decoupled triple integrator (see robot.py for why eq. 6 needs ka):
-    # e⃛ + ka·ë + kd·ė + kp·e = 0, here a triple pole at -120 rad/s.
-    kp: Vec6 = (1.728e6,) * 6  # 1/s³
-    kd: Vec6 = (4.32e4,) * 6  # 1/s²
-    ka: Vec6 = (360.0,) * 6  # 1/s
+    # e⃛ + ka·ë + kd·ė + kp·e = 0, here a triple pole at -250 rad/s. The robot is virtual, so its
+    # bandwidth is ours to choose: at -120 rad/s its lag, carrying the sensor wrench as tip load,
+    # limit-cycled a 3 t payload held 1 m off the CoM after a shove (105 N p-p for a minute);
+    # at -250 rad/s it decays (tests/test_physics_6d.py), and Table 2 is unchanged.
+    kp: Vec6 = (1.5625e7,) * 6  # 1/s³
+    kd: Vec6 = (1.875e5,) * 6  # 1/s²
+    ka: Vec6 = (750.0,) * 6  # 1/s
     motor: MotorConfig = field(default_factory=MotorConfig)
     # Estimated parameters = true × factor (the controller's model, paper eq. 13 "~").
     # Cm and Ra are off by the same factor: the static torque-per-volt Cm/Ra of a motor is
@@ -294,10 +303,26 @@ class SessionConfig:
             raise ValueError(f"dt = {self.dt} s is too coarse for the motors (La/Ra = 1 ms); use ≤ 0.01 s")
         if self.sensor.dt1 < self.dt or self.sensor.dt2 < self.dt or self.sensor.t3 < self.dt:
             raise ValueError("sensor.dt1, dt2 and t3 must each be at least one physics step dt")
+        stiffest = max(self.rotational_stiffness(t) for t in self.trainees)
+        if stiffest > MAX_ROTATIONAL_STIFFNESS:
+            raise ValueError(
+                f"the virtual sensor's rotational stiffness at a proxy is {stiffest:.3g} N m/rad, above the "
+                f"{MAX_ROTATIONAL_STIFFNESS:.0e} N m/rad the virtual robot carries without a limit cycle "
+                f"(payload.mass {self.payload.mass:g} kg, proxies up to {max(np.linalg.norm(t.proxy.position) for t in self.trainees):.2g} m "
+                f"off the CoM): raise sensor.dt1 or sensor.dt2 (the stiffness is the payload's inertia at the proxy / (2·dt1·dt2)) "
+                f"or grip nearer the CoM; `cocarry experiment stability` maps the region")
 
     @property
     def trainee_names(self) -> tuple[str, ...]:
         return tuple(t.name for t in self.trainees)
+
+    def rotational_stiffness(self, trainee: TraineeConfig) -> float:
+        """The largest rotational stiffness of the virtual sensor at the trainee's proxy (N m/rad): the
+        biggest eigenvalue of the payload's rotational inertia about the proxy point, I + m(|r|²1 − r rᵀ),
+        over 2·dt1·dt2."""
+        r = np.array(trainee.proxy.position)
+        inertia = np.diag(self.payload.inertia) + self.payload.mass * (r @ r * np.eye(3) - np.outer(r, r))
+        return float(np.linalg.eigvalsh(inertia)[-1]) / (2 * self.sensor.dt1 * self.sensor.dt2)
 
     @property
     def stiffness(self) -> float:

@@ -1,0 +1,159 @@
+"""The physics away from the paper's own cases: random payloads and gains, proxies off the centre
+of mass, tonnes of payload, twist as well as push, the wrist singularity.
+
+Each case runs the compiled session step (``SessionModel.advance_flat``) with the handles held for
+``CHUNK`` ticks at a time, so a 20 s scenario costs well under a second."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from cocarry.server import kernels as K
+from cocarry.server.config import PoseConfig, SessionConfig, default_config
+from cocarry.server.physics import HandleCommands, SessionModel
+from cocarry.server.spatial import Adjoint, EulerZYXFromRot, MatrixExp6, MatrixLog6, RotZYX, RpToTrans, TransInv, adTV
+
+CHUNK = 10
+
+
+def run(cfg: SessionConfig, handles, seconds: float):
+    """(model, times, payload poses, payload twists, wrenches, flags) every CHUNK ticks; ``handles(t, model)``
+    gives the (N, 4, 4) handle poses, held for CHUNK ticks."""
+    model = SessionModel(cfg)
+    n = model.n
+    flat, tick = model.flatten(model.initial_state()), 0
+    rows: dict[str, list] = {"t": [], "T": [], "V": [], "W": [], "S": []}
+    while tick < round(seconds / cfg.dt):
+        c = HandleCommands(np.ones(n, bool), np.tile(np.eye(4), (n, 1, 1)), handles(tick * cfg.dt, model), np.zeros((n, 3)),
+                           np.zeros((n, 3)), np.full(n, tick, np.int64), 0.0, np.zeros(6), 0)  # fmt: skip
+        flat, wrenches, flags = model.advance_flat(flat, tick, c, CHUNK)
+        tick += CHUNK
+        state = model.unflatten(flat, tick)
+        for key, value in (("t", tick * cfg.dt), ("T", state.payload_T), ("V", state.payload_V), ("W", wrenches[-1]), ("S", flags[-1])):
+            rows[key].append(np.array(value, copy=True))
+    return model, *(np.array(rows[k]) for k in ("t", "T", "V", "W", "S"))
+
+
+def two_trainees(mass: float, lever: float, axis: int, dt1: float, dt2: float, **overrides) -> SessionConfig:
+    """Trainee 1 (±400 N, ±60 N m) at −lever, trainee 2 (±200 N, ±30 N m) at +lever along ``axis`` of the payload."""
+    cfg = default_config(2).with_overrides({"payload.mass": mass, "sensor.dt1": dt1, "sensor.dt2": dt2, **overrides})
+    trainees = []
+    for i, t in enumerate(cfg.trainees):
+        p = [0.0, 0.0, 0.0]
+        p[axis] = -lever if i == 0 else lever
+        trainees.append(replace(t, proxy=PoseConfig(position=tuple(p))))
+    return replace(cfg, trainees=tuple(trainees))
+
+
+def payload_goal(goal: np.ndarray, movers=(0,)):
+    """Movers hold their handle where their proxy is with the payload at ``goal`` (x, y, z, θz, θy, θx); others hold still."""
+    G = RpToTrans(RotZYX(*goal[3:]), np.asarray(goal[:3], float))
+
+    def fn(t, model):
+        T0 = model.cfg.payload.initial_pose.matrix()
+        H = np.array([T0 @ T for T in model.T_lcp])
+        for i in movers:
+            H[i] = T0 @ G @ model.T_lcp[i]
+        return H
+
+    return fn
+
+
+def pose6(T: np.ndarray) -> np.ndarray:
+    return np.concatenate([T[:3, 3], EulerZYXFromRot(T[:3, :3], None, 1e-9)])
+
+
+# random (mass, lever, dt1, dt2) sets, not the defaults: seeded, so a failure names its case
+RNG = np.random.default_rng(2026)
+SETS = [(float(RNG.uniform(100, 3000)), float(RNG.uniform(0.2, 1.5)), float(RNG.uniform(0.02, 0.08)), float(RNG.uniform(0.5, 1.5)))
+        for _ in range(4)]  # fmt: skip
+
+
+@pytest.mark.parametrize("mass, lever, dt1, dt2", SETS)
+@pytest.mark.parametrize("what", ["push", "twist"])
+def test_antagonism_along_the_lever_settles_nearer_the_stronger_and_obeys_eq20(mass, lever, dt1, dt2, what):
+    """Proxies off the CoM on x; trainee 1 pushes along x or twists about x, trainee 2 holds still.
+    Trainee 2's box, mapped to trainee 1's grip, fits in trainee 1's (on this axis the lever adds no
+    moment), so trainee 2 saturates on that component and the payload settles nearer trainee 1; trainee 1's
+    gap is then eq. 20 in 6-D, log6(T_p⁻¹ T_h) = 2·dt1·dt2·G_p⁻¹ F₁, within 5 % on its axis; nothing runs away."""
+    cfg = two_trainees(mass, lever, 0, dt1, dt2)
+    k = 0 if what == "push" else 5
+    goal = np.zeros(6)
+    goal[k] = 0.3
+    seconds = 25.0 + mass / 100.0
+    model, t, T, V, W, S = run(cfg, payload_goal(goal), seconds)
+    late = t > seconds - 2.0
+    settled = pose6(T[-1])
+    assert np.abs(V[late]).max() < 1e-3, "not settled"
+    assert settled[k] / goal[k] > 0.5, settled
+    assert S[late, 1, k if what == "push" else 3].all()  # the weaker trainee holds on at its limit
+    assert not S[late, 0].any()  # the stronger does not
+    F1 = W[-1, 0]
+    handle1 = payload_goal(goal)(seconds, model)[0]
+    gap = MatrixLog6(TransInv(T[-1] @ model.T_lcp[0]) @ handle1)
+    G_p = model.sensors.G_p[0]
+    predicted = 2 * dt1 * dt2 * np.linalg.solve(G_p, F1)
+    j = 0 if what == "push" else 3
+    assert gap[j] == pytest.approx(predicted[j], rel=0.05)
+
+
+@pytest.mark.parametrize("mass, lever", [(50.0, 0.0), (500.0, 1.5), (3000.0, 1.0), (5000.0, 1.5)])
+def test_every_axis_at_once_settles_without_running_away(mass, lever):
+    """The paper's six-axis antagonism with tonnes of payload and the proxies up to 1.5 m off the CoM:
+    the payload comes to rest (no growth, no limit cycle) and the net wrench on it vanishes."""
+    cfg = two_trainees(mass, lever, 0, 0.05, 1.0)
+    seconds = 30.0 + mass / 100.0
+    model, t, T, V, W, S = run(cfg, payload_goal(np.full(6, 0.2)), seconds)
+    late, before = t > seconds - 2.0, (t > seconds - 6.0) & (t <= seconds - 4.0)
+    assert np.abs(V[late]).max() < 2e-3
+    assert np.abs(V[late]).max() <= np.abs(V[before]).max() + 1e-9  # decaying, not a limit cycle
+    net = sum(model.wrench_to_lc[i] @ W[-1, i] for i in range(2))
+    assert np.abs(net).max() < 0.02 * np.abs(W[-1]).max() + 1.0
+    assert np.all(np.abs(pose6(T[-1])) < 1.0)  # nowhere near running away
+
+
+@pytest.mark.parametrize("n", [1, 2, 3])
+def test_the_gyroscopic_term_is_counted_once_however_many_hold_the_payload(n):
+    """Each sensor whose handle asks for no acceleration (V̇ = 0) gives only its share of −ad(V)ᵀ G V;
+    mapped to the CoM they add up to the payload's one gyroscopic wrench, for any number of trainees."""
+    rng = np.random.default_rng(n)
+    G = np.diag([800.0, 800.0, 800.0, 120.0, 260.0, 300.0])
+    T_lcp = np.array([MatrixExp6(rng.normal(size=6) * 0.6) for _ in range(n)])
+    G_p = np.array([Adjoint(T).T @ G @ Adjoint(T) for T in T_lcp])
+    V = rng.normal(size=6) * 0.5  # payload twist at the CoM
+    V_E = np.array([Adjoint(TransInv(T)) @ V for T in T_lcp])  # the same motion seen at each proxy
+    ee = np.array([MatrixExp6(rng.normal(size=6) * 0.3) for _ in range(n)])
+    dt1, t4 = 0.05, 0.66
+    handle = np.array([ee[k] @ MatrixExp6(t4 * V_E[k]) @ MatrixExp6(dt1 * V_E[k]) for k in range(n)])
+    out, _ = K.sensor_wrenches(ee, V_E, handle, G_p, np.linalg.inv(G_p), np.full((n, 6), 1e9), np.zeros((n, 6)),
+                               np.ones(n, bool), dt1, 1.0, t4, 1.0, 2)  # fmt: skip
+    at_com = sum(Adjoint(TransInv(T_lcp[k])).T @ out[k] for k in range(n))
+    np.testing.assert_allclose(at_com, -adTV(V, G @ V), rtol=1e-9, atol=1e-9)
+
+
+@pytest.mark.parametrize("mass, lever, dt1", [(50.0, 0.0, 0.02), (1000.0, 1.5, 0.05), (3000.0, 1.0, 0.02), (5000.0, 1.5, 0.04)])
+def test_hold_still_after_a_shove_settles_for_heavy_payloads(mass, lever, dt1):
+    """The coarse stability grid of `make test` (the full one is `cocarry experiment stability`): both
+    trainees hold still, the payload is shoved (a 0.2 s kick), and it comes back to rest."""
+    cfg = two_trainees(mass, lever, 1, dt1, 1.0)
+    model = SessionModel(cfg)
+    n, still = model.n, payload_goal(np.zeros(6), movers=())
+    flat = model.flatten(model.initial_state())
+    kick = np.array([0.3, -0.2, 0.1, 0.05, 0.08, -0.06]) * mass
+    c = HandleCommands(np.ones(n, bool), np.tile(np.eye(4), (n, 1, 1)), still(0.0, model), np.zeros((n, 3)), np.zeros((n, 3)),
+                       np.zeros(n, np.int64), 0.0, kick, 200)  # fmt: skip
+    flat, _, _ = model.advance_flat(flat, 0, c, 20000)
+    V = model.unflatten(flat, 20000).payload_V
+    flat2, _, _ = model.advance_flat(flat, 20000, c, 5000)
+    V2 = model.unflatten(flat2, 25000).payload_V
+    assert np.abs(V2).max() < 1e-3 and np.abs(V2).max() <= np.abs(V).max() + 1e-9
+
+
+def test_a_sensor_too_stiff_for_the_robot_is_refused_at_load_naming_the_bound():
+    """5 t gripped 1.5 m off the CoM with dt1 = 0.02 s limit-cycles (2.88e5 N m/rad): the config refuses it."""
+    with pytest.raises(ValueError, match=r"rotational stiffness at a proxy is 2.88e\+05 N m/rad, above the 2e\+05"):
+        two_trainees(5000.0, 1.5, 1, 0.02, 1.0)
+    two_trainees(5000.0, 1.5, 1, 0.04, 1.0)  # twice as soft: loads
