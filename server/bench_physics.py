@@ -27,7 +27,7 @@ TARGET_TWO_TRAINEE = 0.05  # issue goal for the 2-trainee 6-DOF session
 def _time_case(cfg, motion, seconds: float, repeats: int) -> float:
     best = float("inf")
     for _ in range(repeats):
-        tr = sc.simulate(cfg, motion, seconds, stride=1000)
+        tr = sc.simulate(cfg, motion, seconds, stride=1000, method="step")  # one SessionModel.step a tick
         best = min(best, tr.wall_time / seconds)
     return best
 

@@ -24,6 +24,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "trainee": ("cocarry.clients.trainee_cli", "run scripted VR / real-robot trainees against a server"),
     "dashboard": ("cocarry.web.dashboard_cli", "run the Viser instructor dashboard"),
     "experiment": ("cocarry.server.experiments", "reproduce the paper's experiments (figures + metrics JSON)"),
+    "tune": ("cocarry.server.tune", "choose the sensor gains dt1, dt2, t3, t4 for a payload (targets + stability)"),
     "bench": ("cocarry.server.bench_cli", "benchmarks: physics, latency, replay"),
     "replay": ("cocarry.recordings.replay_cli", "re-simulate an MCAP recording and compare bit for bit"),
     "grade": ("cocarry.recordings.grade_cli", "grade a recording: metrics per trainee and team"),
