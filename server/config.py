@@ -8,8 +8,8 @@ style), never deep in the loop: a config that loads runs.
 Defaults, and why (the paper gives no payload mass or inertia):
 
 * payload: 500 kg box 2.0 × 1.5 × 1.0 m (a rack-sized module). With the
-  default sensor gains dt1 = 0.05 s, dt2 = 1.0 s the generalized stiffness is
-  K = M / (2·dt1·dt2) = 5e3 N/m, so a ±200 N trainee is out-pulled by 4 cm and
+  default sensor gains dt1 = 0.06 s, dt2 = 1.4 s the generalized stiffness is
+  K = M / (2·dt1·dt2) ≈ 3e3 N/m, so a ±200 N trainee is out-pulled by 6.7 cm and
   the ±400 N one moves the load at 0.8 m/s².
 * sensor: dt1, dt2, t3, t4 tuned to beat the paper's Table 2 (see SensorConfig).
 * motors: a small geared DC servo (La = 1 mH, Ra = 1 Ω, Cm = Ce = 0.05, gear 50).
@@ -34,10 +34,13 @@ Vec3 = tuple[float, float, float]
 Vec6 = tuple[float, float, float, float, float, float]
 
 
-MAX_ROTATIONAL_STIFFNESS = 2e5
-"""N m/rad: the stiffest the virtual sensor may be about a proxy. Measured with the default robot after a
-shove while both trainees hold still (dt2 1 s): 1.19e5 (2 t, 1.5 m, dt1 0.02 s) and 1.44e5 (5 t, 1.5 m,
-dt1 0.04 s) decay, 2.88e5 (5 t, 1.5 m, dt1 0.02 s) limit-cycles at ~95 N p-p."""
+MAX_WRIST_DEMAND = 3e6
+"""N m/(rad s²): the most the virtual wrist can be asked to carry, as the sensor's rotational stiffness at
+a proxy times its bandwidth squared, K_θ·ω_s² with ω_s² = 1/(2·dt1·dt2) (the payload's inertia about the
+proxy × ω_s⁴). Above it the robot, carrying the sensor wrench as its tip load, limit-cycles. Measured
+after a shove with both trainees holding still (tests/test_physics_6d.py keeps cases either side):
+at 2.5e6, for (dt1, dt2) = (0.03, 0.5), (0.01, 2), (0.02, 1), (0.06, 0.25) and levers 0–1.5 m, all four
+decay; at 4.5e6 two of the four limit-cycle (46 and 77 N p-p)."""
 
 
 def _vec(value: Any, n: int, name: str) -> tuple[float, ...]:
@@ -102,15 +105,16 @@ class PayloadConfig:
 class SensorConfig:
     """Virtual force sensor gains (paper §2.4). K = M / (2·dt1·dt2)."""
 
-    # Defaults chosen with `cocarry tune` for the 500 kg payload (measured, README "Physics"):
-    # the Table 2 step rises in 1.31 s (paper 1.3795 s) with 2.75 N of noise (paper 5.5 N) at a
-    # handle noise of σ = 1 mm, without overshoot, and a one-trainee 57° turn in 2 s overshoots
-    # 9.5 %. The paper's dt1 = 0.02 s, dt2 = 0.5 s with t4 = 0.15 s overshot the step 46 %: the
-    # lead t4 must exceed the time a saturated trainee needs to brake what it set moving.
-    dt1: float = 0.05  # s: time to close the pose gap, V_t = log6(T_ph) / dt1
-    dt2: float = 1.0  # s: time to reach V_t, Vdot = (V_t - V) / (2·dt2)
-    t3: float = 0.06  # s: first-order output filter time constant
-    t4: float = 0.66  # s: differential link on the end-effector feedback
+    # Defaults measured for the 500 kg payload (README "Physics"): the Table 2 step (0.4 m in x,
+    # handle noise white Gaussian σ = 1 mm on x, sampled at the VR rate of 90 Hz and held) rises
+    # in 1.30 s (paper 1.3795 s) with 3.50 N of noise (paper 5.5 N; 1.45 N with a new draw every
+    # tick) and no overshoot; a one-trainee 57° turn in 2 s overshoots 8.3 %. The paper's
+    # dt1 = 0.02 s, dt2 = 0.5 s with t4 = 0.15 s overshot the step 46 %: the lead t4 must exceed
+    # the time a saturated trainee needs to brake what it set moving.
+    dt1: float = 0.06  # s: time to close the pose gap, V_t = log6(T_ph) / dt1
+    dt2: float = 1.4  # s: time to reach V_t, Vdot = (V_t - V) / (2·dt2)
+    t3: float = 0.1  # s: first-order output filter time constant
+    t4: float = 0.74  # s: differential link on the end-effector feedback
     # How a wrench outside the trainee's box is limited. "project": the wrench in the box
     # nearest the sensor's in the payload's mobility metric G_p⁻¹ (each component held to its
     # own limit, the others free to do what they can: stable and fair, see
@@ -303,14 +307,16 @@ class SessionConfig:
             raise ValueError(f"dt = {self.dt} s is too coarse for the motors (La/Ra = 1 ms); use ≤ 0.01 s")
         if self.sensor.dt1 < self.dt or self.sensor.dt2 < self.dt or self.sensor.t3 < self.dt:
             raise ValueError("sensor.dt1, dt2 and t3 must each be at least one physics step dt")
-        stiffest = max(self.rotational_stiffness(t) for t in self.trainees)
-        if stiffest > MAX_ROTATIONAL_STIFFNESS:
+        demand = self.wrist_demand()
+        if demand > MAX_WRIST_DEMAND:
             raise ValueError(
-                f"the virtual sensor's rotational stiffness at a proxy is {stiffest:.3g} N m/rad, above the "
-                f"{MAX_ROTATIONAL_STIFFNESS:.0e} N m/rad the virtual robot carries without a limit cycle "
-                f"(payload.mass {self.payload.mass:g} kg, proxies up to {max(np.linalg.norm(t.proxy.position) for t in self.trainees):.2g} m "
-                f"off the CoM): raise sensor.dt1 or sensor.dt2 (the stiffness is the payload's inertia at the proxy / (2·dt1·dt2)) "
-                f"or grip nearer the CoM; `cocarry experiment stability` maps the region")
+                f"the virtual sensor asks {demand:.3g} N m/(rad s²) of the virtual wrist (rotational stiffness "
+                f"{max(self.rotational_stiffness(t) for t in self.trainees):.3g} N m/rad at a proxy × bandwidth² "
+                f"1/(2·dt1·dt2) = {1 / (2 * self.sensor.dt1 * self.sensor.dt2):.3g} 1/s²), above the "
+                f"{MAX_WRIST_DEMAND:.0e} it carries without a limit cycle (payload.mass {self.payload.mass:g} kg, "
+                f"proxies up to {max(float(np.linalg.norm(t.proxy.position)) for t in self.trainees):.2g} m off the CoM): "
+                f"raise sensor.dt1 or sensor.dt2 (the demand falls with (dt1·dt2)²) or grip nearer the CoM; "
+                f"`cocarry experiment stability` maps the region")
 
     @property
     def trainee_names(self) -> tuple[str, ...]:
@@ -323,6 +329,11 @@ class SessionConfig:
         r = np.array(trainee.proxy.position)
         inertia = np.diag(self.payload.inertia) + self.payload.mass * (r @ r * np.eye(3) - np.outer(r, r))
         return float(np.linalg.eigvalsh(inertia)[-1]) / (2 * self.sensor.dt1 * self.sensor.dt2)
+
+    def wrist_demand(self) -> float:
+        """K_θ·ω_s² (N m/(rad s²)) at the stiffest proxy: see :data:`MAX_WRIST_DEMAND`."""
+        omega_squared = 1.0 / (2 * self.sensor.dt1 * self.sensor.dt2)
+        return max(self.rotational_stiffness(t) for t in self.trainees) * omega_squared
 
     @property
     def stiffness(self) -> float:
@@ -357,6 +368,10 @@ class SessionConfig:
         breaks an invariant.
         """
         data = self.to_dict()
+        # An inertia derived from the box (inertia = 0 at load) follows a new mass or size; a given one stays.
+        derived = self.payload.inertia == PayloadConfig(mass=self.payload.mass, size=self.payload.size).inertia
+        if derived and "payload.inertia" not in overrides and {"payload.mass", "payload.size"} & set(overrides):
+            data["payload"]["inertia"] = [0.0, 0.0, 0.0]
         for key, value in overrides.items():
             node: Any = data
             parts = key.split(".")

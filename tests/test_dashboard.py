@@ -224,7 +224,7 @@ def test_pure_helpers() -> None:
     assert SATURATED_RGB not in TRAINEE_PALETTE
     # Red must stay unambiguous: no trainee colour is red-dominant.
     assert all(not (r > 150 and g < 100 and b < 100) for r, g, b in TRAINEE_PALETTE)
-    info = SessionInfo.from_toml("s", default_session_toml(n_trainees=3).replace("dt1 = 0.05", "dt1 = 0.03"))
+    info = SessionInfo.from_toml("s", default_session_toml(n_trainees=3).replace(f"dt1 = {default_config().sensor.dt1}", "dt1 = 0.03"))
     assert info.payload_size == default_config().payload.size
     assert [t.name for t in info.trainees] == ["trainee1", "trainee2", "trainee3"]
     assert info.parameters["sensor.dt1"] == 0.03

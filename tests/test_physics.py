@@ -11,7 +11,7 @@ from cocarry.server import paper_scenarios as sc
 from cocarry.server.config import RobotConfig, SessionConfig, default_config, load_config
 from cocarry.server.physics import PayloadDynamics, SessionModel
 from cocarry.server.robot import Kinematics, RobotDynamics, controller_gains, inverse_system_voltages, plant_steps
-from cocarry.server.spatial import Adjoint, RotZYX, RpToTrans, SingularPoseError, TransInv
+from cocarry.server.spatial import Adjoint, MatrixLog6, RotZYX, RpToTrans, SingularPoseError, TransInv
 
 # ---- config ---------------------------------------------------------------------
 
@@ -41,6 +41,16 @@ def test_config_toml_round_trip_and_overrides(tmp_path):
 def test_config_invariants_are_checked_at_load(overrides, message):
     with pytest.raises(ValueError, match=message):
         default_config(2).with_overrides(overrides)
+
+
+def test_a_derived_inertia_follows_mass_and_size_overrides_and_a_given_one_stays():
+    cfg = default_config(2)
+    heavy = cfg.with_overrides({"payload.mass": 3000.0})
+    np.testing.assert_allclose(heavy.payload.inertia, np.array(cfg.payload.inertia) * 6)
+    cube = cfg.with_overrides({"payload.size": [1.5, 1.5, 1.5]})
+    assert cube.payload.inertia == pytest.approx((187.5,) * 3)
+    given = cfg.with_overrides({"payload.inertia": [100.0, 170.0, 250.0]}).with_overrides({"payload.mass": 3000.0})
+    assert given.payload.inertia == (100.0, 170.0, 250.0)
 
 
 def test_config_rejects_bad_toml_with_the_file_name(tmp_path):
@@ -201,8 +211,12 @@ def test_moving_the_whole_scene_moves_every_result_with_it():
 
 
 def test_dual_trainees_each_get_half_the_single_wrench():
+    """Two trainees on one proxy with one motion each feel half of what one alone feels (paper Fig. 11),
+    up to the method's own second-order term: the payload follows a spring of twice the stiffness, which
+    differs from the single case by (ω/ω_s)² of the wrench, ω_s² = 1/(2·dt1·dt2) the sensor's bandwidth."""
     single_cfg, dual_cfg = sc.dual_same_proxy_config()
     motion = sc.sine_all_axes(amplitude=0.05, frequency=0.1)
+    bound = (2 * np.pi * 0.1) ** 2 * 2 * single_cfg.sensor.dt1 * single_cfg.sensor.dt2
     single = sc.simulate(single_cfg, motion, 20.0, stride=20)
     dual = sc.simulate(dual_cfg, motion, 20.0, stride=20)
     after_first_cycle = single.window(10.0)
@@ -210,7 +224,7 @@ def test_dual_trainees_each_get_half_the_single_wrench():
     for i in range(2):
         err = dual.wrench[after_first_cycle, i] - half
         rel = np.sqrt((err**2).mean()) / np.sqrt((half**2).mean())
-        assert rel < 0.02, f"trainee {i}: {rel:.3%} from half the single-trainee wrench"
+        assert rel < bound, f"trainee {i}: {rel:.3%} from half the single-trainee wrench (bound {bound:.3%})"
 
 
 @pytest.fixture(scope="module")
@@ -220,18 +234,20 @@ def antagonism():
 
 
 def test_antagonism_settles_nearer_the_stronger_where_its_box_can_hold_the_weaker(antagonism):
-    """The paper's Fig. 12 (goal 0.4 on all six, proxies ±1 m on x): the payload settles, nearer
-    trainee 1 on x, z, θy, θx. On y and θz it cannot: a y-force of trainee 2 at +1 m is a moment
-    of 2 m × f about trainee 1's grip, which trainee 1's ±60 N m box holds only for |f| ≤ 45 N, so
-    at any rest trainee 2's grip keeps its y (|y + θz·1 m| small) — the lever, not the limits,
-    decides that pair (tests/test_physics_6d.py checks the rule on random sets)."""
+    """The paper's Fig. 12 (goal 0.4 on all six, proxies ±1 m on x): the payload settles, nearer trainee 1's
+    goal than its start on x, z, θx, θy, measured on SE(3) (the twist log6 from each, at the CoM; ZYX angles of
+    three 0.4 rad turns do not add). On y and θz it cannot: a y-force of trainee 2 at +1 m is a moment of
+    2 m × f about trainee 1's grip, which trainee 1's ±60 N m box holds only for |f| ≤ 45 N, so at any rest
+    trainee 2's grip keeps its y — the lever, not the limits, decides that pair."""
     cfg, tr = antagonism
     late = tr.window(27.0)
-    pose = np.concatenate([tr.payload_position[late], tr.payload_zyx[late]], axis=1).mean(axis=0)
-    goal = sc.ANTAGONISM_GOAL
-    free = [0, 2, 4, 5]  # x, z, θy, θx
-    assert np.all(np.abs(goal[free] - pose[free]) < np.abs(pose[free])), pose  # nearer trainee 1
-    assert abs(pose[1] + pose[3] * 1.0) < 0.02, pose  # trainee 2's grip holds its y
+    final = RpToTrans(RotZYX(*tr.payload_zyx[late][-1]), tr.payload_position[late][-1])
+    goal = RpToTrans(RotZYX(*sc.ANTAGONISM_GOAL[3:]), sc.ANTAGONISM_GOAL[:3])
+    from_goal, from_start = MatrixLog6(TransInv(goal) @ final), MatrixLog6(final)
+    free = [0, 2, 3, 4]  # x, z, θx, θy (twist order: v, then ω)
+    assert np.all(np.abs(from_goal[free]) < np.abs(from_start[free])), (from_goal, from_start)
+    grip2, goal_grip2 = final @ cfg.trainees[1].proxy.matrix(), goal @ cfg.trainees[1].proxy.matrix()
+    assert abs(grip2[1, 3]) < 0.05 * abs(goal_grip2[1, 3]), grip2  # trainee 2's grip holds its y
     assert np.linalg.norm(tr.payload_V[late], axis=1).max() < 1e-3  # settled
 
 

@@ -39,13 +39,13 @@ def run(cfg: SessionConfig, handles, seconds: float):
 
 def two_trainees(mass: float, lever: float, axis: int, dt1: float, dt2: float, **overrides) -> SessionConfig:
     """Trainee 1 (±400 N, ±60 N m) at −lever, trainee 2 (±200 N, ±30 N m) at +lever along ``axis`` of the payload."""
-    cfg = default_config(2).with_overrides({"payload.mass": mass, "sensor.dt1": dt1, "sensor.dt2": dt2, **overrides})
+    cfg = default_config(2)
     trainees = []
     for i, t in enumerate(cfg.trainees):
         p = [0.0, 0.0, 0.0]
         p[axis] = -lever if i == 0 else lever
         trainees.append(replace(t, proxy=PoseConfig(position=tuple(p))))
-    return replace(cfg, trainees=tuple(trainees))
+    return replace(cfg, trainees=tuple(trainees)).with_overrides({"payload.mass": mass, "sensor.dt1": dt1, "sensor.dt2": dt2, **overrides})
 
 
 def payload_goal(goal: np.ndarray, movers=(0,)):
@@ -66,10 +66,21 @@ def pose6(T: np.ndarray) -> np.ndarray:
     return np.concatenate([T[:3, 3], EulerZYXFromRot(T[:3, :3], None, 1e-9)])
 
 
-# random (mass, lever, dt1, dt2) sets, not the defaults: seeded, so a failure names its case
-RNG = np.random.default_rng(2026)
-SETS = [(float(RNG.uniform(100, 3000)), float(RNG.uniform(0.2, 1.5)), float(RNG.uniform(0.02, 0.08)), float(RNG.uniform(0.5, 1.5)))
-        for _ in range(4)]  # fmt: skip
+def random_sets(count: int, seed: int) -> list[tuple[float, float, float, float]]:
+    """Random (mass, lever, dt1, dt2) sets, not the defaults, from the region the config accepts (seeded, so a
+    failure names its case): mass 100–3000 kg, lever 0.2–1.5 m, dt1 0.02–0.08 s, dt2 0.5–1.5 s."""
+    rng, sets = np.random.default_rng(seed), []
+    while len(sets) < count:
+        case = (float(rng.uniform(100, 3000)), float(rng.uniform(0.2, 1.5)), float(rng.uniform(0.02, 0.08)), float(rng.uniform(0.5, 1.5)))
+        try:
+            two_trainees(*case[:2], 0, *case[2:])
+        except ValueError:
+            continue  # the config refuses it (too much for the virtual wrist): tested on its own below
+        sets.append(case)
+    return sets
+
+
+SETS = random_sets(4, 2026)
 
 
 @pytest.mark.parametrize("mass, lever, dt1, dt2", SETS)
@@ -152,8 +163,52 @@ def test_hold_still_after_a_shove_settles_for_heavy_payloads(mass, lever, dt1):
     assert np.abs(V2).max() < 1e-3 and np.abs(V2).max() <= np.abs(V).max() + 1e-9
 
 
-def test_a_sensor_too_stiff_for_the_robot_is_refused_at_load_naming_the_bound():
-    """5 t gripped 1.5 m off the CoM with dt1 = 0.02 s limit-cycles (2.88e5 N m/rad): the config refuses it."""
-    with pytest.raises(ValueError, match=r"rotational stiffness at a proxy is 2.88e\+05 N m/rad, above the 2e\+05"):
-        two_trainees(5000.0, 1.5, 1, 0.02, 1.0)
-    two_trainees(5000.0, 1.5, 1, 0.04, 1.0)  # twice as soft: loads
+def shove_and_hold(cfg: SessionConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(payload twist after 25 s, each wrench component's peak-to-peak over the 5 s after) when both
+    trainees hold still and the payload gets a 0.2 s shove."""
+    model = SessionModel(cfg)
+    n, still = model.n, payload_goal(np.zeros(6), movers=())
+    kick = np.array([0.3, -0.2, 0.1, 0.05, 0.08, -0.06]) * cfg.payload.mass
+    c = HandleCommands(np.ones(n, bool), np.tile(np.eye(4), (n, 1, 1)), still(0.0, model), np.zeros((n, 3)), np.zeros((n, 3)),
+                       np.zeros(n, np.int64), 0.0, kick, 200)  # fmt: skip
+    flat, _, _ = model.advance_flat(model.flatten(model.initial_state()), 0, c, 25000)
+    flat, wrenches, _ = model.advance_flat(flat, 25000, c, 5000)
+    return model.unflatten(flat, 30000).payload_V, np.ptp(wrenches, axis=0)
+
+
+@pytest.mark.parametrize("dt1, dt2, lever", [(0.03, 0.5, 1.5), (0.01, 2.0, 1.0), (0.02, 1.0, 0.0), (0.06, 0.25, 0.5)])
+def test_the_wrist_demand_bound_is_where_hold_still_stops_settling(dt1, dt2, lever):
+    """At 5/6 of MAX_WRIST_DEMAND the shoved payload comes to rest whatever makes the demand (gains, lever,
+    mass); at 1.5× it, some of these limit-cycle, and the config refuses every one of them by name."""
+    from cocarry.server.config import MAX_WRIST_DEMAND
+
+    per_kg = two_trainees(10.0, lever, 1, dt1, dt2).wrist_demand() / 10.0
+    ok = two_trainees(MAX_WRIST_DEMAND * 5 / 6 / per_kg, lever, 1, dt1, dt2)
+    V, ripple = shove_and_hold(ok)
+    assert np.abs(V).max() < 1e-6 and ripple.max() < 0.5
+    with pytest.raises(ValueError, match=r"virtual sensor asks 4.5e\+06 N m/\(rad s²\) of the virtual wrist .* above the 3e\+06"):
+        two_trainees(MAX_WRIST_DEMAND * 1.5 / per_kg, lever, 1, dt1, dt2)
+
+
+def test_turning_through_the_wrist_singularity_moves_the_payload_as_about_another_axis():
+    """One trainee grips a cube at its centre and turns it 120° in 4 s about y, so its robot's θ2 crosses
+    π/2, and in a second run about x (no singularity; the same inertia): the payload's turn angle follows
+    the same course within 0.1° (measured: 0.01°)."""
+    cfg = default_config(1, {"payload.size": [1.5, 1.5, 1.5]})
+    cfg = replace(cfg, trainees=(replace(cfg.trainees[0], proxy=PoseConfig()),))
+    assert cfg.payload.inertia == pytest.approx((187.5,) * 3)
+
+    def turning(axis):
+        def fn(t, model):
+            w = np.zeros(6)
+            w[3 + axis] = np.radians(120.0) * min(t / 4.0, 1.0)
+            return (cfg.payload.initial_pose.matrix() @ MatrixExp6(w) @ model.T_lcp[0])[None]
+
+        return fn
+
+    angles = []
+    for axis in (0, 1):
+        _, _, T, _, _, _ = run(cfg, turning(axis), 8.0)
+        angles.append(np.array([np.linalg.norm(MatrixLog6(P)[3:]) for P in T]))
+    assert angles[1].max() > np.radians(118.0)  # it did turn through θ2 = π/2
+    assert np.degrees(np.abs(angles[0] - angles[1]).max()) < 0.1

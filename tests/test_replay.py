@@ -176,14 +176,14 @@ def test_dropped_outputs_are_skipped_but_dropped_inputs_make_replay_inexact(reco
 
 
 def test_counterfactual_writes_a_new_recording_json_and_png(recording: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    code = cocarry_main(["replay", str(recording), "--set", "sensor.dt1=0.06", "--out", str(tmp_path), "--json"])
+    code = cocarry_main(["replay", str(recording), "--set", "sensor.dt1=0.12", "--out", str(tmp_path), "--json"])
     assert code == 0
     report = json.loads(capsys.readouterr().out)
     cf = Path(report["counterfactual"])
     assert cf.exists() and Path(report["json"]).exists() and Path(report["plot"]).stat().st_size > 10_000
-    assert report["overrides"] == {"sensor.dt1": 0.06}
+    assert report["overrides"] == {"sensor.dt1": 0.12}
     assert report["payload_position_max_difference_m"] > 0.0  # a softer sensor moves the payload differently
-    assert 'dt1 = 0.06' in Recording(cf).config_toml
+    assert 'dt1 = 0.12' in Recording(cf).config_toml
     # the counterfactual is itself a faithful recording of its own config: it replays exactly
     assert replay(cf).ok
 
