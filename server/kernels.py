@@ -214,7 +214,7 @@ SATURATION_MODES = ("scale", "clip", "project")
 @njit(cache=True, inline="always")
 def _solve_spd_into(A: np.ndarray, b: np.ndarray, free: np.ndarray, nf: int, L: np.ndarray, x: np.ndarray) -> None:
     """x[free[:nf]] = A[free, free]⁻¹ b[free] by Cholesky (A SPD, so every principal block is);
-    L is an (6, 6) scratch."""
+    L is an (6, 6) scratch, ``free`` the indices (as int64)."""
     for i in range(nf):
         for j in range(i + 1):
             acc = A[free[i], free[j]]
@@ -238,7 +238,7 @@ def _solve_spd_into(A: np.ndarray, b: np.ndarray, free: np.ndarray, nf: int, L: 
 
 @njit(cache=True, inline="always")
 def project_box_into(raw: np.ndarray, W: np.ndarray, limits: np.ndarray, out: np.ndarray, at_limit: np.ndarray,
-                     L: np.ndarray) -> None:
+                     scratch: np.ndarray) -> None:
     """The wrench F in the box |F_j| ≤ limits_j nearest ``raw`` in the metric W:
     ``argmin (F − raw)ᵀ W (F − raw)``; ``at_limit[j]`` says whether component j ends on its bound.
 
@@ -257,11 +257,12 @@ def project_box_into(raw: np.ndarray, W: np.ndarray, limits: np.ndarray, out: np
     the payload the acceleration nearest the sensor's, in the kinetic-energy norm.
 
     Primal-dual active set (exact in a few passes for 6 unknowns); should it ever cycle, projected
-    Gauss–Seidel finishes from the last point (it converges for any SPD W).
+    Gauss–Seidel finishes from the last point (it converges for any SPD W). ``scratch``: (9, 6) floats
+    (no allocation: this runs per trainee per tick).
 
     >>> import numpy as np
     >>> F, at = np.empty(6), np.empty(6, dtype=np.bool_)
-    >>> project_box_into(np.array([3.0, 0, 0, 0, 0, 0]), np.eye(6), np.ones(6), F, at, np.empty((6, 6)))
+    >>> project_box_into(np.array([3.0, 0, 0, 0, 0, 0]), np.eye(6), np.ones(6), F, at, np.empty((9, 6)))
     >>> F.tolist(), at.tolist()
     ([1.0, 0.0, 0.0, 0.0, 0.0, 0.0], [True, False, False, False, False, False])
     """
@@ -274,9 +275,9 @@ def project_box_into(raw: np.ndarray, W: np.ndarray, limits: np.ndarray, out: np
             out[j] = raw[j]
             at_limit[j] = False
         return
-    side = np.empty(6, dtype=np.int64)  # +1 at the upper bound, −1 at the lower, 0 free
-    free = np.empty(6, dtype=np.int64)
-    rhs = np.empty(6)
+    L, rhs = scratch[:6], scratch[6]
+    side = scratch[7].view(np.int64)  # +1 at the upper bound, −1 at the lower, 0 free
+    free = scratch[8].view(np.int64)
     for j in range(6):
         side[j] = 1 if raw[j] > limits[j] else (-1 if raw[j] < -limits[j] else 0)
     converged = False
@@ -330,12 +331,12 @@ def project_box_into(raw: np.ndarray, W: np.ndarray, limits: np.ndarray, out: np
 def sensor_wrenches_into(
     ee_T: np.ndarray, V_E: np.ndarray, handle_T: np.ndarray, G_p: np.ndarray, W_p: np.ndarray, limits: np.ndarray,
     previous: np.ndarray, active: np.ndarray, dt1: float, dt2: float, t4: float, alpha: float, mode: int,
-    out: np.ndarray, over: np.ndarray, S4: np.ndarray, S6: np.ndarray,
+    out: np.ndarray, over: np.ndarray, gaps: np.ndarray, S4: np.ndarray, S6: np.ndarray,
 ) -> None:
-    """:func:`sensor_wrenches` into ``out``, ``over`` (M, 6), with scratch S4 (3, 4, 4) and S6 (12, 6)."""
+    """:func:`sensor_wrenches` into ``out``, ``over``, ``gaps`` (M, 6), with scratch S4 (3, 4, 4) and S6 (15, 6)."""
     E, T_fb_inv, T_ph = S4[0], S4[1], S4[2]
     V_t, V_dot, GV, adGV, raw = S6[0], S6[1], S6[2], S6[3], S6[4]
-    L = S6[6:12]
+    L = S6[6:15]
     holding = 0
     for k in range(V_E.shape[0]):
         if active[k]:
@@ -348,6 +349,7 @@ def sensor_wrenches_into(
             for i in range(6):
                 out[k, i] = 0.0
                 over[k, i] = False
+                gaps[k, i] = 0.0
             continue
         if t4 > 0.0:  # T_fb = T_bE exp(t4 V_E); E holds T_fb before its inverse
             v = V_E[k]
@@ -359,6 +361,7 @@ def sensor_wrenches_into(
         matmul4_into(T_fb_inv, handle_T[k], T_ph)
         log6_into(T_ph, V_t)
         for i in range(6):
+            gaps[k, i] = V_t[i]
             V_dot[i] = (V_t[i] / dt1 - V_E[k, i]) / (2.0 * dt2)
         _mv6_into(G_p[k], V_E[k], GV)
         _adT_into(V_E[k], GV, adGV)
@@ -396,15 +399,16 @@ def sensor_wrenches(
     t4: float,
     alpha: float,
     mode: int,
-) -> tuple[np.ndarray, np.ndarray]:
-    """:class:`cocarry.server.physics.VirtualForceSensors` raw → limit → filter, all trainees.
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:class:`cocarry.server.physics.VirtualForceSensors` raw → limit → filter, all trainees: (wrenches, flags,
+    gaps), the gap being log6(T_fb⁻¹ T_h) (for the energy observer, :func:`energy_flows_into`).
     ``W_p``: the metric of the projection onto the box (G_p⁻¹); ``mode``: :data:`SATURATION_MODES`."""
     m = V_E.shape[0]
-    out = np.empty((m, 6))
+    out, gaps = np.empty((m, 6)), np.empty((m, 6))
     over = np.empty((m, 6), dtype=np.bool_)
     sensor_wrenches_into(ee_T, V_E, handle_T, G_p, W_p, limits, previous, active, dt1, dt2, t4, alpha, mode,
-                         out, over, np.empty((3, 4, 4)), np.empty((12, 6)))  # fmt: skip
-    return out, over
+                         out, over, gaps, np.empty((3, 4, 4)), np.empty((15, 6)))  # fmt: skip
+    return out, over, gaps
 
 
 # ---- payload ---------------------------------------------------------------------------
@@ -696,6 +700,8 @@ def warm_up() -> None:
     inverse_system(*(np.zeros((1, 6)),), m6, m6, m6, m6, m6, *(np.zeros((1, 6)),) * 9, *(np.ones(6),) * 8)
     plant_torques(np.zeros((1, 6)), np.zeros((1, 6)), np.zeros((1, 6)), m6, np.zeros((1, 6)), *(np.ones(6),) * 5)
     end_effectors(np.zeros((1, 6)), np.zeros((1, 6)), m6, eye[None])
+    energy_flows(np.zeros((1, 6)), np.eye(6)[None], z6, z6, np.zeros((1, 6)), np.zeros((1, 6)), eye[None], eye[None],
+                 np.ones(1, dtype=np.bool_), np.eye(6)[None], np.eye(6)[None], one6, 0.02, 0.5, 0.1, 1e-3, np.zeros((1, 5)))
 
 
 # ---- fused stages of the common step (all trainees virtual, spherical wrists, inertial frame) ----
@@ -737,8 +743,8 @@ def stage_outputs(
     q: np.ndarray, qd: np.ndarray, J: np.ndarray, T_bs: np.ndarray, handle_T: np.ndarray, G_p: np.ndarray,
     W_p: np.ndarray, limits: np.ndarray, previous: np.ndarray, active: np.ndarray, scalars: np.ndarray, wrench_to_lc: np.ndarray,
     kick: np.ndarray, T_blc: np.ndarray, V: np.ndarray, T_lcp: np.ndarray, payload: np.ndarray,
-    ee: np.ndarray, V_E: np.ndarray, wrench: np.ndarray, over: np.ndarray, T_new: np.ndarray, V_new: np.ndarray,
-    proxy: np.ndarray, S4: np.ndarray, S6: np.ndarray,
+    ee: np.ndarray, V_E: np.ndarray, wrench: np.ndarray, over: np.ndarray, gaps: np.ndarray, T_new: np.ndarray,
+    V_new: np.ndarray, proxy: np.ndarray, S4: np.ndarray, S6: np.ndarray,
 ) -> None:
     """End effectors, sensor wrenches, the net wrench at the CoM, the payload step and the new proxies,
     into ee, V_E, wrench, over, T_new, V_new, proxy (T_new, V_new alias not T_blc, V); scratch S4 (5, 4, 4), S6 (15, 6).
@@ -746,7 +752,8 @@ def stage_outputs(
     no call that Python passes as a tuple)."""
     dt1, dt2, t4, alpha, mode, dt = scalars[1], scalars[2], scalars[3], scalars[4], int(scalars[5]), scalars[6]
     end_effectors_into(q, qd, J, T_bs, ee, V_E, S4[3])
-    sensor_wrenches_into(ee, V_E, handle_T, G_p, W_p, limits, previous, active, dt1, dt2, t4, alpha, mode, wrench, over, S4[:3], S6[:12])
+    sensor_wrenches_into(ee, V_E, handle_T, G_p, W_p, limits, previous, active, dt1, dt2, t4, alpha, mode, wrench, over, gaps,
+                         S4[:3], S6)  # fmt: skip
     F, xi = S6[12], S6[13]
     for i in range(6):
         F[i] = kick[i]
@@ -855,7 +862,7 @@ def unpack_constants(cf: np.ndarray, n: int, nj: int):  # noqa: ANN201
 STATE_FIELDS = (
     ("payload_T", (4, 4)), ("payload_V", (6,)), ("wrench", (-1, 6)), ("wrench_prev", (-1, 6)), ("saturated", (-1, 6)),
     ("proxy_T", (-1, 4, 4)), ("ee_T", (-1, 4, 4)), ("handle_T", (-1, 4, 4)), ("q", (-1, 6)), ("qd", (-1, 6)),
-    ("qdd", (-1, 6)), ("current", (-1, 6)), ("q_ref_hist", (-1, 3, 6)), ("ik_singular", (-1,)),
+    ("qdd", (-1, 6)), ("current", (-1, 6)), ("q_ref_hist", (-1, 3, 6)), ("ik_singular", (-1,)), ("energy", (-1, 5)),
 )  # fmt: skip
 """The flat state of :func:`session_ticks`: these PhysicsState fields in this order, -1 = trainees
 (booleans and counts stored as float64)."""
@@ -865,12 +872,134 @@ STATE_FIELDS = (
 def unpack_state(s: np.ndarray, n: int):  # noqa: ANN201
     """Views of a flat state (:data:`STATE_FIELDS`), grouped: payload_T, payload_V, (wrench,
     wrench_prev, saturated) (3, n, 6), (proxy_T, ee_T, handle_T) (3, n, 4, 4), (q, q̇, q̈, current)
-    (4, n, 6), q_ref_hist, ik_singular."""
+    (4, n, 6), q_ref_hist, ik_singular, energy (n, 5)."""
     o = 22 + 18 * n
     T3 = s[o : o + 48 * n].reshape((3, n, 4, 4))
     o += 48 * n
     return (s[:16].reshape((4, 4)), s[16:22], s[22 : 22 + 18 * n].reshape((3, n, 6)), T3,
-            s[o : o + 24 * n].reshape((4, n, 6)), s[o + 24 * n : o + 42 * n].reshape((n, 3, 6)), s[o + 42 * n : o + 43 * n])  # fmt: skip
+            s[o : o + 24 * n].reshape((4, n, 6)), s[o + 24 * n : o + 42 * n].reshape((n, 3, 6)), s[o + 42 * n : o + 43 * n],
+            s[o + 43 * n : o + 48 * n].reshape((n, 5)))  # fmt: skip
+
+
+ENERGY_TO_PAYLOAD, ENERGY_FROM_PAYLOAD, ENERGY_FROM_HAND, ENERGY_STORED, ENERGY_BALANCE_RATE = 0, 1, 2, 3, 4
+"""The columns of the ``energy`` state field per trainee: work done on the payload (its positive and its
+negative part) and by the hand on the coupling, summed since the session's start (J); the energy the
+coupling's spring holds now (J); the rate of its energy balance over the last second (W, an exponential
+window of :data:`ENERGY_WINDOW_S`): below zero the coupling generates energy (:func:`energy_flows_into`)."""
+
+ENERGY_WINDOW_S = 1.0
+GENERATION_FLAG_W = 0.01
+"""A coupling whose balance rate (ENERGY_BALANCE_RATE) falls below −this generates energy: flagged. Measured: the
+runs-away per-component clip at a 1 m lever, −474 W within 5 s; a VR handle with 1 mm of 90 Hz jitter, ≥ −0.7 mW."""
+
+
+@njit(cache=True, inline="always")
+def _spring_energy_into(e: np.ndarray, G_p: np.ndarray, W_p: np.ndarray, limits: np.ndarray, scale: float, r: np.ndarray,
+                        F: np.ndarray, at: np.ndarray, scratch: np.ndarray) -> float:
+    """The coupling's spring at the gap e: its saturated force F = P(K e) and its energy
+    ψ(e) = ½ rᵀK⁻¹r − ½ (r − F)ᵀK⁻¹(r − F), r = K e, K = G_p·``scale`` (scale = 1/(2·dt1·dt2)): the convex
+    potential whose gradient :func:`project_box_into` gives. r (6,), scratch (9, 6)."""
+    _mv6_into(G_p, e, r)
+    energy = 0.0
+    for i in range(6):
+        r[i] *= scale
+        energy += 0.5 * e[i] * r[i]
+    project_box_into(r, W_p, limits, F, at, scratch)
+    if at.any():  # K⁻¹ = W_p / scale; inside the box there is nothing to subtract
+        excess = 0.0
+        for i in range(6):
+            wx = 0.0
+            for j in range(6):
+                wx += W_p[i, j] * (r[j] - F[j])
+            excess += (r[i] - F[i]) * wx
+        energy -= 0.5 * excess / scale
+    return energy
+
+
+@njit(cache=True, inline="always")
+def _displacement_into(T0: np.ndarray, T1: np.ndarray, xi: np.ndarray) -> bool:
+    """ξ ≈ log6(T0⁻¹T1) to first order (R0ᵀΔp, and the skew part of R0ᵀR1): a handle's move over one tick,
+    without the trigonometry. False (and ξ = 0) when it did not move."""
+    moved = False
+    for i in range(3):
+        for j in range(4):
+            moved = moved or T0[i, j] != T1[i, j]
+    if not moved:
+        for i in range(6):
+            xi[i] = 0.0
+        return False
+    for i in range(3):
+        xi[i] = T0[0, i] * (T1[0, 3] - T0[0, 3]) + T0[1, i] * (T1[1, 3] - T0[1, 3]) + T0[2, i] * (T1[2, 3] - T0[2, 3])
+    xi[3] = 0.5 * (_RtR(T0, T1, 2, 1) - _RtR(T0, T1, 1, 2))
+    xi[4] = 0.5 * (_RtR(T0, T1, 0, 2) - _RtR(T0, T1, 2, 0))
+    xi[5] = 0.5 * (_RtR(T0, T1, 1, 0) - _RtR(T0, T1, 0, 1))
+    return True
+
+
+@njit(cache=True, inline="always")
+def _RtR(T0: np.ndarray, T1: np.ndarray, a: int, b: int) -> float:
+    """(R0ᵀ R1)[a, b]."""
+    return T0[0, a] * T1[0, b] + T0[1, a] * T1[1, b] + T0[2, a] * T1[2, b]
+
+
+@njit(cache=True, inline="always")
+def energy_flows_into(
+    wrench: np.ndarray, wrench_to_lc: np.ndarray, V_start: np.ndarray, V_end: np.ndarray, gaps: np.ndarray, V_E: np.ndarray,
+    handle_start: np.ndarray, handle_end: np.ndarray, active: np.ndarray, G_p: np.ndarray, W_p: np.ndarray,
+    limits: np.ndarray, dt1: float, dt2: float, t4: float, dt: float, energy: np.ndarray, energy_out: np.ndarray,
+    S6: np.ndarray,
+) -> None:
+    """The passivity observer of each coupling over one tick: ``energy_out = energy +`` this tick's flows.
+
+    The wrench F a sensor held over the tick does work F_lc·V dt on the payload (F_lc at the CoM, V averaged
+    over the tick): its positive part adds to :data:`ENERGY_TO_PAYLOAD`, its negative to
+    :data:`ENERGY_FROM_PAYLOAD`. The coupling's spring (:func:`_spring_energy_into`, at the gap from the end
+    effector to the handle, log6(T_E⁻¹ T_h) ≈ ``gaps`` + t4·V_E from the sensor's led gap log6(T_fb⁻¹ T_h), to first
+    order in t4·V_E) holds ψ, :data:`ENERGY_STORED`; the hand's move over
+    the tick, ξ (:func:`_displacement_into`), does the spring's work ∇ψ·ξ on it, :data:`ENERGY_FROM_HAND` (to first
+    order in the move and the gap). Energy balance of a coupling: from_hand = (to_payload − from_payload) + stored
+    + what it dissipated (the sky-hook damping) − what it generated (the t3 filter's lag, the robot's tracking).
+    A passive coupling keeps ``from_hand − to_payload + from_payload − stored`` ≥ 0 and rising; where it falls,
+    the coupling generates energy. That balance's rate, averaged over an exponential window of
+    :data:`ENERGY_WINDOW_S`, is :data:`ENERGY_BALANCE_RATE`; below −:data:`GENERATION_FLAG_W` it is flagged. An
+    inactive trainee's coupling does no work and holds nothing. S6 (≥ 15, 6) scratch."""
+    F, r, Fs, xi, e = S6[0], S6[1], S6[2], S6[3], S6[4]
+    scratch = S6[6:15]
+    at = np.empty(6, dtype=np.bool_)
+    scale = 1.0 / (2.0 * dt1 * dt2)
+    for k in range(wrench.shape[0]):
+        _mv6_into(wrench_to_lc[k], wrench[k], F)
+        work_payload = 0.0
+        for i in range(6):
+            work_payload += F[i] * 0.5 * (V_start[i] + V_end[i]) * dt
+        energy_out[k, 0] = energy[k, 0] + max(work_payload, 0.0)
+        energy_out[k, 1] = energy[k, 1] + max(-work_payload, 0.0)
+        energy_out[k, 2], energy_out[k, 3] = energy[k, 2], 0.0
+        if active[k]:
+            for i in range(6):
+                e[i] = gaps[k, i] + t4 * V_E[k, i]
+            energy_out[k, 3] = _spring_energy_into(e, G_p[k], W_p[k], limits[k], scale, r, Fs, at, scratch)
+            if _displacement_into(handle_start[k], handle_end[k], xi):
+                work_hand = 0.0
+                for i in range(6):
+                    work_hand += Fs[i] * xi[i]
+                energy_out[k, 2] = energy[k, 2] + work_hand
+        before = energy[k, 2] - energy[k, 0] + energy[k, 1] - energy[k, 3]
+        after = energy_out[k, 2] - energy_out[k, 0] + energy_out[k, 1] - energy_out[k, 3]
+        energy_out[k, 4] = energy[k, 4] + ((after - before) / dt - energy[k, 4]) * (dt / ENERGY_WINDOW_S)
+
+
+@njit(cache=True)
+def energy_flows(
+    wrench: np.ndarray, wrench_to_lc: np.ndarray, V_start: np.ndarray, V_end: np.ndarray, gaps: np.ndarray, V_E: np.ndarray,
+    handle_start: np.ndarray, handle_end: np.ndarray, active: np.ndarray, G_p: np.ndarray, W_p: np.ndarray,
+    limits: np.ndarray, dt1: float, dt2: float, t4: float, dt: float, energy: np.ndarray,
+) -> np.ndarray:
+    """:func:`energy_flows_into` into a new (n, 5) array (the general step's)."""
+    out = np.empty_like(energy)
+    energy_flows_into(wrench, wrench_to_lc, V_start, V_end, gaps, V_E, handle_start, handle_end, active, G_p, W_p, limits,
+                      dt1, dt2, t4, dt, energy, out, np.empty((15, 6)))  # fmt: skip
+    return out
 
 
 def jacobian_cache(n: int, nj: int) -> np.ndarray:
@@ -989,7 +1118,7 @@ def session_ticks_batch(ks, tick0s, packed, cf, ints, s_in, s_outs, trace_wrench
     # One scratch buffer: two flat states (this tick's start and its end, swapped after each tick),
     # then J, dJ/dt at both, M and its factor, the joint vectors, the references, V_E, 4×4 and 6-vector scratch.
     size, m6, mJ = s_in.shape[0], 6 * n, 6 * n * nj
-    buf = np.zeros(2 * size + 4 * mJ + 2 * nj * nj + 4 * nj + 6 * m6 + 80 + 90 + 6)
+    buf = np.zeros(2 * size + 4 * mJ + 2 * nj * nj + 4 * nj + 7 * m6 + 80 + 90 + 6)
     for i in range(size):
         buf[i] = s_in[i]
     s_c, s_n = buf[:size], buf[size : 2 * size]
@@ -1003,14 +1132,14 @@ def session_ticks_batch(ks, tick0s, packed, cf, ints, s_in, s_outs, trace_wrench
     vj = buf[o : o + 4 * nj].reshape((4, nj))
     o += 4 * nj
     tau, rate, jerk, acc = vj[0], vj[1], vj[2], vj[3]
-    refs = buf[o : o + 6 * m6].reshape((6, n, 6))  # q, q̇, q̈, q⃛, Ḟ_tip references; [5] V_E
-    o += 6 * m6
-    V_E = refs[5]
+    refs = buf[o : o + 7 * m6].reshape((7, n, 6))  # q, q̇, q̈, q⃛, Ḟ_tip references; [5] V_E, [6] the sensors' gaps
+    o += 7 * m6
+    V_E, gaps = refs[5], refs[6]
     S4 = buf[o : o + 80].reshape((5, 4, 4))
     S6 = buf[o + 80 : o + 170].reshape((15, 6))
     kick_off = buf[o + 170 : o + 176]  # zeros: the kick once it has ended
-    T_c, V_c, W_c, P_c, Q_c, hist, ik = unpack_state(s_c, n)
-    T_n, V_n, W_n, P_n, Q_n, new_hist, ik_n = unpack_state(s_n, n)
+    T_c, V_c, W_c, P_c, Q_c, hist, ik, E_c = unpack_state(s_c, n)
+    T_n, V_n, W_n, P_n, Q_n, new_hist, ik_n, E_n = unpack_state(s_n, n)
     for k in range(n):
         if not _cached_jacobian(jcache[k], Q_c[0, k], Q_c[1, k], J[k], Jd[k]):
             chain.jacobian_rate_into(kind, axis, vec3[1], ends[1], Q_c[0, k], Q_c[1, k], cws, Jc, J[k], Jd[k])
@@ -1074,7 +1203,7 @@ def session_ticks_batch(ks, tick0s, packed, cf, ints, s_in, s_outs, trace_wrench
             over = trace_saturated[t]
             stage_outputs(
                 q_n, qd_n, J_new, T_bs, handle, G_p, W_p, limits, w_c, active, scalars, wrench_to_lc, F_kick, T_c, V_c, T_lcp,
-                payload, P_n[1], V_E, W_n[0], over, T_n, V_n, P_n[0], S4, S6,
+                payload, P_n[1], V_E, W_n[0], over, gaps, T_n, V_n, P_n[0], S4, S6,
             )  # fmt: skip
             for k in range(n):
                 for i in range(6):
@@ -1082,8 +1211,10 @@ def session_ticks_batch(ks, tick0s, packed, cf, ints, s_in, s_outs, trace_wrench
                     W_n[1, k, i] = w_c[k, i]
                     W_n[2, k, i] = over[k, i]
             s_c, s_n = s_n, s_c
-            T_c, V_c, W_c, P_c, Q_c, hist, ik, T_n, V_n, W_n, P_n, Q_n, new_hist, ik_n = (
-                T_n, V_n, W_n, P_n, Q_n, new_hist, ik_n, T_c, V_c, W_c, P_c, Q_c, hist, ik)  # fmt: skip
+            energy_flows_into(W_n[0], wrench_to_lc, V_c, V_n, gaps, V_E, P_c[2], P_n[2], active, G_p, W_p, limits,
+                              scalars[1], scalars[2], scalars[3], dt, E_c, E_n, S6)
+            T_c, V_c, W_c, P_c, Q_c, hist, ik, E_c, T_n, V_n, W_n, P_n, Q_n, new_hist, ik_n, E_n = (
+                T_n, V_n, W_n, P_n, Q_n, new_hist, ik_n, E_n, T_c, V_c, W_c, P_c, Q_c, hist, ik, E_c)  # fmt: skip
             J, J_new = J_new, J
             Jd, Jd_new = Jd_new, Jd
             t += 1

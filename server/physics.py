@@ -112,7 +112,8 @@ class PhysicsState:
     qdd: np.ndarray  # (N, 6)
     current: np.ndarray  # (N, 6) armature currents
     q_ref_hist: np.ndarray  # (N, 3, 6) IK references at the last three steps (newest first)
-    ik_singular: np.ndarray  # (N,) int: steps where IK refused the target (held the last one)
+    ik_singular: np.ndarray  # (N,) int: steps with the target near the wrist singularity (θ1 rate-limited there)
+    energy: np.ndarray  # (N, 5) the passivity observer per coupling (kernels.ENERGY_TO_PAYLOAD … ENERGY_BALANCE_RATE)
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """All fields as numpy arrays (for bit-exact comparison and serialisation)."""
@@ -246,8 +247,8 @@ class VirtualForceSensors:
 
     def wrenches(
         self, ee_T: np.ndarray, V_E: np.ndarray, handle_T: np.ndarray, previous: np.ndarray, active: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """(filtered wrenches, saturation flags), (M, 6) each; an inactive trainee gets zeros.
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(filtered wrenches, saturation flags, gaps log6(T_fb⁻¹ T_h)), (M, 6) each; an inactive trainee gets zeros.
 
         ``ee_T`` end-effector poses T_bE, ``V_E`` their body twists, ``handle_T`` the handles
         T_bh, ``previous`` last step's outputs. Per trainee (compiled in :mod:`kernels`):
@@ -345,6 +346,7 @@ class SessionModel:
             current=np.zeros((n, 6)),
             q_ref_hist=np.zeros((n, 3, 6)),
             ik_singular=np.zeros(n, dtype=np.int64),
+            energy=np.zeros((n, 5)),
         )
 
     def hold_inputs(self, state: PhysicsState) -> StepInputs:
@@ -414,13 +416,18 @@ class SessionModel:
                 V_E = (J_new @ qdv[:, :, None])[:, :, 0]
             # 3. virtual force sensors; a released hand lets go (zero wrench, the filter restarts from zero).
             active = np.ascontiguousarray(np.asarray(inputs.handle_active, dtype=bool)[vr])
-            wv, sv = self.sensors.wrenches(eev, V_E, np.ascontiguousarray(inputs.handle_T[vr], dtype=float), F_tip, active)
+            wv, sv, gv = self.sensors.wrenches(eev, V_E, np.ascontiguousarray(inputs.handle_T[vr], dtype=float), F_tip, active)
             if all_virtual:
                 q, qd, qdd, current, q_ref_hist, ee_T, wrench, saturated = qv, qdv, qddv, currentv, histv, eev, wv, sv
+                gaps, ee_V = gv, V_E
             else:
+                gaps, ee_V = np.zeros((n, 6)), np.zeros((n, 6))
                 q[vr], qd[vr], qdd[vr], current[vr], q_ref_hist[vr], ee_T[vr], wrench[vr], saturated[vr] = (
                     qv, qdv, qddv, currentv, histv, eev, wv, sv
                 )
+                gaps[vr], ee_V[vr] = gv, V_E
+        else:
+            gaps, ee_V = np.zeros((n, 6)), np.zeros((n, 6))
         for i in self.real:
             if inputs.handle_active[i]:
                 wrench[i] = np.clip(inputs.measured_wrench[i], -self.limits[i], self.limits[i])
@@ -428,6 +435,16 @@ class SessionModel:
         # 4. payload.
         F = np.asarray(inputs.kick_wrench, dtype=float) + (self.wrench_to_lc @ wrench[:, :, None]).sum(axis=0)[:, 0]
         T_new, V_new = self.payload.step(T_blc, V, F, dt)
+        handle_T = np.array(inputs.handle_T, dtype=float)
+        active = np.asarray(inputs.handle_active, dtype=bool)
+        if self.real.size:  # a real trainee's coupling is its own robot: only its work on the payload is observed
+            active = active & ~self.is_real
+        G_p, W_p = (np.zeros((n, 6, 6)), np.tile(np.eye(6), (n, 1, 1))) if self.virtual_index.size != n else (self.sensors.G_p, self.sensors.W_p)
+        if self.virtual_index.size != n:
+            G_p[self.virtual_index], W_p[self.virtual_index] = self.sensors.G_p, self.sensors.W_p
+        energy = kernels.energy_flows(wrench, self.wrench_to_lc, V, V_new, gaps, ee_V, state.handle_T, handle_T, active, G_p,
+                                      W_p, self.limits, self.cfg.sensor.dt1, self.cfg.sensor.dt2, self.cfg.sensor.t4, dt,
+                                      state.energy)  # fmt: skip
         return PhysicsState(
             tick=state.tick + 1,
             time=(state.tick + 1) * dt,
@@ -438,13 +455,14 @@ class SessionModel:
             saturated=saturated,
             proxy_T=T_new @ self.T_lcp,
             ee_T=ee_T,
-            handle_T=np.array(inputs.handle_T, dtype=float),
+            handle_T=handle_T,
             q=q,
             qd=qd,
             qdd=qdd,
             current=current,
             q_ref_hist=q_ref_hist,
             ik_singular=ik_singular,
+            energy=energy,
         )
 
     def _pack_fused_constants(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

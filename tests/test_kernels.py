@@ -71,7 +71,7 @@ def test_sensor_kernel_matches_the_reference_formula():
     previous = rng.normal(size=(m, 6))
     active = np.array([True, True, False])
     dt1, dt2, t4, alpha = 0.02, 0.5, 0.15, 0.1
-    outputs = {mode: K.sensor_wrenches(ee, V_E, handle, G_p, W_p, limits, previous, active, dt1, dt2, t4, alpha, i)
+    outputs = {mode: K.sensor_wrenches(ee, V_E, handle, G_p, W_p, limits, previous, active, dt1, dt2, t4, alpha, i)[:2]
                for i, mode in enumerate(K.SATURATION_MODES)}
     for k in range(m):
         if not active[k]:
@@ -110,7 +110,7 @@ def test_the_projection_onto_the_box_is_monotone_and_clipping_is_not(seed):
     T_lcp = S.RpToTrans(S.RotZYX(*rng.uniform(-np.pi, np.pi, 3)), lever)
     W = np.linalg.inv(S.InertiaAtFrame(G, T_lcp))
     limits = np.array([400.0] * 3 + [60.0] * 3) * rng.uniform(0.3, 1.0)
-    F, at, L = np.empty(6), np.empty(6, dtype=np.bool_), np.empty((6, 6))
+    F, at, L = np.empty(6), np.empty(6, dtype=np.bool_), np.empty((9, 6))
 
     def project(r):
         K.project_box_into(r, W, limits, F, at, L)

@@ -139,7 +139,7 @@ def test_the_gyroscopic_term_is_counted_once_however_many_hold_the_payload(n):
     ee = np.array([MatrixExp6(rng.normal(size=6) * 0.3) for _ in range(n)])
     dt1, t4 = 0.05, 0.66
     handle = np.array([ee[k] @ MatrixExp6(t4 * V_E[k]) @ MatrixExp6(dt1 * V_E[k]) for k in range(n)])
-    out, _ = K.sensor_wrenches(ee, V_E, handle, G_p, np.linalg.inv(G_p), np.full((n, 6), 1e9), np.zeros((n, 6)),
+    out, _, _ = K.sensor_wrenches(ee, V_E, handle, G_p, np.linalg.inv(G_p), np.full((n, 6), 1e9), np.zeros((n, 6)),
                                np.ones(n, bool), dt1, 1.0, t4, 1.0, 2)  # fmt: skip
     at_com = sum(Adjoint(TransInv(T_lcp[k])).T @ out[k] for k in range(n))
     np.testing.assert_allclose(at_com, -adTV(V, G @ V), rtol=1e-9, atol=1e-9)
@@ -212,3 +212,39 @@ def test_turning_through_the_wrist_singularity_moves_the_payload_as_about_anothe
         angles.append(np.array([np.linalg.norm(MatrixLog6(P)[3:]) for P in T]))
     assert angles[1].max() > np.radians(118.0)  # it did turn through θ2 = π/2
     assert np.degrees(np.abs(angles[0] - angles[1]).max()) < 0.1
+
+
+def final_energy(cfg: SessionConfig, handles, seconds: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """(energy state (N, 5) at the end, the lowest balance rate seen per trainee, the payload's kinetic energy)."""
+    model = SessionModel(cfg)
+    n = model.n
+    flat, tick, lowest = model.flatten(model.initial_state()), 0, np.full(n, np.inf)
+    while tick < round(seconds / cfg.dt):
+        c = HandleCommands(np.ones(n, bool), np.tile(np.eye(4), (n, 1, 1)), handles(tick * cfg.dt, model), np.zeros((n, 3)),
+                           np.zeros((n, 3)), np.full(n, tick, np.int64), 0.0, np.zeros(6), 0)  # fmt: skip
+        flat, _, _ = model.advance_flat(flat, tick, c, CHUNK)
+        tick += CHUNK
+        state = model.unflatten(flat, tick)
+        lowest = np.minimum(lowest, state.energy[:, K.ENERGY_BALANCE_RATE])
+    G = model.payload.G
+    return state.energy, lowest, 0.5 * state.payload_V @ G @ state.payload_V
+
+
+def test_the_energy_observer_balances_the_payload_and_flags_a_generating_coupling():
+    """What the couplings put into the payload minus what they took out is its kinetic energy (to 0.1 %); the
+    default coupling's balance (hand − net to the payload − stored) never falls, while the per-component clip
+    at a 1 m lever — which runs away — is flagged as generating within seconds."""
+
+    def moving(t, model):
+        goal = np.array([0.2, -0.1, 0.05, 0.3, 0.1, -0.2]) * np.sin(0.8 * t)
+        return payload_goal(goal)(t, model)
+
+    cfg = two_trainees(800.0, 1.0, 0, 0.06, 1.4)
+    energy, lowest, kinetic = final_energy(cfg, moving, 6.0)
+    net = (energy[:, K.ENERGY_TO_PAYLOAD] - energy[:, K.ENERGY_FROM_PAYLOAD]).sum()
+    assert kinetic > 1.0 and net == pytest.approx(kinetic, rel=1e-3)
+    balance = energy[:, K.ENERGY_FROM_HAND] - energy[:, K.ENERGY_TO_PAYLOAD] + energy[:, K.ENERGY_FROM_PAYLOAD] - energy[:, K.ENERGY_STORED]
+    assert np.all(balance > 0) and np.all(lowest > -K.GENERATION_FLAG_W)
+    clip = two_trainees(500.0, 1.0, 0, 0.06, 1.4, **{"sensor.saturation": "clip"})
+    _, lowest_clip, _ = final_energy(clip, payload_goal(np.full(6, 0.2)), 8.0)
+    assert lowest_clip.min() < -100 * K.GENERATION_FLAG_W
