@@ -942,7 +942,7 @@ def _RtR(T0: np.ndarray, T1: np.ndarray, a: int, b: int) -> float:
     return T0[0, a] * T1[0, b] + T0[1, a] * T1[1, b] + T0[2, a] * T1[2, b]
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)  # not inlined: inside the step's loop its code slowed the rest more than a call costs
 def energy_flows_into(
     wrench: np.ndarray, wrench_to_lc: np.ndarray, V_start: np.ndarray, V_end: np.ndarray, gaps: np.ndarray, V_E: np.ndarray,
     handle_start: np.ndarray, handle_end: np.ndarray, active: np.ndarray, G_p: np.ndarray, W_p: np.ndarray,
