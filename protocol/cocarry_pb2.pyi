@@ -192,7 +192,7 @@ class WrenchOut(_message.Message):
     def __init__(self, schema_version: _Optional[int] = ..., session: _Optional[str] = ..., trainee: _Optional[str] = ..., tick: _Optional[int] = ..., sim_time: _Optional[float] = ..., answers_seq: _Optional[int] = ..., answers_client_time_ns: _Optional[int] = ..., server_time_ns: _Optional[int] = ..., frame: _Optional[str] = ..., wrench: _Optional[_Union[Wrench, _Mapping]] = ..., saturation: _Optional[int] = ..., status: _Optional[_Union[TraineeStatus, str]] = ..., proxy_command: _Optional[_Union[Pose, _Mapping]] = ...) -> None: ...
 
 class TraineeState(_message.Message):
-    __slots__ = ("trainee", "role", "status", "proxy", "end_effector", "handle", "wrench", "saturation", "last_seq")
+    __slots__ = ("trainee", "role", "status", "proxy", "end_effector", "handle", "wrench", "saturation", "last_seq", "energy_to_payload_j", "energy_from_payload_j", "energy_from_hand_j", "energy_stored_j", "energy_balance_rate_w", "generating_energy")
     TRAINEE_FIELD_NUMBER: _ClassVar[int]
     ROLE_FIELD_NUMBER: _ClassVar[int]
     STATUS_FIELD_NUMBER: _ClassVar[int]
@@ -202,6 +202,12 @@ class TraineeState(_message.Message):
     WRENCH_FIELD_NUMBER: _ClassVar[int]
     SATURATION_FIELD_NUMBER: _ClassVar[int]
     LAST_SEQ_FIELD_NUMBER: _ClassVar[int]
+    ENERGY_TO_PAYLOAD_J_FIELD_NUMBER: _ClassVar[int]
+    ENERGY_FROM_PAYLOAD_J_FIELD_NUMBER: _ClassVar[int]
+    ENERGY_FROM_HAND_J_FIELD_NUMBER: _ClassVar[int]
+    ENERGY_STORED_J_FIELD_NUMBER: _ClassVar[int]
+    ENERGY_BALANCE_RATE_W_FIELD_NUMBER: _ClassVar[int]
+    GENERATING_ENERGY_FIELD_NUMBER: _ClassVar[int]
     trainee: str
     role: Role
     status: TraineeStatus
@@ -211,7 +217,13 @@ class TraineeState(_message.Message):
     wrench: Wrench
     saturation: int
     last_seq: int
-    def __init__(self, trainee: _Optional[str] = ..., role: _Optional[_Union[Role, str]] = ..., status: _Optional[_Union[TraineeStatus, str]] = ..., proxy: _Optional[_Union[Pose, _Mapping]] = ..., end_effector: _Optional[_Union[Pose, _Mapping]] = ..., handle: _Optional[_Union[Pose, _Mapping]] = ..., wrench: _Optional[_Union[Wrench, _Mapping]] = ..., saturation: _Optional[int] = ..., last_seq: _Optional[int] = ...) -> None: ...
+    energy_to_payload_j: float
+    energy_from_payload_j: float
+    energy_from_hand_j: float
+    energy_stored_j: float
+    energy_balance_rate_w: float
+    generating_energy: bool
+    def __init__(self, trainee: _Optional[str] = ..., role: _Optional[_Union[Role, str]] = ..., status: _Optional[_Union[TraineeStatus, str]] = ..., proxy: _Optional[_Union[Pose, _Mapping]] = ..., end_effector: _Optional[_Union[Pose, _Mapping]] = ..., handle: _Optional[_Union[Pose, _Mapping]] = ..., wrench: _Optional[_Union[Wrench, _Mapping]] = ..., saturation: _Optional[int] = ..., last_seq: _Optional[int] = ..., energy_to_payload_j: _Optional[float] = ..., energy_from_payload_j: _Optional[float] = ..., energy_from_hand_j: _Optional[float] = ..., energy_stored_j: _Optional[float] = ..., energy_balance_rate_w: _Optional[float] = ..., generating_energy: _Optional[bool] = ...) -> None: ...
 
 class SessionState(_message.Message):
     __slots__ = ("schema_version", "session", "tick", "sim_time", "server_time_ns", "paused", "payload_pose", "payload_twist", "trainees", "team_wrench", "internal_wrench", "recording")

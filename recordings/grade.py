@@ -3,7 +3,7 @@
 Inputs are the recorded outputs (what the trainees experienced):
 
 * SessionState (60 Hz): payload pose and twist, team and internal wrench,
-  each trainee's wrench / saturation / status;
+  each trainee's wrench / saturation / status and its coupling's energy observer;
 * WrenchOut per trainee (250 Hz): the finer wrench and saturation series
   (used for per-trainee wrench metrics when present, else the states').
 
@@ -12,7 +12,10 @@ position to the target): time to target, final position / orientation error,
 rise time (10-90 %), overshoot, settling time, residual speed on arrival,
 steady-state noise; team and internal (squeeze) force, and the internal share.
 Trainee metrics: peak / mean / RMS force and torque, time saturated (any,
-force, torque), load share, force noise in the steady state, time per status.
+force, torque), load share, force noise in the steady state, time per status;
+the coupling's energy (the last SessionState's: put into / taken out of the
+payload, done by the hand, since the session's start or its last reset), its
+lowest balance rate and the time it was flagged as generating energy.
 
 The target position comes from (first found): ``--target``, the rubric's
 ``[target] position``, the session config (``task.target`` /
@@ -68,6 +71,14 @@ class TraineeSeries:
     saturation: np.ndarray  # (T,) SaturationBit masks
     status: np.ndarray  # (T,) TraineeStatus
     source: str  # "WrenchOut" or "SessionState"
+    # the coupling's energy observer, from the SessionStates (their own times: the wrench's may be WrenchOut's)
+    energy_t: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    energy: np.ndarray = field(default_factory=lambda: np.zeros((0, 5)))  # (S, 5) ENERGY_COLUMNS
+    generating: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))  # (S,) generating_energy
+
+
+ENERGY_COLUMNS = ("energy_to_payload_j", "energy_from_payload_j", "energy_from_hand_j", "energy_stored_j", "energy_balance_rate_w")
+"""The TraineeState fields of :attr:`TraineeSeries.energy`, in column order."""
 
 
 @dataclass
@@ -104,7 +115,10 @@ def load_series(recording: Recording, progress: Callable[[int], None] | None = N
                 if tr.trainee not in per_state:
                     per_state[tr.trainee] = []
                     order.append(tr.trainee)
-                per_state[tr.trainee].append((st.sim_time, *_w6(tr.wrench), tr.saturation, tr.status))
+                per_state[tr.trainee].append(
+                    (st.sim_time, *_w6(tr.wrench), tr.saturation, tr.status, tr.energy_to_payload_j, tr.energy_from_payload_j,
+                     tr.energy_from_hand_j, tr.energy_stored_j, tr.energy_balance_rate_w, tr.generating_energy)
+                )  # fmt: skip
         elif msg.schema == "cocarry.v1.WrenchOut":  # (~700 a simulated second: attributes read once each)
             w = parse_wrench_out(msg.data)
             rows = per_wrench.get(w.trainee)
@@ -121,12 +135,17 @@ def load_series(recording: Recording, progress: Callable[[int], None] | None = N
         t=a[:, 0], position=a[:, 1:4], quaternion=a[:, 4:8], twist=a[:, 8:14], team=a[:, 14:20], internal=a[:, 20:26]
     )
     for name in order:
-        rows, source = (per_wrench[name], "WrenchOut") if per_wrench.get(name) else (per_state[name], "SessionState")
-        b = np.array(rows, dtype=float).reshape(-1, 9)
-        b = b[np.argsort(b[:, 0], kind="stable")]
+        e = np.array(per_state.get(name, []), dtype=float).reshape(-1, 15)
+        e = e[np.argsort(e[:, 0], kind="stable")]
+        if per_wrench.get(name):
+            b, source = np.array(per_wrench[name], dtype=float).reshape(-1, 9), "WrenchOut"
+            b = b[np.argsort(b[:, 0], kind="stable")]
+        else:
+            b, source = e[:, :9], "SessionState"
         series.trainees[name] = TraineeSeries(
-            t=b[:, 0], wrench=b[:, 1:7], saturation=b[:, 7].astype(np.int64), status=b[:, 8].astype(np.int64), source=source
-        )
+            t=b[:, 0], wrench=b[:, 1:7], saturation=b[:, 7].astype(np.int64), status=b[:, 8].astype(np.int64), source=source,
+            energy_t=e[:, 0], energy=e[:, 9:14], generating=e[:, 14] != 0.0,
+        )  # fmt: skip
     return series
 
 
@@ -285,6 +304,21 @@ def trainee_metrics(ts: TraineeSeries, steady_from_s: float) -> dict[str, Any]:
     )
     for code, name in STATUS_NAMES.items():
         out[f"time_{name}_s"] = float(np.sum(dt[ts.status == code]))
+    out.update(energy_metrics(ts))
+    return out
+
+
+def energy_metrics(ts: TraineeSeries) -> dict[str, float]:
+    """The coupling's passivity observer: the last SessionState's cumulative energies (J, since the
+    session's start or its last reset), the lowest balance rate (W) and the time the coupling was
+    flagged as generating energy (the SessionStates' intervals with ``generating_energy``); NaN
+    without SessionStates."""
+    if len(ts.energy_t) == 0:
+        return {**{k: math.nan for k in ENERGY_COLUMNS[:3]}, "energy_balance_rate_min_w": math.nan, "time_generating_energy_s": math.nan}
+    last = ts.energy[-1]
+    out = {k: float(last[c]) for c, k in enumerate(ENERGY_COLUMNS[:3])}
+    out["energy_balance_rate_min_w"] = float(np.min(ts.energy[:, 4]))
+    out["time_generating_energy_s"] = float(np.sum(sample_durations(ts.energy_t)[ts.generating]))
     return out
 
 
@@ -441,7 +475,8 @@ def format_table(report: dict[str, Any]) -> str:
 
 
 def plot_report(s: Series, report: dict[str, Any], out_dir: str | Path, stem: str) -> list[str]:
-    """PNG plots ``<stem>.payload.png`` / ``<stem>.wrench.png`` into ``out_dir``; returns their paths."""
+    """PNG plots ``<stem>.payload.png`` / ``<stem>.wrench.png`` / ``<stem>.energy.png`` (when the states carry
+    the couplings' energy observers) into ``out_dir``; returns their paths."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -489,6 +524,27 @@ def plot_report(s: Series, report: dict[str, Any], out_dir: str | Path, stem: st
         axes[0].set_ylabel("force (N)")
         axes[1].set_ylabel("torque (N m)")
         written.append(_save(fig, axes, f"{stem}: wrenches", out_dir / f"{stem}.wrench.png"))
+    observed = {name: ts for name, ts in s.trainees.items() if len(ts.energy_t) and np.any(ts.energy != 0.0)}
+    if observed:
+        from cocarry.server.kernels import GENERATION_FLAG_W
+
+        fig, axes = plt.subplots(2, 1, figsize=(9, 6.5), sharex=True)
+        t0 = float(s.t[0]) if len(s.t) else min(float(ts.energy_t[0]) for ts in observed.values())
+        for i, name in enumerate(s.trainees):
+            ts = observed.get(name)
+            if ts is None:
+                continue
+            tt = ts.energy_t - t0
+            axes[0].plot(tt, ts.energy[:, 0], color=f"C{i}", label=f"{name} into payload")
+            axes[0].plot(tt, ts.energy[:, 1], color=f"C{i}", ls="--", label=f"{name} out of payload")
+            axes[1].plot(tt, ts.energy[:, 4], color=f"C{i}", label=f"{name} balance rate")
+            if np.any(ts.generating):
+                axes[1].fill_between(tt, 0, 1, where=ts.generating, color="red", alpha=0.15,
+                                     transform=axes[1].get_xaxis_transform(), label=f"{name} generating energy")  # fmt: skip
+        axes[1].axhline(-GENERATION_FLAG_W, color="red", ls=":", lw=1, label=f"flag below -{GENERATION_FLAG_W:g} W")
+        axes[0].set_ylabel("energy since start (J)")
+        axes[1].set_ylabel("balance rate (W)")
+        written.append(_save(fig, axes, f"{stem}: coupling energy (passivity)", out_dir / f"{stem}.energy.png"))
     return written
 
 

@@ -1,7 +1,7 @@
 """``cocarry grade FILE``: metrics per trainee and team, rubric pass/fail, plots.
 
 Writes ``<stem>.grade.json`` and PNG plots (``<stem>.payload.png``,
-``<stem>.wrench.png``) into ``--out`` (default: ``<stem>.grade/`` next to the
+``<stem>.wrench.png``, ``<stem>.energy.png``) into ``--out`` (default: ``<stem>.grade/`` next to the
 recording), prints the table (to stderr with ``--json``, which prints the
 report as one JSON object on stdout). Exit status: 0 graded (1 with
 ``--strict`` when the rubric fails), 2 when the file or rubric is unusable.

@@ -28,7 +28,7 @@ from numba import njit
 
 from cocarry.protocol import cocarry_pb2 as pb
 from cocarry.server import physics
-from cocarry.server.kernels import drop_stale_cache
+from cocarry.server.kernels import GENERATION_FLAG_W, drop_stale_cache
 from cocarry.server.physics import team_and_internal_compiled
 from cocarry.server.session import SCHEMA_VERSION, WrenchRows
 
@@ -250,7 +250,7 @@ _STATE_SERVER_TIME_TAG = (5 << 3) | 0  # SessionState.server_time_ns
 class StateFields:
     """Constant SessionState bytes: fields 1-2 (``head``), and per trainee its TraineeState fields 1-2
     (``trainee``, concatenated at ``trainee_at``); ``offsets``: where payload_T, payload_V, proxy_T,
-    ee_T, handle_T, wrench and saturated start in the flat state."""
+    ee_T, handle_T, wrench, saturated and energy start in the flat state."""
 
     head: np.ndarray
     trainee: np.ndarray
@@ -260,8 +260,9 @@ class StateFields:
     @property
     def max_trainee_bytes(self) -> int:
         """An upper bound of one encoded TraineeState: the longest name and role, status, saturation and
-        last_seq 11 bytes each, three poses 69 bytes each and a wrench 62."""
-        return int(np.diff(self.trainee_at).max()) + 3 * 11 + 3 * 69 + 62 + 16
+        last_seq 11 bytes each, three poses 69 bytes each, a wrench 62, five energy doubles 9 bytes each
+        and the generating flag 2."""
+        return int(np.diff(self.trainee_at).max()) + 3 * 11 + 3 * 69 + 62 + 5 * 9 + 2 + 16
 
     def max_bytes(self, n_trainees: int) -> int:
         """An upper bound of one encoded SessionState (tick 11 bytes, sim_time 9, the flags 4, the payload's
@@ -275,7 +276,7 @@ def state_fields(schema_version: int, session: str, trainees: list[str], roles: 
     parts = [pb.TraineeState(trainee=t, role=r).SerializeToString() for t, r in zip(trainees, roles)]
     at = np.zeros(len(parts) + 1, dtype=np.int64)
     at[1:] = np.cumsum([len(p) for p in parts])
-    names = ("payload_T", "payload_V", "proxy_T", "ee_T", "handle_T", "wrench", "saturated")
+    names = ("payload_T", "payload_V", "proxy_T", "ee_T", "handle_T", "wrench", "saturated", "energy")
     return StateFields(
         np.frombuffer(head, dtype=np.uint8).copy(), np.frombuffer(b"".join(parts), dtype=np.uint8).copy(), at,
         np.array([flat_offsets[n] for n in names], dtype=np.int64),
@@ -376,7 +377,7 @@ def _encode_state(
     if pos < 0:
         return -1, 0
     pos = _put_six(buf, pos, 0x42, mb, offsets[1])
-    w_at, s_at = offsets[5], offsets[6]
+    w_at, s_at, e_at = offsets[5], offsets[6], offsets[7]
     for t in range(n):
         tp = 0
         for k in range(trainee_at[t], trainee_at[t + 1]):
@@ -394,6 +395,12 @@ def _encode_state(
                 mask |= 1 << c
         tp = _put_varint_field(ts, tp, 0x40, _U64(mask))
         tp = _put_varint_field(ts, tp, 0x48, last_seq[i, t])
+        e = e_at + 5 * t  # the energy observer: fields 10-14 (doubles), 15 (generating, a bool)
+        for c in range(5):
+            tp = _put_double(ts, tp, 0x51 + 8 * c, mb[e + c])
+        if m[e + 4] < -GENERATION_FLAG_W:
+            ts[tp], ts[tp + 1] = 0x78, 1
+            tp += 2
         buf[pos] = 0x4A
         pos = _put_varint(buf, pos + 1, _U64(tp))
         buf[pos : pos + tp] = ts[:tp]

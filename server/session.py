@@ -1681,6 +1681,7 @@ class SessionCore:
         slots: tuple[tuple[int, int], ...],
     ) -> pb.SessionState:  # fmt: skip
         """A SessionState from a flat physics state's values and each trainee's (status, last_seq)."""
+        from cocarry.server.kernels import GENERATION_FLAG_W
         from cocarry.server.physics import team_and_internal_wrench
 
         at = self.model.flat_offsets
@@ -1702,12 +1703,20 @@ class SessionCore:
         for s, (status, last_seq) in zip(self.slots, slots):
             i = s.index
             flags = values[at["saturated"] + 6 * i : at["saturated"] + 6 * i + 6]
+            e = at["energy"] + 5 * i  # the coupling's passivity observer (kernels.ENERGY_*, in column order)
+            to_payload, from_payload, from_hand, stored, balance_rate = values[e : e + 5]
             trainee = msg.trainees.add(
                 trainee=s.name,
                 role=ROLE_OF_CONFIG[s.role],
                 status=status,
                 saturation=self._saturation_mask(flags),
                 last_seq=last_seq,
+                energy_to_payload_j=to_payload,
+                energy_from_payload_j=from_payload,
+                energy_from_hand_j=from_hand,
+                energy_stored_j=stored,
+                energy_balance_rate_w=balance_rate,
+                generating_energy=balance_rate < -GENERATION_FLAG_W,
             )
             frames.fill_pose_flat_unchecked(trainee.proxy, values, at["proxy_T"] + 16 * i)
             frames.fill_pose_flat_unchecked(trainee.end_effector, values, at["ee_T"] + 16 * i)

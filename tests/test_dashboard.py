@@ -29,7 +29,9 @@ from cocarry.protocol import keys
 from cocarry.server.config import SessionConfig, default_config
 from cocarry.server.runtime import ServerConfig, SessionSpec, TrainingServer
 from cocarry.server.session import default_session_toml, parse_session_toml
-from cocarry.web.dashboard import _History, FORCE_ARROW_M_AT_LIMIT, SATURATED_RGB, TRAINEE_PALETTE, Dashboard, SessionInfo, saturation_text
+from cocarry.web.dashboard import (
+    _History, FORCE_ARROW_M_AT_LIMIT, SATURATED_RGB, TRAINEE_PALETTE, Dashboard, SessionInfo, energy_text, saturation_text,
+)  # fmt: skip
 
 SESSION = "dashtest"
 
@@ -221,6 +223,9 @@ def attached_dashboard(session: str = SESSION) -> Iterator[Attached]:
 
 def test_pure_helpers() -> None:
     assert saturation_text(pb.SATURATION_FORCE_Z | pb.SATURATION_TORQUE_Y) == "Fz τy"
+    assert "generating" not in energy_text(pb.TraineeState(energy_to_payload_j=2.0, energy_balance_rate_w=-0.005))
+    assert "generating energy</b>" in energy_text(pb.TraineeState(energy_balance_rate_w=-0.02, generating_energy=True))
+    assert energy_text(None) == "**energy** –"
     assert SATURATED_RGB not in TRAINEE_PALETTE
     # Red must stay unambiguous: no trainee colour is red-dominant.
     assert all(not (r > 150 and g < 100 and b < 100) for r, g, b in TRAINEE_PALETTE)
@@ -243,13 +248,14 @@ def test_history_ring_windows_and_restarts_on_reset() -> None:
         state = pb.SessionState(tick=tick, sim_time=tick * 0.01)
         state.team_wrench.force.x = 3.0
         state.internal_wrench.torque.z = 4.0
-        history.append(state, np.full((2, 6), tick), np.zeros(6))
+        history.append(state, np.full((2, 6), tick), np.zeros(6), np.full((2, 3), -tick))
     history.append(pb.SessionState(tick=80, sim_time=0.8), np.zeros((2, 6)), np.zeros(6))  # same tick: ignored
     assert history.n == 50
     idx = history.window(seconds=0.205, max_points=100)
     assert np.allclose(history.time[idx], np.arange(60, 81) * 0.01)  # chronological, the last 0.2 s
     assert np.allclose(history.wrench[idx, 1, 0], np.arange(60, 81))
     assert np.allclose(history.team[idx[-1]], (3.0, 0.0, 0.0, 4.0))
+    assert np.allclose(history.energy[idx, 0, 2], -np.arange(60, 81))
     assert len(history.window(seconds=10.0, max_points=7)) == 7  # decimated
     history.append(pb.SessionState(tick=1, sim_time=0.001), np.zeros((2, 6)), np.zeros(6))  # a reset
     assert history.n == 1 and history.window(1.0, 10) is None
@@ -340,6 +346,14 @@ def test_arrows_follow_the_wrench_and_turn_red_when_saturated() -> None:
                 )
 
             wait_until(arrow_matches_state, "trainee 2's force arrow to match its wrench")
+            # Trainee 1's pull does work on the payload, trainee 2's hold takes it out: their panels and energy plots show it.
+            wait_until(lambda: (s := dash.latest_state()).trainees[0].energy_to_payload_j > 0.0 and s.trainees[1].energy_from_payload_j > 0.0,
+                       "trainee 1's coupling to put energy into the payload, trainee 2's to take it out")
+            wait_until(lambda: "**energy** into payload" in dash.trainee_text("trainee1"), "trainee 1's panel to show its energy")
+            plots = dash._view.energy_plots
+            wait_until(lambda: len(plots["trainee1"].data[0]) > 2 and float(np.max(plots["trainee1"].data[1])) > 0.0
+                       and float(np.max(plots["trainee2"].data[2])) > 0.0, "the energy plots to have data")
+            assert not any(t.generating_energy for t in dash.latest_state().trainees)  # the default coupling is passive
             assert tuple(arrow.colors.reshape(-1)[:3]) == TRAINEE_PALETTE[1]
             ghost = dash.node("trainee1/ghost")
             wait_until(lambda: ghost.visible, "trainee 1's handle ghost")

@@ -34,6 +34,10 @@ def bob_saturated(t: float) -> bool:
     return 1.0 <= t < 2.0 - 1e-9
 
 
+def bob_generating(t: float) -> bool:
+    return 2.5 <= t < 3.0 - 1e-9
+
+
 @pytest.fixture(scope="module")
 def scripted(tmp_path_factory: pytest.TempPathFactory) -> Path:
     path = tmp_path_factory.mktemp("grade") / "scripted.mcap"
@@ -50,6 +54,12 @@ def scripted(tmp_path_factory: pytest.TempPathFactory) -> Path:
             for name, fx in (("alice", 300.0), ("bob", -100.0)):
                 tr = st.trainees.add(trainee=name, status=pb.TRAINEE_STATUS_ACTIVE)
                 tr.wrench.force.x = fx
+                # the energy observer: alice's 300 N does work on the payload, bob's -100 N takes it out
+                work = fx * x_of(t)
+                tr.energy_to_payload_j, tr.energy_from_payload_j = max(work, 0.0), max(-work, 0.0)
+                tr.energy_from_hand_j = abs(work) + 1.0
+                tr.energy_balance_rate_w = -0.5 if name == "bob" and bob_generating(t) else 0.02
+                tr.generating_energy = name == "bob" and bob_generating(t)
             rec.write("/out/g1/state", st, ns)
             if k % 4 == 0:
                 for name, fx, sat in (
@@ -99,6 +109,18 @@ def test_trainee_metrics(scripted: Path) -> None:
     assert alice["time_active_s"] == pytest.approx(DURATION + 0.004, abs=1e-9)
 
 
+def test_energy_metrics_are_the_last_states_and_the_time_flagged(scripted: Path) -> None:
+    """The coupling's energy in the report: the last SessionState's cumulative values, the time the
+    coupling was flagged as generating energy (500 states of 1 ms), the lowest balance rate."""
+    r = grade(scripted, {"criteria": []})
+    alice, bob = r["trainees"]["alice"], r["trainees"]["bob"]
+    assert alice["energy_to_payload_j"] == pytest.approx(300.0 * x_of(DURATION)) and alice["energy_from_payload_j"] == 0.0
+    assert bob["energy_from_payload_j"] == pytest.approx(100.0 * x_of(DURATION)) and bob["energy_to_payload_j"] == 0.0
+    assert bob["energy_from_hand_j"] == pytest.approx(100.0 * x_of(DURATION) + 1.0)
+    assert bob["time_generating_energy_s"] == pytest.approx(0.5, abs=1e-9) and alice["time_generating_energy_s"] == 0.0
+    assert bob["energy_balance_rate_min_w"] == -0.5 and alice["energy_balance_rate_min_w"] == pytest.approx(0.02)
+
+
 def test_cli_target_overrides_config_and_rubric_scores(scripted: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     rubric = tmp_path / "r.toml"
     rubric.write_text(
@@ -125,7 +147,7 @@ def test_cli_target_overrides_config_and_rubric_scores(scripted: Path, tmp_path:
     assert rub["score"] == pytest.approx(100 * (2 + 1 + 1) / 5)  # bob's half of weight 2 failed
     assert rub["passed"] is True
     assert Path(report["json"]).exists()
-    assert [Path(p).name for p in report["plots"]] == ["scripted.payload.png", "scripted.wrench.png"]
+    assert [Path(p).name for p in report["plots"]] == ["scripted.payload.png", "scripted.wrench.png", "scripted.energy.png"]
     assert all(Path(p).stat().st_size > 10_000 for p in report["plots"])
     # --strict turns a failing rubric into exit 1
     strict = tmp_path / "strict.toml"
@@ -167,7 +189,10 @@ def test_no_target_gives_nulls_not_crashes(tmp_path: Path) -> None:
             st = pb.SessionState(session="g1", tick=k, sim_time=k * 0.01)
             st.payload_pose.orientation.w = 1.0
             rec.write("/out/g1/state", st, k)
+            rec.write("/out/g1/carol/wrench", pb.WrenchOut(session="g1", trainee="carol", tick=k, sim_time=k * 0.01), k)
     r = grade(path)
     assert r["target_source"] is None
+    carol = r["trainees"]["carol"]  # only in WrenchOuts: her coupling's energy is not known
+    assert carol["energy_to_payload_j"] is None and carol["time_generating_energy_s"] is None
     assert "time_to_target_s" not in r["team"] and "no target" in r["team"]["note"]
     assert any(c["reason"] == "not measured" for c in r["rubric"]["criteria"])

@@ -3,6 +3,8 @@ rows are the messages it would have sent; and replay takes the bulk path only wh
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import math
 import struct
 from pathlib import Path
@@ -15,6 +17,7 @@ from hypothesis import strategies as st
 from cocarry.protocol import cocarry_pb2 as pb
 from cocarry.recordings.replay import replay
 from cocarry.recordings.wire_match import encode_wrench_outs, first_unequal, trainee_fields
+from cocarry.server import kernels
 from cocarry.server.config import default_config
 from cocarry.server.session import SCHEMA_VERSION, SessionCore, WrenchRows, saturation_masks
 
@@ -281,6 +284,7 @@ def test_state_rows_encode_to_the_session_states_the_core_sends():
     assert len(sent) == len(encoded) > 50
     assert encoded == [m.SerializeToString() for m in sent]  # paused ones, stale and released trainees included
     assert any(m.paused for m in sent) and {t.status for m in sent for t in m.trainees} >= {pb.TRAINEE_STATUS_STALE, pb.TRAINEE_STATUS_RELEASED}
+    assert any(t.energy_to_payload_j > 0 and t.energy_from_hand_j != 0 for m in sent for t in m.trainees)  # the observer is published
     rows = taken[3]
     recorded = []
     for i in range(len(rows)):
@@ -291,6 +295,58 @@ def test_state_rows_encode_to_the_session_states_the_core_sends():
     changed = pb.SessionState.FromString(recorded[-1])
     changed.trainees[1].handle.orientation.z = np.nextafter(changed.trainees[1].handle.orientation.z, 1.0)
     assert states_first_unequal(rows, recorded[:-1] + [changed.SerializeToString()], fields) == len(rows) - 1
+
+
+_FLAG = kernels.GENERATION_FLAG_W
+energy_doubles = st.one_of(
+    doubles, st.sampled_from([-_FLAG, np.nextafter(-_FLAG, -1.0), np.nextafter(-_FLAG, 0.0), -1.0, 12.5, -0.0, math.nan]),
+)  # fmt: skip
+
+
+@functools.cache
+def _state_rows_and_core() -> tuple[object, SessionCore]:
+    taken, core = _states(rows=True)
+    return max(taken, key=len), core
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.data())
+def test_energy_fields_encode_as_protobuf_does(data):
+    """The observer's five doubles (any bits: -0.0, NaN, subnormals) and the generating flag (either
+    side of the threshold) in the bulk encoding are protobuf's."""
+    from cocarry.recordings.wire_match import encode_session_states, state_fields
+    from cocarry.server.session import ROLE_OF_CONFIG
+
+    rows, core = _state_rows_and_core()
+    fields = state_fields(SCHEMA_VERSION, S, NAMES, [ROLE_OF_CONFIG[s.role] for s in core.slots], core.model.flat_offsets)
+    k = data.draw(st.integers(1, min(6, len(rows))))
+    rows = rows.take(np.arange(k))
+    n, e = len(NAMES), core.model.flat_offsets["energy"]
+    flat = rows.flat.copy()
+    flat[:, e : e + 5 * n] = np.array(data.draw(st.lists(energy_doubles, min_size=5 * n * k, max_size=5 * n * k))).reshape(k, 5 * n)
+    rows = dataclasses.replace(rows, flat=flat)
+    want = [core._state_message(r) for r in rows.rows()]
+    assert encode_session_states(rows, fields) == [m.SerializeToString() for m in want]
+
+
+def test_a_generating_coupling_is_flagged_in_the_bulk_encoding():
+    from cocarry.recordings.wire_match import encode_session_states, state_fields
+    from cocarry.server.session import ROLE_OF_CONFIG
+
+    rows, core = _state_rows_and_core()
+    fields = state_fields(SCHEMA_VERSION, S, NAMES, [ROLE_OF_CONFIG[s.role] for s in core.slots], core.model.flat_offsets)
+    rows = rows.take(np.arange(2))
+    e = core.model.flat_offsets["energy"]
+    flat = rows.flat.copy()
+    flat[0, e : e + 10] = [3.0, 1.0, 2.5, 0.5, -0.5, 1.0, 0.0, 1.0, 0.0, -_FLAG]  # trainee1 generates, trainee2 sits on the line
+    flat[1, e : e + 10] = [0.0] * 10
+    rows = dataclasses.replace(rows, flat=flat)
+    want = [core._state_message(r) for r in rows.rows()]
+    t1, t2 = want[0].trainees
+    assert t1.generating_energy and t1.energy_balance_rate_w == -0.5 and t1.energy_to_payload_j == 3.0
+    assert not t2.generating_energy and t2.energy_balance_rate_w == -_FLAG and t2.energy_from_payload_j == 0.0
+    assert not any(t.ListFields()[-1][0].number >= 10 for t in want[1].trainees)  # zeros and False left out
+    assert encode_session_states(rows, fields) == [m.SerializeToString() for m in want]
 
 
 def test_state_rows_become_messages_when_the_model_leaves_the_compiled_path():

@@ -60,6 +60,8 @@ DEFAULT_CONNECT = ("tcp/127.0.0.1:7447",)
 
 SATURATED_RGB = (230, 20, 20)
 """Colour of an arrow while its part of the wrench (force or torque) is saturated."""
+GENERATING_CSS = "rgb(230, 20, 20)"
+"""A coupling generating energy is flagged in its trainee's panel in the saturation red."""
 
 TRAINEE_PALETTE: tuple[tuple[int, int, int], ...] = (
     (31, 119, 220),  # blue
@@ -151,6 +153,26 @@ def saturation_text(mask: int) -> str:
     """
     names = [name for bit, name in enumerate(SATURATION_NAMES) if mask & (1 << bit)]
     return " ".join(names) if names else "none"
+
+
+def energy_text(ts: pb.TraineeState | None) -> str:
+    """The coupling's energy line of a trainee panel: work put into / taken out of the payload since
+    the session's start, the balance rate, and a red warning while the coupling generates energy.
+
+    >>> energy_text(pb.TraineeState(energy_to_payload_j=12.34, energy_from_payload_j=0.5, energy_balance_rate_w=0.02))
+    '**energy** into payload 12.3 J · out of payload 0.5 J · balance +0.020 W'
+    >>> "generating energy" in energy_text(pb.TraineeState(energy_balance_rate_w=-0.5, generating_energy=True))
+    True
+    """
+    if ts is None:
+        return "**energy** –"
+    text = (
+        f"**energy** into payload {ts.energy_to_payload_j:.1f} J · out of payload {ts.energy_from_payload_j:.1f} J"
+        f" · balance {ts.energy_balance_rate_w:+.3f} W"
+    )
+    if ts.generating_energy:
+        text += f' · <b style="color: {GENERATING_CSS}">⚠ generating energy</b>'
+    return text
 
 
 def arrow_color(base: tuple[int, int, int], mask: int, bits: int) -> tuple[int, int, int]:
@@ -263,6 +285,7 @@ class _History:
         self.wrench = np.zeros((capacity, n_trainees, 6))
         self.payload = np.zeros((capacity, 6))  # position xyz, rotation vector xyz
         self.team = np.zeros((capacity, 4))  # |f| team, |f| internal, |τ| team, |τ| internal
+        self.energy = np.zeros((capacity, n_trainees, 3))  # per trainee: J into, J out of the payload, balance rate W
         self.last_tick = -1
         self.version = 0
 
@@ -271,7 +294,7 @@ class _History:
         self.last_tick = -1
         self.version += 1
 
-    def append(self, state: pb.SessionState, wrenches: np.ndarray, payload6: np.ndarray) -> None:
+    def append(self, state: pb.SessionState, wrenches: np.ndarray, payload6: np.ndarray, energy: np.ndarray | None = None) -> None:
         if state.tick < self.last_tick:  # the session was reset: start the plots afresh
             self.clear()
         if state.tick == self.last_tick:
@@ -281,6 +304,7 @@ class _History:
         self.time[i] = state.sim_time
         self.wrench[i] = wrenches
         self.payload[i] = payload6
+        self.energy[i] = 0.0 if energy is None else energy
         team = wrench_parts(state.team_wrench)
         internal = wrench_parts(state.internal_wrench)
         self.team[i] = (
@@ -373,6 +397,7 @@ class _SessionView:
         self.gui_items: list = []
         self.trainee_md: dict[str, viser.GuiMarkdownHandle] = {}
         self.trainee_plots: dict[str, viser.GuiUplotHandle] = {}
+        self.energy_plots: dict[str, viser.GuiUplotHandle] = {}
         with tabs["trainees"]:
             for t in info.trainees:
                 folder = server.gui.add_folder(f"{t.name} ({t.role})")
@@ -380,6 +405,7 @@ class _SessionView:
                 with folder:
                     self.trainee_md[t.name] = server.gui.add_markdown(self._trainee_markdown(t, None, None))
                     self.trainee_plots[t.name] = _wrench_plot(server, f"{t.name}: wrench at its proxy, proxy frame")
+                    self.energy_plots[t.name] = _energy_plot(server, f"{t.name}: energy its coupling puts into / takes out of the payload")
             self.limits_folder = server.gui.add_folder("Limits", expand_by_default=False)
             self.gui_items.append(self.limits_folder)
         with tabs["team"]:
@@ -415,6 +441,7 @@ class _SessionView:
                 nodes["trail"].visible = True
         by_name = {ts.trainee: ts for ts in state.trainees}
         wrenches = np.zeros((len(self.info.trainees), 6))
+        energy = np.zeros((len(self.info.trainees), 3))
         force_scale = FORCE_ARROW_M_AT_LIMIT / min(t.force_limit for t in self.info.trainees)
         torque_scale = TORQUE_ARROW_M_AT_LIMIT / min(t.torque_limit for t in self.info.trainees)
         for t in self.info.trainees:
@@ -438,6 +465,7 @@ class _SessionView:
                 ghost.visible = False
             w = wrench_parts(ts.wrench)
             wrenches[t.index] = w
+            energy[t.index] = (ts.energy_to_payload_j, ts.energy_from_payload_j, ts.energy_balance_rate_w)
             R_proxy = vtf.SO3(q_proxy)
             self._set_arrow(
                 nodes[f"{t.name}/force"],
@@ -460,7 +488,7 @@ class _SessionView:
             nodes["team_force"], p_payload, R_payload.apply(team[:3]), force_scale, TEAM_RGB
         )
         payload6 = np.concatenate([p_payload, R_payload.log()])
-        self.history.append(state, wrenches, payload6)
+        self.history.append(state, wrenches, payload6, energy)
 
     @staticmethod
     def _set_arrow(
@@ -498,6 +526,7 @@ class _SessionView:
             f"**receive rate** {rate} · **latency** {latency}  \n"
             f"**saturation** {saturation} (limits ±{t.force_limit:g} N / ±{t.torque_limit:g} N·m)  \n"
             f"**wrench** {wrench}  \n"
+            f"{energy_text(ts)}  \n"
             f"**accepted** {accepted} · **rejected** {rejected}"
         )
 
@@ -538,6 +567,8 @@ class _SessionView:
         for tr in self.info.trainees:
             w = h.wrench[idx, tr.index]
             self.trainee_plots[tr.name].data = (t, *(w[:, k].copy() for k in range(6)))
+            e = h.energy[idx, tr.index]
+            self.energy_plots[tr.name].data = (t, *(e[:, k].copy() for k in range(3)))
         self.team_plot.data = (t, *(h.team[idx, k].copy() for k in range(4)))
         self.payload_plot.data = (t, *(h.payload[idx, k].copy() for k in range(6)))
 
@@ -588,6 +619,17 @@ def _wrench_plot(server: viser.ViserServer, title: str) -> viser.GuiUplotHandle:
         title,
         ("N", [(f"F{a}", c) for a, c in zip("xyz", AXIS_COLORS)]),
         ("N·m", [(f"τ{a}", c) for a, c in zip("xyz", AXIS_COLORS)]),
+    )
+
+
+def _energy_plot(server: viser.ViserServer, title: str) -> viser.GuiUplotHandle:
+    """The coupling's passivity observer: the work it has done on the payload since the session's start,
+    in and out (J), and its energy balance's rate (W; below zero it generates energy)."""
+    return _uplot(
+        server,
+        title,
+        ("J", [("into payload", "#e0a800"), ("out of payload", "#1f77b4")]),
+        ("W", [("balance rate", "#9467bd")]),
     )
 
 
@@ -1322,4 +1364,5 @@ __all__ = [
     "SessionInfo",
     "TRAINEE_PALETTE",
     "saturation_text",
+    "energy_text",
 ]
