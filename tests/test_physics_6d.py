@@ -19,20 +19,25 @@ from cocarry.server.spatial import Adjoint, EulerZYXFromRot, MatrixExp6, MatrixL
 CHUNK = 10
 
 
-def run(cfg: SessionConfig, handles, seconds: float):
-    """(model, times, payload poses, payload twists, wrenches, flags) every CHUNK ticks; ``handles(t, model)``
-    gives the (N, 4, 4) handle poses, held for CHUNK ticks."""
+def chunks(cfg: SessionConfig, handles, seconds: float):
+    """(model, state, wrenches, flags) after every CHUNK ticks; ``handles(t, model)`` gives the (N, 4, 4)
+    handle poses, held for CHUNK ticks."""
     model = SessionModel(cfg)
     n = model.n
     flat, tick = model.flatten(model.initial_state()), 0
-    rows: dict[str, list] = {"t": [], "T": [], "V": [], "W": [], "S": []}
     while tick < round(seconds / cfg.dt):
         c = HandleCommands(np.ones(n, bool), np.tile(np.eye(4), (n, 1, 1)), handles(tick * cfg.dt, model), np.zeros((n, 3)),
                            np.zeros((n, 3)), np.full(n, tick, np.int64), 0.0, np.zeros(6), 0)  # fmt: skip
         flat, wrenches, flags = model.advance_flat(flat, tick, c, CHUNK)
         tick += CHUNK
-        state = model.unflatten(flat, tick)
-        for key, value in (("t", tick * cfg.dt), ("T", state.payload_T), ("V", state.payload_V), ("W", wrenches[-1]), ("S", flags[-1])):
+        yield model, model.unflatten(flat, tick), wrenches, flags
+
+
+def run(cfg: SessionConfig, handles, seconds: float):
+    """(model, times, payload poses, payload twists, wrenches, flags) every CHUNK ticks (:func:`chunks`)."""
+    rows: dict[str, list] = {"t": [], "T": [], "V": [], "W": [], "S": []}
+    for model, state, wrenches, flags in chunks(cfg, handles, seconds):
+        for key, value in (("t", state.time), ("T", state.payload_T), ("V", state.payload_V), ("W", wrenches[-1]), ("S", flags[-1])):
             rows[key].append(np.array(value, copy=True))
     return model, *(np.array(rows[k]) for k in ("t", "T", "V", "W", "S"))
 
@@ -216,18 +221,10 @@ def test_turning_through_the_wrist_singularity_moves_the_payload_as_about_anothe
 
 def final_energy(cfg: SessionConfig, handles, seconds: float) -> tuple[np.ndarray, np.ndarray, float]:
     """(energy state (N, 5) at the end, the lowest balance rate seen per trainee, the payload's kinetic energy)."""
-    model = SessionModel(cfg)
-    n = model.n
-    flat, tick, lowest = model.flatten(model.initial_state()), 0, np.full(n, np.inf)
-    while tick < round(seconds / cfg.dt):
-        c = HandleCommands(np.ones(n, bool), np.tile(np.eye(4), (n, 1, 1)), handles(tick * cfg.dt, model), np.zeros((n, 3)),
-                           np.zeros((n, 3)), np.full(n, tick, np.int64), 0.0, np.zeros(6), 0)  # fmt: skip
-        flat, _, _ = model.advance_flat(flat, tick, c, CHUNK)
-        tick += CHUNK
-        state = model.unflatten(flat, tick)
+    lowest = np.full(len(cfg.trainees), np.inf)
+    for model, state, _, _ in chunks(cfg, handles, seconds):
         lowest = np.minimum(lowest, state.energy[:, K.ENERGY_BALANCE_RATE])
-    G = model.payload.G
-    return state.energy, lowest, 0.5 * state.payload_V @ G @ state.payload_V
+    return state.energy, lowest, 0.5 * state.payload_V @ model.payload.G @ state.payload_V
 
 
 def test_the_energy_observer_balances_the_payload_and_flags_a_generating_coupling():
