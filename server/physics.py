@@ -286,6 +286,9 @@ class SessionModel:
             np.array([InertiaAtFrame(self.payload.G, self.T_lcp[i]) for i in self.virtual_index]),
             self.limits[self.virtual_index],
         )
+        # Every trainee's (G_p, G_p⁻¹) for the energy observer (a real trainee's are never read: it is not "active" there).
+        self._observed_inertia = (np.zeros((self.n, 6, 6)), np.tile(np.eye(6), (self.n, 1, 1)))
+        self._observed_inertia[0][self.virtual_index], self._observed_inertia[1][self.virtual_index] = self.sensors.G_p, self.sensors.W_p
         # The common session runs the fused compiled path (same math, fewer Python steps).
         self.fused = self.real.size == 0 and Kinematics(cfg.robot).spherical and not self.payload.orbital
         # F_lc = Σ Ad(T_{p,lc})ᵀ F_p: constant maps, since the proxies are fixed on the payload.
@@ -439,9 +442,7 @@ class SessionModel:
         active = np.asarray(inputs.handle_active, dtype=bool)
         if self.real.size:  # a real trainee's coupling is its own robot: only its work on the payload is observed
             active = active & ~self.is_real
-        G_p, W_p = (np.zeros((n, 6, 6)), np.tile(np.eye(6), (n, 1, 1))) if self.virtual_index.size != n else (self.sensors.G_p, self.sensors.W_p)
-        if self.virtual_index.size != n:
-            G_p[self.virtual_index], W_p[self.virtual_index] = self.sensors.G_p, self.sensors.W_p
+        G_p, W_p = self._observed_inertia
         energy = kernels.energy_flows(wrench, self.wrench_to_lc, V, V_new, gaps, ee_V, state.handle_T, handle_T, active, G_p,
                                       W_p, self.limits, self.cfg.sensor.dt1, self.cfg.sensor.dt2, self.cfg.sensor.t4, dt,
                                       state.energy)  # fmt: skip
