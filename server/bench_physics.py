@@ -43,7 +43,7 @@ def _compiled_us_per_tick(n_trainees: int, ticks: int, repeats: int) -> float:
     raw = state.proxy_T.copy()
     raw[:, 0, 3] += 0.01
     commands = HandleCommands(
-        active=np.ones(n_trainees, dtype=bool), anchor=np.tile(np.eye(4), (n_trainees, 1, 1)), raw_T=raw,
+        active=np.ones(n_trainees, dtype=bool), grip=np.tile(np.eye(4), (n_trainees, 1, 1)), raw_T=raw,
         velocity=np.zeros((n_trainees, 3)), omega=np.zeros((n_trainees, 3)), since_tick=np.zeros(n_trainees, dtype=np.int64),
         max_extrapolation_s=0.0, kick=np.zeros(6), kick_until=0,
     )  # fmt: skip

@@ -1045,9 +1045,9 @@ def _store_jacobian(row: np.ndarray, q: np.ndarray, qd: np.ndarray, J: np.ndarra
 
 
 @njit(cache=True)
-def pack_commands_into(row, active, anchor, raw_T, velocity, omega, since_tick, max_h, kick, kick_until):  # noqa: ANN001, ANN201
+def pack_commands_into(row, active, grip, raw_T, velocity, omega, since_tick, max_h, kick, kick_until):  # noqa: ANN001, ANN201
     """The handle commands (``physics.HandleCommands``' fields) as the one float64 row of 40 N + 8 values
-    :func:`session_ticks_batch` reads: active, anchor, raw_T, velocity, omega, since_tick, then
+    :func:`session_ticks_batch` reads: active, grip, raw_T, velocity, omega, since_tick, then
     max_extrapolation_s, kick, kick_until (ticks are exact in a float64 below 2**53)."""
     n = active.shape[0]
     for i in range(n):
@@ -1055,7 +1055,7 @@ def pack_commands_into(row, active, anchor, raw_T, velocity, omega, since_tick, 
         row[39 * n + i] = since_tick[i]
         for a in range(4):
             for b in range(4):
-                row[n + 16 * i + 4 * a + b] = anchor[i, a, b]
+                row[n + 16 * i + 4 * a + b] = grip[i, a, b]
                 row[17 * n + 16 * i + 4 * a + b] = raw_T[i, a, b]
         for a in range(3):
             row[33 * n + 3 * i + a] = velocity[i, a]
@@ -1068,7 +1068,7 @@ def pack_commands_into(row, active, anchor, raw_T, velocity, omega, since_tick, 
 
 @njit(cache=True, nogil=True)  # nogil: the server's Zenoh callbacks run while the physics computes
 def session_ticks(
-    n_ticks, tick0, cf, ints, active, anchor, raw_T, velocity, omega, since_tick, max_h, kick, kick_until,
+    n_ticks, tick0, cf, ints, active, grip, raw_T, velocity, omega, since_tick, max_h, kick, kick_until,
     s_in, s_out, trace_wrench, trace_saturated, jcache,
 ):  # noqa: ANN001, ANN201
     """``n_ticks`` steps of :meth:`cocarry.server.physics.SessionModel.step` for the common session
@@ -1082,7 +1082,7 @@ def session_ticks(
     The handle commands are those of ``physics.HandleCommands``; one stretch of :func:`session_ticks_batch`.
     """
     packed = np.empty((1, 40 * active.shape[0] + 8))
-    pack_commands_into(packed[0], active, anchor, raw_T, velocity, omega, since_tick, max_h, kick, kick_until)
+    pack_commands_into(packed[0], active, grip, raw_T, velocity, omega, since_tick, max_h, kick, kick_until)
     ks = np.full(1, n_ticks, dtype=np.int64)
     tick0s = np.full(1, tick0, dtype=np.int64)
     session_ticks_batch(ks, tick0s, packed, cf, ints, s_in, s_out.reshape((1, s_out.shape[0])), trace_wrench, trace_saturated, jcache)
@@ -1097,7 +1097,7 @@ def session_ticks_batch(ks, tick0s, packed, cf, ints, s_in, s_outs, trace_wrench
     this; one stretch is :func:`session_ticks` (the same results, bit for bit: ``tests/test_kernels.py``)."""
     n = trace_wrench.shape[1]
     active = np.empty(n, dtype=np.bool_)
-    anchor = np.empty((n, 4, 4))
+    grip = np.empty((n, 4, 4))
     raw_T = np.empty((n, 4, 4))
     velocity = np.empty((n, 3))
     omega = np.empty((n, 3))
@@ -1151,7 +1151,7 @@ def session_ticks_batch(ks, tick0s, packed, cf, ints, s_in, s_outs, trace_wrench
             since_tick[i] = np.int64(row[39 * n + i])
             for a in range(4):
                 for b in range(4):
-                    anchor[i, a, b] = row[n + 16 * i + 4 * a + b]
+                    grip[i, a, b] = row[n + 16 * i + 4 * a + b]
                     raw_T[i, a, b] = row[17 * n + 16 * i + 4 * a + b]
             for a in range(3):
                 velocity[i, a] = row[33 * n + 3 * i + a]
@@ -1164,7 +1164,7 @@ def session_ticks_batch(ks, tick0s, packed, cf, ints, s_in, s_outs, trace_wrench
             q_c, qd_c, qdd_c, cur_c = Q_c[0], Q_c[1], Q_c[2], Q_c[3]
             q_n, qd_n, qdd_n, cur_n = Q_n[0], Q_n[1], Q_n[2], Q_n[3]
             handle = P_n[2]
-            handle_commands(tick, dt, prox, active, anchor, raw_T, velocity, omega, since_tick, max_h, handle, S4)
+            handle_commands(tick, dt, prox, active, grip, raw_T, velocity, omega, since_tick, max_h, handle, S4)
             # 1. references from the proxies
             stage_references(T_sb, prox, hist, w_c, w_prev, min_cos, max_step, dt, refs, new_hist, singular, S4[0])
             for k in range(n):

@@ -81,7 +81,7 @@ def _change_ticks(steps: int, dt: float, rate: float | None) -> np.ndarray:
 def _commands(model: SessionModel, handle_T: np.ndarray, tick: int, kick: np.ndarray, kick_until: int) -> HandleCommands:
     """Handles held at ``handle_T`` (no extrapolation, identity grip), the kick as given.
 
-    Built by position: (active, grip/anchor, raw_T, velocity, omega, since_tick,
+    Built by position: (active, grip, raw_T, velocity, omega, since_tick,
     max_extrapolation_s, kick, kick_until), whatever the grip field is called."""
     n = model.n
     return HandleCommands(

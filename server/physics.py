@@ -62,14 +62,14 @@ class StepInputs:
 class HandleCommands:
     """How every handle moves over a run of ticks (for :meth:`SessionModel.advance`).
 
-    An active trainee's handle at tick t is ``anchor · raw`` with the raw pose extrapolated
-    ``h = min((t − since_tick)·dt, max_extrapolation_s)`` along ``velocity`` (station frame)
-    and ``omega`` (body frame of the raw pose); an inactive one holds nothing (its handle is
+    An active trainee's handle at tick t is ``raw · grip`` (the grasp, fixed in the hand's frame)
+    with the raw pose extrapolated ``h = min((t − since_tick)·dt, max_extrapolation_s)`` along
+    ``velocity`` (station frame) and ``omega`` (body frame of the raw pose); an inactive one holds nothing (its handle is
     its own proxy, zero wrench). ``kick`` acts on the payload while t < ``kick_until``.
     """
 
     active: np.ndarray  # (N,) bool
-    anchor: np.ndarray  # (N, 4, 4)
+    grip: np.ndarray  # (N, 4, 4)
     raw_T: np.ndarray  # (N, 4, 4)
     velocity: np.ndarray  # (N, 3) m/s
     omega: np.ndarray  # (N, 3) rad/s
@@ -81,7 +81,7 @@ class HandleCommands:
 
 def pack_commands(c: HandleCommands) -> np.ndarray:
     """``c`` as one float64 row for :meth:`SessionModel.advance_flat_batch` (``kernels.pack_commands_into``:
-    active, anchor, raw_T, velocity, omega, since_tick, then max_extrapolation_s, kick, kick_until).
+    active, grip, raw_T, velocity, omega, since_tick, then max_extrapolation_s, kick, kick_until).
 
     >>> c = HandleCommands(np.ones(1, bool), np.eye(4)[None], np.eye(4)[None], np.zeros((1, 3)), np.zeros((1, 3)),
     ...                    np.array([7]), 0.05, np.zeros(6), 0)
@@ -89,7 +89,7 @@ def pack_commands(c: HandleCommands) -> np.ndarray:
     ((48,), 7.0)
     """
     row = np.empty(40 * c.active.shape[0] + 8)
-    kernels.pack_commands_into(row, c.active, c.anchor, c.raw_T, c.velocity, c.omega, c.since_tick, float(c.max_extrapolation_s), c.kick, int(c.kick_until))
+    kernels.pack_commands_into(row, c.active, c.grip, c.raw_T, c.velocity, c.omega, c.since_tick, float(c.max_extrapolation_s), c.kick, int(c.kick_until))
     return row
 
 
@@ -299,7 +299,7 @@ class SessionModel:
         self.gains = controller_gains(cfg.robot)
         m = self.true_robot.motor
         self.current_decay = np.exp(-m.Ra * cfg.dt / m.La)  # exact armature-current decay over one step
-        self._identities = np.tile(np.eye(4), (self.n, 1, 1))  # anchors of handles given directly
+        self._identities = np.tile(np.eye(4), (self.n, 1, 1))  # grips of handles given directly
         # Robot bases: placed so the home configuration q = 0 holds the initial proxy (T_Ep = I).
         T_blc0 = cfg.payload.initial_pose.matrix()
         T_E_home = self.kin.forward(np.zeros(6))
@@ -386,7 +386,8 @@ class SessionModel:
             ee_T = proxy_T.copy()
         vr = self.virtual
         if self.virtual_index.size:
-            # 1. robot references from the proxies (IK refuses the wrist singularity: hold the last target).
+            # 1. robot references from the proxies: a spherical wrist's IK keeps its branch and rate-limits θ1
+            # through the singularity (kernels.ik_references_into); a wrist with offsets holds its last target there.
             hist = state.q_ref_hist[vr]
             if self.kin.spherical:
                 q_ref, qd_ref, qdd_ref, qddd_ref, singular = kernels.ik_references(
@@ -530,7 +531,7 @@ class SessionModel:
         try:
             kernels.session_ticks(
                 int(n_ticks), int(tick), self._fused_constants[0], self._fused_ints,
-                c.active, c.anchor, c.raw_T, c.velocity, c.omega, c.since_tick, float(c.max_extrapolation_s), c.kick, int(c.kick_until),
+                c.active, c.grip, c.raw_T, c.velocity, c.omega, c.since_tick, float(c.max_extrapolation_s), c.kick, int(c.kick_until),
                 flat, out, wrenches, saturated, self._jacobians if mine else kernels.jacobian_cache(self.n, self._fused_ints.shape[1]),
             )  # fmt: skip
         finally:
@@ -585,7 +586,7 @@ class SessionModel:
         n = self.n
         handle_T = np.array(inputs.handle_T, dtype=float)
         commands = HandleCommands(
-            active=np.asarray(inputs.handle_active, dtype=bool), anchor=self._identities, raw_T=handle_T,
+            active=np.asarray(inputs.handle_active, dtype=bool), grip=self._identities, raw_T=handle_T,
             velocity=np.zeros((n, 3)), omega=np.zeros((n, 3)), since_tick=np.full(n, state.tick, dtype=np.int64),
             max_extrapolation_s=0.0, kick=np.asarray(inputs.kick_wrench, dtype=float), kick_until=state.tick + 1,
         )

@@ -1620,7 +1620,7 @@ class SessionCore:
             active = (slot.status == _ACTIVE or slot.status == _STALE) and slot.role == "vr" and slot.raw_T is not None
             c.active[i] = active
             if active:
-                c.anchor[i], c.raw_T[i], c.velocity[i], c.omega[i] = slot.grip, slot.raw_T, slot.velocity, slot.omega  # (HandleCommands.anchor: the grip)
+                c.grip[i], c.raw_T[i], c.velocity[i], c.omega[i] = slot.grip, slot.raw_T, slot.velocity, slot.omega
                 c.since_tick[i] = slot.last_input_tick
         self._commands_stale.clear()
         if (c.kick_until, c.max_extrapolation_s) != (self._kick_until, self.params.max_extrapolation_s) or self._kick is not self._kick_source:
