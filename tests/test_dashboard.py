@@ -417,7 +417,9 @@ def test_kick_reset_and_recording_commands_are_acknowledged(tmp_path: Path) -> N
         wait_until(lambda: not server_status(z).recording, "recording to stop")
         dash.controls.start_recording.value = True
         wait_until(lambda: server_status(z).recording, "recording to start again")
-        assert dash.command_log[-1].label == "start recording" and dash.command_log[-1].ok
+        # The server may report recording before the dashboard has logged the reply: wait for the log.
+        wait_until(lambda: dash.command_log[-1].label == "start recording", "the start to be logged")
+        assert dash.command_log[-1].ok, dash.command_log[-1]
         dash.controls.kick.value = True
         wait_until(lambda: dash.command_log[-1].label == "kick", "the kick to be sent")
         assert dash.command_log[-1].ok, dash.command_log[-1]
