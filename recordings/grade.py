@@ -41,7 +41,7 @@ import numpy as np
 
 from cocarry.protocol import cocarry_pb2 as pb
 from cocarry.recordings import metrics as m
-from cocarry.recordings.reader import Recording
+from cocarry.recordings.reader import Recording, condition
 from cocarry.recordings.recorder import OUTPUT_PREFIX
 
 FORCE_BITS = pb.SATURATION_FORCE_X | pb.SATURATION_FORCE_Y | pb.SATURATION_FORCE_Z
@@ -384,6 +384,10 @@ def _check(c: dict[str, Any], value: Any) -> tuple[bool, str]:
 
 
 # ------------------------------------------------------------------- grade
+class NotARecording(ValueError):
+    """The file given is no cocarry recording (not MCAP, or without the session's metadata)."""
+
+
 def grade(
     path: str | Path,
     rubric: dict[str, Any] | None = None,
@@ -405,9 +409,11 @@ def grade_with_series(
     recording = Recording(path)
     try:
         config_toml, session = recording.config_toml, recording.session
-    except ValueError:
-        config_toml, session = "", ""
+    except ValueError as exc:
+        cond = condition(recording)
+        raise NotARecording(f"{path} is not an MCAP file, so not a cocarry recording" if cond["not_mcap"] else str(exc)) from None
     series = load_series(recording, progress)
+    cond = condition(recording)
     tgt = dict(rubric.get("target", {}))
     source = "cli"
     if target is None:
@@ -430,7 +436,8 @@ def grade_with_series(
         "target_source": source,
         "team": team,
         "trainees": trainees,
-        "issues": [str(i) for i in recording.issues],
+        "recording": {k: cond[k] for k in ("complete", "incomplete_parts", "damaged", "damage", "summary")},
+        "issues": cond["issues"],
     }
     report["rubric"] = apply_rubric(report, rubric)
     return m.json_safe(report), series
@@ -469,6 +476,9 @@ def format_table(report: dict[str, Any]) -> str:
                      f"{'PASS' if rub['passed'] else 'FAIL'}")  # fmt: skip
         for c in rub["criteria"]:
             lines.append(f"  [{'x' if c['passed'] else ' '}] {c['metric']}: {c['reason']}")
+    summary = report.get("recording", {}).get("summary")
+    if summary:
+        lines.append(("WARNING: " if report["recording"].get("damaged") else "note: ") + summary)
     for issue in report.get("issues", []):
         lines.append(f"issue: {issue}")
     return "\n".join(lines)

@@ -4,7 +4,11 @@ Writes ``<stem>.grade.json`` and PNG plots (``<stem>.payload.png``,
 ``<stem>.wrench.png``, ``<stem>.energy.png``) into ``--out`` (default: ``<stem>.grade/`` next to the
 recording), prints the table (to stderr with ``--json``, which prints the
 report as one JSON object on stdout). Exit status: 0 graded (1 with
-``--strict`` when the rubric fails), 2 when the file or rubric is unusable.
+``--strict`` when the rubric fails), 1 when the file is damaged (a corrupt
+chunk: graded on what could be read, the report names the chunk), 2 when the
+file or rubric is unusable (NOT A RECORDING). A file the server did not close
+(killed) is graded and flagged, with the ``mcap recover`` command that indexes
+it again.
 """
 
 from __future__ import annotations
@@ -39,7 +43,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from cocarry.recordings.grade import format_table, grade_with_series, load_rubric, plot_report
+    from cocarry.recordings.grade import NotARecording, format_table, grade_with_series, load_rubric, plot_report
     from cocarry.recordings.reader import find_parts
 
     try:
@@ -52,7 +56,13 @@ def run(args: argparse.Namespace) -> int:
     # a bar only when reading takes a while (tqdm also hides itself when stderr is not a terminal)
     with tqdm(total=total, unit="B", unit_scale=True, desc="grade", file=sys.stderr, leave=False,
               disable=None if total > 4 * 1024 * 1024 else True) as bar:  # fmt: skip
-        report, series = grade_with_series(args.file, rubric, args.target, progress=bar.update)
+        try:
+            report, series = grade_with_series(args.file, rubric, args.target, progress=bar.update)
+        except NotARecording as exc:
+            bar.close()
+            print(f"cocarry grade: NOT A RECORDING: {exc}; give the .mcap file that `cocarry serve --record` or "
+                  "`cocarry demo` wrote", file=sys.stderr)  # fmt: skip
+            return 2
     stem = Path(args.file).name.removesuffix(".mcap")
     out_dir = args.out if args.out is not None else Path(args.file).parent / f"{stem}.grade"
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -68,6 +78,8 @@ def run(args: argparse.Namespace) -> int:
     else:
         print(table)
         print(f"report: {json_path}")
+    if report["recording"]["damaged"]:
+        return 1  # graded on what could be read: the figures miss what the damaged chunks held
     if args.strict and not report["rubric"]["passed"]:
         return 1
     return 0

@@ -698,6 +698,68 @@ class Recording:
         }
 
 
+DAMAGE_KINDS = frozenset({"corrupt_chunk", "corrupt_record", "unreadable_tail", "unknown_channel"})
+"""Issue kinds that mean part of the file could not be read (data lost inside it)."""
+NOT_MCAP_KINDS = frozenset({"bad_magic", "empty"})
+"""Issue kinds that mean the file is no MCAP file at all."""
+
+
+def recover_command(path: str | os.PathLike[str]) -> str:
+    """The MCAP CLI command that rewrites an unclosed file with its index (summary) again.
+
+    >>> recover_command("rec/run.mcap")
+    'mcap recover rec/run.mcap -o rec/run.recovered.mcap'
+    """
+    p = Path(path)
+    stem = p.name[:-5] if p.name.endswith(".mcap") else p.name
+    return f"mcap recover {p} -o {p.with_name(stem + '.recovered.mcap')}"
+
+
+def condition(recording: Recording, issues: Iterable[ReadIssue] | None = None) -> dict[str, Any]:
+    """What is wrong with a recording's files, for replay and grade to report: call after reading
+    its messages (the chunks are checked as they are read).
+
+    ``complete``: every part was closed (summary and footer written); a part that was not (the
+    server killed) reads up to its last complete chunk, and the MCAP CLI's ``mcap recover`` rewrites
+    it indexed. ``damage``: the issues that lost data inside a file (a corrupt chunk ...), each
+    with its byte offset. ``not_mcap``: a file that is no MCAP file. ``summary``: one line, or "".
+    ``issues``: those met by other readers of the same files (a replay's segments), with this one's.
+    """
+    seen: set[tuple[str, int, str]] = set()
+    met: list[ReadIssue] = []
+    for i in [*recording.issues, *(issues or ())]:
+        if (i.path, i.offset, i.kind) not in seen:
+            seen.add((i.path, i.offset, i.kind))
+            met.append(i)
+    for i in range(1, len(recording.paths) + 1):
+        if i not in recording.complete_parts:  # not scanned yet (cheap: no chunk is decoded)
+            recording.metadata  # noqa: B018
+            break
+    incomplete = [str(p) for i, p in enumerate(recording.paths, start=1) if not recording.complete_parts.get(i, False)]
+    damage = [i for i in met if i.kind in DAMAGE_KINDS]
+    not_mcap = [i for i in met if i.kind in NOT_MCAP_KINDS]
+    lines: list[str] = []
+    if damage:
+        corrupt = sum(1 for i in damage if i.kind == "corrupt_chunk")
+        what = f"{corrupt} corrupt chunk(s)" if corrupt == len(damage) else f"{len(damage)} damaged record(s)"
+        first = damage[0]
+        lines.append(f"the recording is damaged: {what}, the first in {Path(first.path).name} at byte {first.offset} "
+                     f"({first.detail}); what they held could not be read")  # fmt: skip
+    if incomplete and not not_mcap:
+        names = ", ".join(Path(p).name for p in incomplete)
+        lines.append(f"the recording was not closed ({names}: the server was killed or crashed?): read up to its last "
+                     f"complete chunk; to index it again (other MCAP tools need that): {recover_command(incomplete[0])}")  # fmt: skip
+    return {
+        "complete": not incomplete,
+        "incomplete_parts": incomplete,
+        "damaged": bool(damage),
+        "damage": [str(i) for i in damage],
+        "not_mcap": bool(not_mcap),
+        "issues": [str(i) for i in met],
+        "summary": "; ".join(lines),
+    }
+
+
 def find_parts(path: str | os.PathLike[str]) -> list[Path]:
     """Files of a recording, in part order (see :class:`Recording`)."""
     p = Path(path)

@@ -37,6 +37,7 @@ PNG of payload pose and wrench curves, original vs counterfactual).
 from __future__ import annotations
 
 import math
+import re
 import time
 import tomllib
 from collections import deque
@@ -49,7 +50,7 @@ import numpy as np
 from google.protobuf.message import Message
 
 from cocarry.protocol import cocarry_pb2 as pb
-from cocarry.recordings.reader import Recording, RecordedMessage
+from cocarry.recordings.reader import ReadIssue, Recording, RecordedMessage, condition
 from cocarry.recordings.recorder import CHECKPOINT_TOPIC, INPUT_PREFIX, OUTPUT_PREFIX, SessionRecorder, output_topic
 
 CLEARED_FIELDS = ("server_time_ns",)
@@ -171,9 +172,17 @@ class ReplayResult:
     first_mismatch: Mismatch | None = None
     notes: list[str] = field(default_factory=list)
     issues: list[str] = field(default_factory=list)
+    # how the files are (reader.condition): one closed, unbroken recording, or which parts are not
+    verdict: str = ""  # IDENTICAL | DIVERGED | NOT EXACT | DAMAGED | NOT A RECORDING
+    complete: bool = True  # every part closed (False: the server was killed; see notes for mcap recover)
+    damaged: bool = False  # a chunk or record could not be read (see issues)
+    outputs_lost_to_damage: int = 0  # outputs in the unreadable chunks (not dropped by the recorder)
+    inputs_lost_to_damage: int = 0
+    read_issues: list[ReadIssue] = field(default_factory=list)  # the segment's reader's (not in to_dict)
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
+        d.pop("read_issues", None)
         d["first_mismatch"] = None if self.first_mismatch is None else asdict(self.first_mismatch)
         d["first_mismatch_text"] = None if self.first_mismatch is None else str(self.first_mismatch)
         return d
@@ -654,6 +663,7 @@ def _replay_segment_once(
         m = next(events, None)
         if m is None or m.topic != CHECKPOINT_TOPIC:
             result.notes.append(f"checkpoint #{segment.start} not found in the recording")
+            result.read_issues = list(recording.issues)
             return result
         try:
             start_cp = pb.Checkpoint.FromString(m.data)
@@ -882,6 +892,7 @@ def _replay_segment_once(
     result.physics_seconds = physics_s
     result.wall_seconds = time.perf_counter() - t_start
     result.ok = result.first_mismatch is None and result.inputs_missing == 0 and result.inputs_out_of_order == 0
+    result.read_issues = list(recording.issues)
     return result
 
 
@@ -935,6 +946,7 @@ def _merge(plan: list[_Segment], parts: list[ReplayResult], into: ReplayResult) 
         if into.first_mismatch is None and r.first_mismatch is not None:
             into.first_mismatch = r.first_mismatch
         into.notes.extend(r.notes)
+        into.read_issues.extend(r.read_issues)
     into.bulk = all(r.bulk for r in parts)
     into.first_tick = parts[0].first_tick
     into.ticks = max(r.ticks for r in parts)
@@ -975,8 +987,10 @@ def replay(
     try:
         config_toml, session = recording.config_toml, recording.session
     except ValueError as exc:
-        result.notes.append(str(exc))
-        result.issues = [str(i) for i in recording.issues]
+        cond = condition(recording)
+        result.notes.append(f"{path} is not an MCAP file, so not a cocarry recording" if cond["not_mcap"] else str(exc))
+        result.issues = cond["issues"]
+        result.verdict = "NOT A RECORDING"
         return result
     refusal = physics_version_refusal(recording)
     if refusal:
@@ -1022,9 +1036,7 @@ def replay(
         result.inputs_missing = absent
     result.wall_seconds = time.perf_counter() - t_wall
     result.speed_x_real_time = result.sim_seconds / result.wall_seconds if result.wall_seconds > 0 else math.inf
-    result.issues = [str(i) for i in recording.issues]
-    if result.issues:
-        result.notes.append("the recording has read issues (see issues): outputs after them may not match")
+    _report_condition(recording, result)
     if result.outputs_compared == 0:
         result.notes.append("no output was compared (empty recording?)")
     result.ok = (
@@ -1033,8 +1045,45 @@ def replay(
         and result.inputs_missing == 0
         and result.outputs_compared > 0
         and (not late or first is not None)
+        and not result.damaged
     )
+    exact_possible = not (result.inputs_missing or result.inputs_out_of_order)
+    result.verdict = ("IDENTICAL" if result.ok else "DAMAGED" if result.damaged
+                      else "DIVERGED" if result.first_mismatch is not None and exact_possible else "NOT EXACT")  # fmt: skip
     return result
+
+
+_MISSING_INPUTS = re.compile(r"^(?P<topic>/in/\S+): inputs (?P<a>\d+)\.\.(?P<b>\d+) missing from the recording \(dropped\)")
+
+
+def _report_condition(recording: Recording, result: ReplayResult) -> None:
+    """The files' condition in ``result`` (issues, complete, damaged); with damage, the outputs and
+    inputs the unreadable chunks held are counted as lost there, not as dropped by the recorder
+    (only what the recorder's own stats count as dropped is)."""
+    cond = condition(recording, result.read_issues)
+    result.issues = cond["issues"]
+    result.complete = cond["complete"]
+    result.damaged = cond["damaged"]
+    if result.damaged:
+        stats = recording.last_stats
+        dropped = {t: int(v.get("dropped", 0)) for t, v in (stats or {}).get("topics", {}).items()}
+        out_dropped = sum(n for t, n in dropped.items() if t.startswith(OUTPUT_PREFIX))
+        lost_out = max(0, result.outputs_skipped_dropped - out_dropped)
+        result.outputs_lost_to_damage = lost_out
+        result.outputs_skipped_dropped -= lost_out
+        notes = []
+        for note in result.notes:
+            m = _MISSING_INPUTS.match(note)
+            if m is not None and dropped.get(m["topic"], 0) == 0:
+                result.inputs_lost_to_damage += int(m["b"]) - int(m["a"]) + 1
+                note = (f"{m['topic']}: inputs {m['a']}..{m['b']} not readable (in the damaged part of the file; "
+                        "the recorder dropped none): exact replay impossible")  # fmt: skip
+            notes.append(note)
+        result.notes = [cond["summary"] + f" ({result.outputs_lost_to_damage} outputs, {result.inputs_lost_to_damage} inputs)", *notes]
+    elif cond["summary"]:
+        result.notes.append(cond["summary"])
+    elif result.issues:
+        result.notes.append("the recording has read issues (see issues): outputs after them may not match")
 
 
 def _run_parallel(

@@ -2,7 +2,10 @@
 
 Exit status 0 when every recorded output was reproduced exactly, 1 on the
 first divergence (named by tick, topic and field) or when exact replay is
-impossible (dropped inputs), 2 when the file cannot be replayed at all.
+impossible (dropped inputs, a damaged file: DAMAGED names the corrupt chunk), 2
+when the file cannot be replayed at all (NOT A RECORDING, missing). A file the
+server did not close (killed) replays what it holds and says so, with the
+``mcap recover`` command that indexes it again.
 
 ``--set key=value`` (repeatable; any config key, e.g. ``sensor.dt1=0.01``,
 ``trainees.1.force_limit=300``, ``runtime.max_jump_m=0.3``) runs a
@@ -90,8 +93,11 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(result.to_dict(), sort_keys=True))
     out = sys.stderr if args.json else sys.stdout
-    exact_possible = not (result.inputs_missing or result.inputs_out_of_order)
-    verdict = "IDENTICAL" if result.ok else "DIVERGED" if result.first_mismatch and exact_possible else "NOT EXACT"
+    verdict = result.verdict
+    if verdict == "NOT A RECORDING":
+        print(f"NOT A RECORDING: {'; '.join(result.notes)}; give the .mcap file that `cocarry serve --record` "
+              "or `cocarry demo` wrote", file=out)  # fmt: skip
+        return 2
     after_setup = result.wall_seconds - result.setup_seconds
     print(
         f"{verdict}: {result.outputs_compared} outputs compared over {result.ticks} ticks "
@@ -104,11 +110,16 @@ def run(args: argparse.Namespace) -> int:
         print(f"{result.checkpoints_verified} recorded checkpoints reproduced exactly; {len(result.segments)} segment(s) "
               f"from tick {result.first_tick}", file=out)  # fmt: skip
     if result.first_mismatch is not None:
-        print(f"first divergence: {result.first_mismatch}", file=out)
+        after = " (after inputs that could not be read, so expected)" if result.inputs_lost_to_damage else ""
+        print(f"first divergence{after}: {result.first_mismatch}", file=out)
         if result.mismatches > 1:
             print(f"{result.mismatches} mismatching outputs in all", file=out)
+    if result.outputs_lost_to_damage:
+        print(f"{result.outputs_lost_to_damage} outputs were in the damaged part of the file (not compared)", file=out)
     if result.outputs_skipped_dropped:
         print(f"{result.outputs_skipped_dropped} outputs were dropped by the recorder (skipped)", file=out)
     for note in result.notes:
         print(f"note: {note}", file=out)
+    for issue in result.issues:
+        print(f"issue: {issue}", file=out)
     return 0 if result.ok else 1

@@ -196,3 +196,55 @@ def test_no_target_gives_nulls_not_crashes(tmp_path: Path) -> None:
     assert carol["energy_to_payload_j"] is None and carol["time_generating_energy_s"] is None
     assert "time_to_target_s" not in r["team"] and "no target" in r["team"]["note"]
     assert any(c["reason"] == "not measured" for c in r["rubric"]["criteria"])
+
+
+# ------------------------------------------------- damaged and unclosed files
+def _chunks(path: Path) -> list[tuple[int, int]]:
+    import struct
+
+    data, pos, found = path.read_bytes(), 8, []
+    while pos + 9 <= len(data):
+        op, length = struct.unpack_from("<BQ", data, pos)
+        if op == 0x06:
+            found.append((pos, length))
+        if op == 0x02:
+            break
+        pos += 9 + length
+    return found
+
+
+def test_a_flipped_bit_is_reported_and_grading_exits_non_zero(scripted: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    chunks = _chunks(scripted)
+    offset, length = chunks[len(chunks) // 2]
+    data = bytearray(scripted.read_bytes())
+    data[offset + 9 + length - 64] ^= 0x01
+    bad = tmp_path / "flipped.mcap"
+    bad.write_bytes(bytes(data))
+    assert cocarry_main(["grade", str(bad), "--no-plots", "--out", str(tmp_path / "g"), "--json"]) == 1
+    out = capsys.readouterr()
+    doc = json.loads(out.out)
+    assert doc["recording"]["damaged"] is True
+    assert any(f"@{offset}: corrupt_chunk" in i for i in doc["issues"])
+    assert f"WARNING: the recording is damaged: 1 corrupt chunk(s), the first in flipped.mcap at byte {offset}" in out.err
+    # the clean file: exit 0, nothing flagged
+    assert cocarry_main(["grade", str(scripted), "--no-plots", "--out", str(tmp_path / "g2"), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["recording"] == {"complete": True, "incomplete_parts": [], "damaged": False, "damage": [], "summary": ""}
+
+
+def test_an_unclosed_file_is_graded_and_flagged(scripted: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    cut = tmp_path / "killed.mcap"
+    cut.write_bytes(scripted.read_bytes()[: _chunks(scripted)[-2][0]])
+    assert cocarry_main(["grade", str(cut), "--no-plots", "--out", str(tmp_path / "g"), "--json"]) == 0
+    out = capsys.readouterr()
+    doc = json.loads(out.out)
+    assert doc["recording"]["complete"] is False and doc["recording"]["damaged"] is False
+    assert f"mcap recover {cut}" in doc["recording"]["summary"] and "was not closed" in out.err
+    assert doc["team"]["duration_s"] < DURATION - 0.1  # what was flushed, graded
+
+
+def test_a_file_that_is_not_a_recording_is_refused_by_name(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"\0" * 500)
+    assert cocarry_main(["grade", str(junk), "--no-plots", "--out", str(tmp_path / "g")]) == 2
+    assert "NOT A RECORDING" in capsys.readouterr().err

@@ -246,3 +246,71 @@ def test_a_recording_of_another_physics_version_is_refused_by_name(recording: Pa
     assert not result.ok and result.outputs_compared == 0
     assert any(f"recorded with physics version 1; this build runs physics version {PHYSICS_VERSION}" in n for n in result.notes)
     assert replay(recording).ok  # this build's own recording replays
+
+
+# ------------------------------------------------- damaged and unclosed files
+def chunk_offsets(path: Path) -> list[tuple[int, int]]:
+    """(offset, length) of the top-level Chunk records of an MCAP file, walked by its framing."""
+    import struct
+
+    data = path.read_bytes()
+    pos, found = 8, []
+    while pos + 9 <= len(data):
+        op, length = struct.unpack_from("<BQ", data, pos)
+        if op == 0x06:
+            found.append((pos, length))
+        if op == 0x02:  # footer
+            break
+        pos += 9 + length
+    return found
+
+
+def flip_a_bit(src: Path, dst: Path) -> int:
+    """``src`` with one bit flipped inside the compressed data of a middle chunk; returns the chunk's offset."""
+    chunks = chunk_offsets(src)
+    assert len(chunks) >= 3, chunks
+    offset, length = chunks[len(chunks) // 2]
+    data = bytearray(src.read_bytes())
+    data[offset + 9 + length - 64] ^= 0x10  # well inside the chunk's records (its header is at the front)
+    dst.write_bytes(bytes(data))
+    return offset
+
+
+def test_a_flipped_bit_is_reported_as_the_corrupt_chunk_not_as_drops(recording: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    bad = tmp_path / "flipped.mcap"
+    offset = flip_a_bit(recording, bad)
+    for jobs in ("1", "2"):
+        assert cocarry_main(["replay", str(bad), "--jobs", jobs, "--json"]) == 1
+        out = capsys.readouterr()
+        doc = json.loads(out.out)
+        assert doc["ok"] is False and doc["verdict"] == "DAMAGED" and doc["damaged"] is True
+        assert any(f"@{offset}: corrupt_chunk" in i for i in doc["issues"]), doc["issues"]
+        assert doc["outputs_skipped_dropped"] == 0  # the recorder dropped nothing: its stats say so
+        assert doc["outputs_lost_to_damage"] + doc["inputs_lost_to_damage"] > 0
+        assert "dropped by the recorder" not in out.err
+        assert "(dropped)" not in " ".join(doc["notes"])
+        assert f"corrupt chunk(s), the first in flipped.mcap at byte {offset}" in out.err
+        assert out.err.startswith("DAMAGED")
+
+
+def test_an_unclosed_file_is_flagged_with_how_to_index_it_again(recording: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # what a server killed with SIGKILL leaves: the chunks it flushed, no summary, no footer
+    chunks = chunk_offsets(recording)
+    cut = tmp_path / "killed.mcap"
+    cut.write_bytes(recording.read_bytes()[: chunks[-1][0]])
+    assert cocarry_main(["replay", str(cut), "--jobs", "1", "--json"]) == 0
+    out = capsys.readouterr()
+    doc = json.loads(out.out)
+    assert doc["verdict"] == "IDENTICAL" and doc["complete"] is False and doc["damaged"] is False
+    assert any("was not closed" in n and f"mcap recover {cut}" in n for n in doc["notes"]), doc["notes"]
+    assert cocarry_main(["replay", str(recording), "--jobs", "1", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["complete"] is True and not any("not closed" in n for n in doc["notes"])
+
+
+def test_a_file_that_is_not_a_recording_says_so(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    junk = tmp_path / "notes.mcap"
+    junk.write_text("shopping list\n" * 20)
+    assert cocarry_main(["replay", str(junk)]) == 2
+    text = capsys.readouterr().out
+    assert text.startswith("NOT A RECORDING") and "not an MCAP file" in text and "0 outputs compared" not in text
