@@ -2,8 +2,18 @@
 
 Layout of a recording (one MCAP file, or several "parts" when rotating):
 
-* profile ``cocarry``; protobuf schemas embedded (FileDescriptorSet per message
-  type), so any MCAP tool can decode it; message encoding ``protobuf``.
+* no MCAP profile (the header's profile is the empty string, which the spec reads as
+  "none"): the two well-known profiles are ROS 1's and ROS 2's, and this is neither; the
+  file names its writer in the header's library (``cocarry-recorder/1``) and its layout
+  in the ``cocarry.session`` metadata (``format_version``). Protobuf schemas embedded
+  (FileDescriptorSet per message type, schema encoding ``protobuf``), so any MCAP tool
+  can decode it; message encoding ``protobuf``.
+* log times never go backwards within a file (what ``mcap doctor`` and readers in
+  strict log-time order expect): a message whose time is earlier than the latest
+  written (an input received on another thread a moment before the output just
+  recorded) is logged at the latest time; its own time stays in its publish time
+  and, for an input, in ``RecordedInput.receive_time_ns``. The order of the file is
+  the order the server applied inputs and produced outputs, which replay follows.
 * topics: ``/in/<leaf>`` pb.RecordedInput (leaf = last key segment: handle,
   measured_wrench, control, ...), ``/out/<session>/<trainee>/wrench``
   pb.WrenchOut, ``/out/<session>/state`` pb.SessionState,
@@ -20,6 +30,11 @@ Layout of a recording (one MCAP file, or several "parts" when rotating):
   chunks so a reader can still decode later chunks if the chunk holding the
   Channel record is corrupted), and ``cocarry.stats`` (per topic published /
   recorded / dropped) after every flush and at close (``final = "true"``).
+  A chunk that fills up (``chunk_size``) is written between flushes, without a
+  stats record after it, so in a file the server did not close the last stats may
+  lag its last chunk by up to ``flush_interval_s``: there the sequence numbers are
+  the proof of completeness (a gap in a topic's sequence is a message lost, none
+  is none), the stats only say what the recorder dropped before it.
 
 Durability: messages go into an MCAP chunk (compressed, CRC'd) of about
 ``chunk_size`` bytes. At least every ``flush_interval_s`` the current chunk is
@@ -64,7 +79,7 @@ from cocarry.recordings import foxglove as fg
 
 log = logging.getLogger("cocarry.recorder")
 
-PROFILE = "cocarry"
+PROFILE = ""  # no profile: see the module docstring
 LIBRARY = "cocarry-recorder/1"
 RECORDING_FORMAT_VERSION = "1"
 KEY_PREFIX = "cocarry/v1/"
@@ -192,6 +207,7 @@ class _Part:
     schema_ids: dict[str, int] = field(default_factory=dict)
     channel_ids: dict[str, int] = field(default_factory=dict)
     first_log_time_ns: int | None = None
+    last_log_time_ns: int = 0  # the latest log time written: none goes below it (module docstring)
 
 
 SourceCounts = Callable[[], tuple[Mapping[str, int], Mapping[str, int]]]
@@ -396,11 +412,16 @@ class SessionRecorder:
             counts = self._counts[topic] = _TopicCounts()
         seq = counts.last_sequence + 1 if sequence is None else int(sequence)
         counts.last_sequence = max(counts.last_sequence, seq)
+        publish_time = int(log_time_ns if publish_time_ns is None else publish_time_ns)
+        log_time = int(log_time_ns)
+        if log_time < part.last_log_time_ns:
+            log_time = part.last_log_time_ns
+        part.last_log_time_ns = log_time
         part.writer.add_message(
             channel_id=channel_id,
-            log_time=int(log_time_ns),
+            log_time=log_time,
             data=data,
-            publish_time=int(log_time_ns if publish_time_ns is None else publish_time_ns),
+            publish_time=publish_time,
             # MCAP sequence is uint32; a 1 kHz topic wraps after ~50 days
             sequence=seq & 0xFFFFFFFF,
         )
@@ -408,7 +429,7 @@ class SessionRecorder:
         counts.recorded_in_part += 1
         self._messages += 1
         if part.first_log_time_ns is None:
-            part.first_log_time_ns = int(log_time_ns)
+            part.first_log_time_ns = log_time
         self._write_s_total += time.perf_counter() - t0
         self.maybe_flush()
 

@@ -100,7 +100,11 @@ def test_round_trip_with_metadata_and_standard_reader(tmp_path: Path) -> None:
     assert [m.decode().wrench.force.x for m in by_topic[WRENCH_TOPIC]] == [0.5 * t for t in range(200)]
     assert [m.sequence for m in by_topic[WRENCH_TOPIC]] == list(range(1, 201))
     assert by_topic["/in/handle"][7].decode() == make_input(7)
-    assert by_topic["/in/handle"][7].log_time_ns == 7000
+    # the receive time is kept (publish time, and in the message); the log time never goes back in the file
+    assert by_topic["/in/handle"][7].publish_time_ns == 7000 == by_topic["/in/handle"][7].decode().receive_time_ns
+    assert by_topic["/in/handle"][7].log_time_ns == 10_006  # the output before it was logged at 10_006
+    log_times = [m.log_time_ns for m in msgs]
+    assert log_times == sorted(log_times)
     # any MCAP tool can decode it: the schemas are embedded
     with open(path, "rb") as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
