@@ -4,19 +4,25 @@ The player speaks the protocol a server speaks for a read-only session: it
 announces the session with a server liveliness token, publishes the recorded
 ``SessionState`` messages on ``cocarry/v1/<session>/state`` on the recording's
 own clock (scaled by the speed), and answers the ``status``, ``config`` and
-``control`` queryables. So the ordinary dashboard shows a recording with no
-special mode, and its Pause / Resume / Reset buttons drive the player:
+``control`` queryables. Its Status replies carry a JSON attachment
+``{"playback": {"file", "start", "end", "position", "speed", "paused"}}``
+(times in simulated seconds): the dashboard reads it, shows the session as a
+read-only playback (a time slider, play/pause and speed instead of the
+session's controls) and drives the player with Commands:
 
-* ``pause`` / ``resume`` stop and restart the playback clock;
+* ``pause`` / ``resume`` stop and restart the playback clock (resume at the
+  end of a recording that does not loop starts it again);
 * ``reset`` seeks to the start;
-* ``set_parameter playback.time = t`` seeks to ``t`` seconds of simulated time,
-  ``set_parameter playback.speed = s`` changes the speed;
+* ``set_parameter playback.time = t`` seeks to ``t`` seconds after the
+  recording's first state, ``set_parameter playback.speed = s`` changes the speed;
 * anything else is refused with a message (a recording cannot be steered).
 """
 
 from __future__ import annotations
 
 import bisect
+import math
+import json
 import logging
 import threading
 import time
@@ -32,6 +38,7 @@ from cocarry.recordings.replay import OUTPUT_PREFIX
 
 log = logging.getLogger("cocarry.playback")
 PUBLISH_HZ = 60.0  # the rate a live server publishes SessionState at
+MAX_SPEED = 100.0
 
 
 @dataclass(frozen=True)
@@ -129,20 +136,24 @@ class Player:
         elif which == "resume":
             with self._lock:
                 self._paused = False
+                if not self.config.loop and self._position >= self.times[-1]:
+                    self._position = self.times[0]  # at the end: play it again
             message = "playback resumed"
         elif which == "reset":
             self.seek(self.times[0])
             message = "playback at the start"
         elif which == "set_parameter" and cmd.set_parameter.key == "playback.time":
+            if not math.isfinite(cmd.set_parameter.value):
+                return pb.CommandReply(schema_version=keys.SCHEMA_VERSION, ok=False, message="playback.time must be finite")
             self.seek(self.times[0] + cmd.set_parameter.value)
-            message = f"playback at t = {self.position:.3f} s"
+            message = f"playback at t = {self.position - self.times[0]:.3f} s"
         elif which == "set_parameter" and cmd.set_parameter.key == "playback.speed":
-            if cmd.set_parameter.value > 0:
+            if math.isfinite(cmd.set_parameter.value) and 0 < cmd.set_parameter.value <= MAX_SPEED:
                 with self._lock:
                     self._speed = cmd.set_parameter.value
                 message = f"playback speed {cmd.set_parameter.value:g}×"
             else:
-                ok, message = False, "playback.speed must be > 0"
+                ok, message = False, f"playback.speed must be in (0, {MAX_SPEED:g}]"
         else:
             ok = False
             message = (
@@ -151,8 +162,22 @@ class Player:
             )
         return pb.CommandReply(schema_version=keys.SCHEMA_VERSION, ok=ok, message=message)
 
+    def describe(self) -> dict:
+        """What the Status replies attach: the file, its time span, the clock (simulated seconds)."""
+        with self._lock:
+            return {
+                "file": Path(self.config.path).name,
+                "start": self.times[0],
+                "end": self.times[-1],
+                "position": self._position,
+                "speed": self._speed,
+                "paused": self._paused,
+                "loop": self.config.loop,
+            }
+
     def _on_status(self, query: zenoh.Query) -> None:
-        query.reply(query.key_expr, self._status().SerializeToString())
+        attachment = json.dumps({"playback": self.describe()}).encode()
+        query.reply(query.key_expr, self._status().SerializeToString(), attachment=attachment)
 
     def _on_config(self, query: zenoh.Query) -> None:
         reply = pb.JoinReply(schema_version=keys.SCHEMA_VERSION, accepted=True, config_toml=self.config_toml)

@@ -1,10 +1,12 @@
-"""``cocarry playback FILE``: play a recording into the instructor dashboard (1× or faster, pause, seek).
+"""cocarry playback FILE: play a recording into the instructor dashboard (1x or faster, pause, seek).
 
-The recording appears as a read-only session ``<session>-playback`` (or
-``--session``) on the Zenoh endpoint the player listens on; any dashboard
-attached there shows it, and its Pause / Resume / Reset buttons drive the
-playback. ``--dashboard`` starts one in this process and prints its URL.
-Seek from scripts with a Command ``set_parameter playback.time = <s>``.
+The recording appears as a read-only session "<session>-playback" (or
+--session) on the Zenoh endpoint the player listens on; any dashboard attached
+there shows it as a playback: a time slider, Play / Pause and a speed picker,
+and none of a live session's controls (recording, gains, kick, limits).
+--dashboard starts one in this process and prints its URL (with its access
+token; without the token the page is a read-only view). Seek from scripts with
+a Command set_parameter playback.time = <seconds from the start>.
 """
 
 from __future__ import annotations
@@ -15,6 +17,8 @@ import signal
 import sys
 import threading
 from pathlib import Path
+
+from cocarry.web.dashboard_cli import access_token, add_access_arguments, start_message
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
@@ -27,7 +31,8 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--connect", action="append", metavar="EP", help="Zenoh endpoint to connect to (e.g. a router)")
     parser.add_argument("--loop", action="store_true", help="start again at the end")
     parser.add_argument("--dashboard", action="store_true", help="also start a dashboard on 127.0.0.1")
-    parser.add_argument("--dashboard-port", type=int, default=8080, help="dashboard port (0 = any free; default 8080)")
+    parser.add_argument("--dashboard-port", type=int, default=8080, metavar="PORT", help="dashboard port (0 = any free; default 8080)")
+    add_access_arguments(parser)
     parser.add_argument("--duration", type=float, help="stop after this many wall seconds (default: at Ctrl-C)")
     parser.add_argument("--json", action="store_true", help="print one JSON summary object on stdout at the end")
 
@@ -59,8 +64,13 @@ def run(args: argparse.Namespace) -> int:
             from cocarry.web.dashboard import Dashboard
 
             endpoints = [e for e in (listen or config.connect)]
-            dashboard = Dashboard(connect=endpoints, port=args.dashboard_port, session=player.session).start()
-            print(f"cocarry playback: dashboard {dashboard.url}", file=sys.stderr)
+            try:
+                dashboard = Dashboard(connect=endpoints, port=args.dashboard_port, session=player.session,
+                                      access_token=access_token(args), allowed_origins=args.allow_origin).start()
+            except (ValueError, RuntimeError) as exc:
+                print(f"cocarry playback: cannot start the dashboard: {exc}", file=sys.stderr)
+                return 1
+            print(start_message(dashboard).replace("cocarry dashboard:", "cocarry playback: dashboard"), file=sys.stderr)
         stop.wait(args.duration)
         summary = {"file": str(args.file), "session": player.session, "duration_s": player.duration,
                    "position_s": player.position, "states_published": player.published}

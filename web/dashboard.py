@@ -35,10 +35,12 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import itertools
+import json
 import math
 import sys
 import threading
 import time
+import urllib.parse
 from collections import deque
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -49,11 +51,13 @@ import viser
 import viser.transforms as vtf
 import viser.uplot
 import zenoh
+from viser._messages import GuiUpdateMessage
 
 from cocarry.clients.sdk import config_endpoints, load_zenoh_config
 from cocarry.protocol import cocarry_pb2 as pb
 from cocarry.protocol import keys
-from cocarry.server.session import parse_session_toml
+from cocarry.server.session import default_session_toml, parse_session_toml
+from cocarry.web.access import TOKEN_QUERY, AccessPolicy, hooked_viser_server, new_token
 
 DEFAULT_CONNECT = ("tcp/127.0.0.1:7447",)
 """The embedded default: the server's own peer listens here (DESIGN.md §3)."""
@@ -115,6 +119,15 @@ ROLE_NAMES = {
     pb.ROLE_INSTRUCTOR: "instructor",
 }
 NO_SESSION = "(no session yet)"
+READ_ONLY_NOTE = (
+    "**Read-only view.** You see the session, but its controls answer only the instructor's page "
+    "(the URL with `?token=` that `cocarry dashboard` prints)."
+)
+PLAYBACK_SPEEDS = ("0.25×", "0.5×", "1×", "2×", "4×", "8×")
+SEEK_HOLD_S = 1.0
+"""After a seek from the time slider, the slider stops following the playback clock this long (no tug-of-war)."""
+VIEWER_REFRESH_S = 1.0
+"""How often read-only pages get their controls disabled again (a shared update may have enabled one)."""
 
 
 @dataclass(frozen=True)
@@ -173,6 +186,30 @@ def energy_text(ts: pb.TraineeState | None) -> str:
     if ts.generating_energy:
         text += f' · <b style="color: {GENERATING_CSS}">⚠ generating energy</b>'
     return text
+
+
+def arrow_scale_text(info: "SessionInfo") -> str:
+    """The scale of the scene's arrows, as the session panel states it.
+
+    >>> info = SessionInfo.from_toml("s", default_session_toml(n_trainees=2))
+    >>> arrow_scale_text(info)
+    '**arrows** force 1 m ≙ 200 N · torque 1 m ≙ 37.5 N·m (one scale for every trainee)'
+    """
+    force = min(t.force_limit for t in info.trainees) / FORCE_ARROW_M_AT_LIMIT
+    torque = min(t.torque_limit for t in info.trainees) / TORQUE_ARROW_M_AT_LIMIT
+    return f"**arrows** force 1 m ≙ {force:.3g} N · torque 1 m ≙ {torque:.3g} N·m (one scale for every trainee)"
+
+
+def station_text(info: "SessionInfo") -> str:
+    """Whether the station spin acts: only with ``non_inertial.model = "orbital"``.
+
+    >>> station_text(SessionInfo.from_toml("s", default_session_toml(n_trainees=2)))
+    '*station spin inactive: non-inertial model none (the station frame is inertial)*'
+    """
+    rate = info.parameters.get("non_inertial.orbit_rate")
+    if info.non_inertial_model == "orbital":
+        return f"*station spins at {rate:g} rad/s (non-inertial model orbital)*"
+    return f"*station spin inactive: non-inertial model {info.non_inertial_model} (the station frame is inertial)*"
 
 
 def arrow_color(base: tuple[int, int, int], mask: int, bits: int) -> tuple[int, int, int]:
@@ -366,6 +403,10 @@ class _SessionView:
             base = f"{root}/trainees/{t.name}"
             self.nodes[f"{t.name}/proxy"] = scene.add_frame(
                 f"{base}/proxy", axes_length=0.2, axes_radius=0.012, origin_color=t.color
+            )
+            # The trainee's name beside its grip (a child of the proxy frame: it moves with it).
+            self.nodes[f"{t.name}/name"] = scene.add_label(
+                f"{base}/proxy/name", t.name, position=(0.0, 0.0, 0.18), anchor="bottom-center"
             )
             self.nodes[f"{t.name}/ghost"] = scene.add_box(
                 f"{base}/ghost",
@@ -662,6 +703,18 @@ class CommandRecord:
 
 
 @dataclass
+class PlaybackControls:
+    """The GUI handles of a played-back recording (shown instead of the session's controls)."""
+
+    folder: viser.GuiFolderHandle
+    text: viser.GuiMarkdownHandle
+    time: viser.GuiSliderHandle
+    play: viser.GuiButtonHandle
+    pause: viser.GuiButtonHandle
+    speed: viser.GuiDropdownHandle
+
+
+@dataclass
 class Controls:
     """The GUI handles that act on the server (exposed for tests and the demo)."""
 
@@ -695,6 +748,14 @@ class Dashboard:
             is then left open on ``stop()``).
         update_hz: scene push rate (capped at 60 Hz so a browser never slows
             the server's host); plot_hz: chart rate; status_hz: status polls.
+        access_token: who may act through the page. ``True`` (default): a
+            fresh random token per start, carried by :attr:`url`; a string:
+            that token (e.g. one a reverse proxy injects); ``False``: no
+            token, every page allowed by the Origin check controls. Without
+            the token a page is a read-only viewer (:attr:`viewer_url`).
+        allowed_origins: origins besides the dashboard's own allowed to open
+            its websocket, e.g. ``("https://lab.example.org",)`` behind a
+            reverse proxy (docs/dashboard.md). Any other Origin is refused.
     """
 
     def __init__(
@@ -711,6 +772,8 @@ class Dashboard:
         status_hz: float = 2.0,
         query_timeout_s: float = 1.0,
         label: str = "cocarry instructor",
+        access_token: str | bool = True,
+        allowed_origins: Sequence[str] = (),
     ) -> None:
         if session is not None:
             keys.check_name(session, "session")
@@ -731,12 +794,28 @@ class Dashboard:
         self.status_hz = float(status_hz)
         self.query_timeout_s = float(query_timeout_s)
         self.label = label
+        if isinstance(access_token, str) and len(access_token) < 8:
+            raise ValueError("an access token must have at least 8 characters (or pass access_token=True for a random one)")
+        self._access_token_arg = access_token
+        self.allowed_origins = tuple(allowed_origins)
+        for origin in self.allowed_origins:
+            parts = urllib.parse.urlsplit(origin)
+            if parts.scheme not in ("http", "https") or not parts.netloc or parts.path not in ("", "/"):
+                raise ValueError(f"allowed origin {origin!r} is not scheme://host[:port] (e.g. https://lab.example.org)")
+        self.token: str | None = None
+        """This start's access token (None when the dashboard runs without one)."""
+        self.access: AccessPolicy | None = None
         self._wanted_session = session
         self._external_zenoh = zenoh_session
         self._zenoh: zenoh.Session | None = None
         self._zenoh_handles: list = []
         self.server: viser.ViserServer | None = None
         self.controls: Controls | None = None
+        self.playback_controls: PlaybackControls | None = None
+        self._live_folders: list = []
+        self._station_md: viser.GuiMarkdownHandle | None = None
+        self._showing_playback: bool | None = None
+        self._seek_sent_at = -math.inf
         self._command_md: viser.GuiMarkdownHandle | None = None
         self._session_md: viser.GuiMarkdownHandle | None = None
         self._tabs: dict[str, viser.GuiTabHandle] = {}
@@ -750,6 +829,7 @@ class Dashboard:
         self._server_tokens: dict[str, set[str]] = {}  # session -> server ids
         # Written by the poller thread.
         self._status: dict[str, pb.Status] = {}
+        self._playback: dict[str, dict] = {}  # session -> the player's description (a Status attachment)
         self._info: dict[str, SessionInfo] = {}
         self._config_dirty: set[str] = set()
         self._selected: str | None = None
@@ -759,7 +839,8 @@ class Dashboard:
         self._pending_event = threading.Event()
         self._command_ids = itertools.count()
         self.command_log: deque[CommandRecord] = deque(maxlen=100)
-        self.counters = {"states": 0, "bad_states": 0, "bad_status": 0, "bad_config": 0, "query_failures": 0, "commands": 0, "frames": 0, "update_errors": 0}
+        self.counters = {"states": 0, "bad_states": 0, "bad_status": 0, "bad_config": 0, "query_failures": 0, "commands": 0, "frames": 0, "update_errors": 0,
+                         "refused_inputs": 0}
 
         self._refreshing = threading.local()  # marks GUI updates the dashboard makes itself
         self._stop = threading.Event()
@@ -794,13 +875,19 @@ class Dashboard:
             # verbose=False; stdout belongs to the caller (`cocarry dashboard` prints
             # its URL there, --json commands one JSON object), so send it to stderr.
             with contextlib.redirect_stdout(sys.stderr):
-                self.server = viser.ViserServer(host=self.host, port=self.requested_port, label=self.label, verbose=False)
+                arg = self._access_token_arg
+                self.token = new_token() if arg is True else (arg or None)
+                self.access = AccessPolicy(self.token, self.host, lambda: self.server.get_port() if self.server else 0,
+                                           self.allowed_origins)
+                self.server = hooked_viser_server(self.access, host=self.host, port=self.requested_port, label=self.label,
+                                                  verbose=False)
         except BaseException:
             if self._external_zenoh is None:
                 self._zenoh.close()
             self._zenoh, self._started, self._stopped = None, False, True
             raise
         self.server.scene.set_up_direction("+z")
+        self._guard_inputs()
         self._build_static_gui()
         z = self._zenoh
         self._zenoh_handles = [
@@ -861,9 +948,17 @@ class Dashboard:
         return self.server.get_port()
 
     @property
-    def url(self) -> str:
+    def viewer_url(self) -> str:
+        """The page without the token: a read-only view (scene, plots; controls disabled)."""
         host = self.host if self.host not in ("0.0.0.0", "::") else "127.0.0.1"
-        return f"http://{host}:{self.port}"
+        return f"http://{host}:{self.port}/"
+
+    @property
+    def url(self) -> str:
+        """The page with this start's access token: the instructor's URL (controls enabled)."""
+        if self.token is None:
+            return self.viewer_url
+        return f"{self.viewer_url}?{TOKEN_QUERY}={urllib.parse.quote(self.token)}"
 
     @property
     def sessions(self) -> tuple[str, ...]:
@@ -891,6 +986,12 @@ class Dashboard:
         state = pb.SessionState()
         state.ParseFromString(data)
         return state
+
+    def playback_info(self, session: str | None = None) -> dict | None:
+        """The player's description of a played-back session (file, start, end, position, speed, paused),
+        or None for a live session."""
+        with self._lock:
+            return self._playback.get(session or self._selected or "")
 
     def latest_status(self, session: str | None = None) -> pb.Status | None:
         with self._lock:
@@ -1015,6 +1116,84 @@ class Dashboard:
             verdict = "ok" if record.ok else "REFUSED"
             self._command_md.content = f"**last command** {record.label}: **{verdict}** {record.message}"
 
+    # ---- access: read-only viewers ------------------------------------------------------
+    def _guard_inputs(self) -> None:
+        """Refuse every input of a connection without the token, before viser's GUI sees it."""
+        server = self.server
+        assert server is not None
+        ws = server._websock_server
+        inner = ws._handle_incoming_message
+
+        async def guarded(client_id, message) -> None:
+            if not self._may_control(client_id):
+                self.counters["refused_inputs"] += 1
+                if isinstance(message, GuiUpdateMessage):
+                    self._restore_for(client_id, message.uuid)
+                return
+            await inner(client_id, message)
+
+        ws._handle_incoming_message = guarded  # looked up per message by viser's connection handler
+        server.on_client_connect(self._on_client_connect)
+
+    def _may_control(self, client_id: int) -> bool:
+        assert self.server is not None and self.access is not None
+        connection = self.server._websock_server._live_connections.get(client_id)
+        return connection is not None and self.access.may_control(connection)
+
+    def may_control(self, client_id: int) -> bool:
+        """Whether the page connected as ``client_id`` presented the token (its inputs count)."""
+        return self._may_control(client_id)
+
+    def _control_handles(self) -> list:
+        """Every GUI input that acts on a session (or a playback)."""
+        c = self.controls
+        if c is None:
+            return []
+        handles = [c.session, c.pause, c.resume, c.reset, c.start_recording, c.stop_recording, c.kick,
+                   c.kick_force, c.kick_torque, c.kick_duration, *c.parameters.values()]
+        if self.playback_controls is not None:
+            p = self.playback_controls
+            handles += [p.time, p.play, p.pause, p.speed]
+        view = self._view
+        if view is not None:
+            handles += list(view.limit_sliders.values())
+        return handles
+
+    def _send_to(self, client_id: int, uuid: str, updates: dict) -> None:
+        assert self.server is not None
+        client = self.server.get_clients().get(client_id)
+        if client is not None:
+            client._websock_connection.queue_message(GuiUpdateMessage(uuid, updates))
+
+    def _disable_for(self, client_id: int) -> None:
+        for handle in self._control_handles():
+            with contextlib.suppress(Exception):  # a handle removed meanwhile
+                self._send_to(client_id, handle._impl.uuid, {"disabled": True})
+
+    def _restore_for(self, client_id: int, uuid: str) -> None:
+        """Undo a read-only viewer's local edit: send it the shared value back, still disabled."""
+        assert self.server is not None
+        handle = self.server.gui._gui_input_handle_from_uuid.get(uuid)
+        if handle is None:
+            return
+        updates: dict = {"disabled": True}
+        if not isinstance(handle, viser.GuiButtonHandle):
+            updates["value"] = handle.value
+        self._send_to(client_id, uuid, updates)
+
+    def _on_client_connect(self, client: viser.ClientHandle) -> None:
+        if self._may_control(client.client_id):
+            return
+        client.gui.add_markdown(READ_ONLY_NOTE)
+        self._disable_for(client.client_id)
+
+    def _refresh_viewers(self) -> None:
+        """Re-assert the disabled controls on every read-only page (a shared update may have enabled one)."""
+        assert self.server is not None
+        for client_id in list(self.server.get_clients()):
+            if not self._may_control(client_id):
+                self._disable_for(client_id)
+
     # ---- GUI -------------------------------------------------------------------------
     def _build_static_gui(self) -> None:
         server = self.server
@@ -1032,20 +1211,27 @@ class Dashboard:
         with self._tabs["control"]:
             session = server.gui.add_dropdown("Session", (NO_SESSION,), hint="sessions found over Zenoh")
             self._session_md = server.gui.add_markdown("*looking for servers…*")
-            with server.gui.add_folder("Session control"):
+            self._command_md = server.gui.add_markdown("**last command** –")
+            with server.gui.add_folder("Playback", visible=False) as playback_folder:
+                playback_md = server.gui.add_markdown("*playback*")
+                playback_time = server.gui.add_slider("time [s]", 0.0, 1.0, 0.01, 0.0, hint="seek: the recording's simulated time")
+                playback_play = server.gui.add_button("Play", icon=viser.Icon.PLAYER_PLAY)
+                playback_pause = server.gui.add_button("Pause playback", icon=viser.Icon.PLAYER_PAUSE)
+                playback_speed = server.gui.add_dropdown("speed", PLAYBACK_SPEEDS, initial_value="1×", hint="playback speed, × real time")
+            with server.gui.add_folder("Session control") as session_folder:
                 pause = server.gui.add_button("Pause", icon=viser.Icon.PLAYER_PAUSE)
                 resume = server.gui.add_button("Resume", icon=viser.Icon.PLAYER_PLAY)
                 reset = server.gui.add_button("Reset", icon=viser.Icon.REFRESH, color="gray")
                 start_rec = server.gui.add_button("Start recording", icon=viser.Icon.PLAYER_RECORD, color="teal")
-                stop_rec = server.gui.add_button("Stop recording", icon=viser.Icon.PLAYER_STOP, color="gray")
-                self._command_md = server.gui.add_markdown("**last command** –")
-            with server.gui.add_folder("Sensor gains & station"):
+                stop_rec = server.gui.add_button("Stop recording", icon=viser.Icon.PLAYER_STOP, color="gray", disabled=True)
+            with server.gui.add_folder("Sensor gains & station") as gains_folder:
                 parameters = {}
                 for spec in GAIN_PARAMETERS:
                     parameters[spec.key] = server.gui.add_slider(
                         spec.label, spec.minimum, spec.maximum, spec.step, spec.minimum, hint=f"{spec.key}: {spec.hint}", disabled=True
                     )
-            with server.gui.add_folder("Kick", expand_by_default=False):
+                self._station_md = server.gui.add_markdown("")
+            with server.gui.add_folder("Kick", expand_by_default=False) as kick_folder:
                 kick_force = server.gui.add_vector3("force [N]", (500.0, 0.0, 0.0), step=10.0)
                 kick_torque = server.gui.add_vector3("torque [N·m]", (0.0, 0.0, 50.0), step=1.0)
                 kick_duration = server.gui.add_number("duration [s]", 0.2, min=0.001, max=5.0, step=0.01)
@@ -1063,6 +1249,32 @@ class Dashboard:
             kick_duration=kick_duration,
             parameters=parameters,
         )
+        self._live_folders = [session_folder, gains_folder, kick_folder]
+        self.playback_controls = PlaybackControls(
+            folder=playback_folder, text=playback_md, time=playback_time, play=playback_play, pause=playback_pause,
+            speed=playback_speed,
+        )
+        playback_play.on_click(lambda _: self._enqueue("play", pb.Command(resume=True)))
+        playback_pause.on_click(lambda _: self._enqueue("pause playback", pb.Command(pause=True)))
+
+        @playback_time.on_update
+        def _(_: object) -> None:
+            if getattr(self._refreshing, "playback", False):
+                return  # our own refresh following the playback clock
+            info = self.playback_info()
+            start = 0.0 if info is None else float(info.get("start", 0.0))
+            self._seek_sent_at = time.monotonic()
+            command = pb.Command(set_parameter=pb.SetParameter(key="playback.time", value=float(playback_time.value) - start))
+            self._enqueue(f"seek to {playback_time.value:.2f} s", command, coalesce="playback.time")
+
+        @playback_speed.on_update
+        def _(_: object) -> None:
+            if getattr(self._refreshing, "playback", False):
+                return
+            speed = float(playback_speed.value.rstrip("×"))
+            self._enqueue(f"speed {speed:g}×", pb.Command(set_parameter=pb.SetParameter(key="playback.speed", value=speed)),
+                          coalesce="playback.speed")
+
         pause.on_click(lambda _: self._enqueue("pause", pb.Command(pause=True)))
         resume.on_click(lambda _: self._enqueue("resume", pb.Command(resume=True)))
         reset.on_click(lambda _: self._enqueue("reset", pb.Command(reset=True)))
@@ -1109,7 +1321,8 @@ class Dashboard:
             if value is None:
                 slider.disabled = True
                 continue
-            slider.disabled = False
+            # The station spin acts only in the orbital model: shown, but not offered as a knob otherwise.
+            slider.disabled = key == "non_inertial.orbit_rate" and info.non_inertial_model != "orbital"
             if key in pending:
                 continue
             # Widen a range that does not hold the server's value (configs may differ from the defaults).
@@ -1184,13 +1397,17 @@ class Dashboard:
             self._stop.wait(max(0.05, period - (time.monotonic() - started)))
 
     def _query_one(self, key: str) -> bytes | None:
+        sample = self._query_sample(key)
+        return None if sample is None else sample.payload.to_bytes()
+
+    def _query_sample(self, key: str) -> zenoh.Sample | None:
         z = self._zenoh
         if z is None:
             return None
         try:
             for reply in z.get(key, timeout=self.query_timeout_s):
                 if reply.ok is not None:
-                    return reply.ok.payload.to_bytes()
+                    return reply.ok
         except Exception:  # noqa: BLE001 - a closing session or transport error: try again next poll
             pass
         self.counters["query_failures"] += 1
@@ -1214,17 +1431,22 @@ class Dashboard:
             self._info[session] = info
 
     def _fetch_status(self, session: str) -> None:
-        data = self._query_one(keys.status_key(session))
-        if data is None:
+        sample = self._query_sample(keys.status_key(session))
+        if sample is None:
             return
         status = pb.Status()
         try:
-            status.ParseFromString(data)
+            status.ParseFromString(sample.payload.to_bytes())
         except Exception:  # noqa: BLE001
             self.counters["bad_status"] += 1
             return
+        playback = _playback_attachment(sample)
         with self._lock:
             self._status[session] = status
+            if playback is not None:
+                self._playback[session] = playback
+            else:
+                self._playback.pop(session, None)
 
     # ---- update thread ------------------------------------------------------------------
     def _update_loop(self) -> None:
@@ -1232,6 +1454,7 @@ class Dashboard:
         plot_period = 1.0 / self.plot_hz
         next_plot = 0.0
         next_text = 0.0
+        next_viewers = 0.0
         last_seq = -1
         last_info: SessionInfo | None = None
         while not self._stop.is_set():
@@ -1275,7 +1498,12 @@ class Dashboard:
                         status = self.latest_status(view.info.name)
                         current = self.latest_state(view.info.name)
                         view.apply_text(current, status)
+                        self._refresh_mode(view, current)
                         self._refresh_session_text(view.info.name, current, status)
+                now = time.monotonic()
+                if now >= next_viewers:
+                    next_viewers = now + VIEWER_REFRESH_S
+                    self._refresh_viewers()
                 self.counters["frames"] += 1
             except Exception as exc:  # noqa: BLE001 - the dashboard must keep running; say what broke
                 self.counters["update_errors"] += 1
@@ -1290,6 +1518,7 @@ class Dashboard:
             self._view.remove()
         self._view = _SessionView(self.server, info, self._tabs)
         self._add_limit_sliders(self._view)
+        self._showing_playback = None  # a new limits folder: show or hide it afresh
 
     def _refresh_session_picker(self) -> None:
         assert self.controls is not None
@@ -1313,23 +1542,79 @@ class Dashboard:
         finally:
             self._refreshing.picker = False
 
+    def _refresh_station_text(self, info: SessionInfo) -> None:
+        text = station_text(info)
+        if self._station_md is not None and self._station_md.content != text:
+            self._station_md.content = text
+
+    def _refresh_mode(self, view: _SessionView, state: pb.SessionState | None) -> None:
+        """Live session: its controls, the recording buttons as the state says. Playback: only the player's
+        controls (time slider, play/pause, speed); nothing that would act on a live session is shown."""
+        assert self.controls is not None and self.playback_controls is not None
+        playback = self.playback_info(view.info.name)
+        is_playback = playback is not None
+        if is_playback != self._showing_playback:
+            for folder in (*self._live_folders, view.limits_folder):
+                folder.visible = not is_playback
+            self.playback_controls.folder.visible = is_playback
+            self._showing_playback = is_playback
+        if not is_playback:
+            if state is not None:
+                self.controls.start_recording.disabled = bool(state.recording)
+                self.controls.stop_recording.disabled = not state.recording
+            return
+        pc = self.playback_controls
+        start, end = float(playback.get("start", 0.0)), float(playback.get("end", 1.0))
+        position = state.sim_time if state is not None else float(playback.get("position", start))
+        speed = float(playback.get("speed", 1.0))
+        self._refreshing.playback = True
+        try:
+            if (pc.time.min, pc.time.max) != (start, max(end, start + pc.time.step)):
+                pc.time.min, pc.time.max = start, max(end, start + pc.time.step)
+            if time.monotonic() - self._seek_sent_at > SEEK_HOLD_S:
+                pc.time.value = min(max(position, pc.time.min), pc.time.max)
+            label = f"{speed:g}×"
+            if label in pc.speed.options and pc.speed.value != label:
+                pc.speed.value = label
+        finally:
+            self._refreshing.playback = False
+        paused = bool(playback.get("paused", False))
+        at_end = not playback.get("loop", False) and position >= end - 1e-9
+        phase = "paused" if paused else ("at the end (Play starts it again)" if at_end else "playing")
+        pc.play.disabled = not (paused or at_end)
+        pc.pause.disabled = paused
+        text = (
+            f"**playback** of `{playback.get('file', '?')}` (read-only: a recording cannot be steered)  \n"
+            f"**t** {position - start:.2f} / {end - start:.2f} s · {speed:g}× · **{phase}**"
+        )
+        if pc.text.content != text:
+            pc.text.content = text
+
     def _refresh_session_text(self, session: str, state: pb.SessionState | None, status: pb.Status | None) -> None:
         with self._lock:
             servers = sorted(self._server_tokens.get(session, set()))
         errors = self.recent_errors(session)
         lines = [f"**session** `{session}` · server {', '.join(servers) or '?'}"]
-        if state is not None:
-            lines.append(
-                f"**tick** {state.tick} · **t** {state.sim_time:.2f} s · "
-                f"**{'PAUSED' if state.paused else 'running'}** · recording {'on' if state.recording else 'off'}"
-            )
-        if status is not None:
-            lines.append(f"**tick rate** {status.tick_rate_hz:.0f} Hz · **overruns** {status.tick_overruns}")
-            if status.recording_path:
-                lines.append(f"**recording** `{status.recording_path}`")
+        playback = self.playback_info(session)
+        if playback is not None:
+            lines.append(f"**recording played back** `{playback.get('file', '?')}`")
+            if state is not None:
+                lines.append(f"**tick** {state.tick} · **t** {state.sim_time:.2f} s (recorded)")
+        else:
+            if state is not None:
+                lines.append(
+                    f"**tick** {state.tick} · **t** {state.sim_time:.2f} s · "
+                    f"**{'PAUSED' if state.paused else 'running'}** · recording {'on' if state.recording else 'off'}"
+                )
+            if status is not None:
+                lines.append(f"**tick rate** {status.tick_rate_hz:.0f} Hz · **overruns** {status.tick_overruns}")
+                if status.recording_path:
+                    lines.append(f"**recording** `{status.recording_path}`")
         info = self.session_info(session)
         if info is not None:
             lines.append(f"**non-inertial model** {info.non_inertial_model}")
+            lines.append(arrow_scale_text(info))
+            self._refresh_station_text(info)
         if errors:
             last = errors[-1]
             code = pb.ErrorCode.Name(last.code) if last.code in pb.ErrorCode.values() else str(last.code)
@@ -1337,6 +1622,19 @@ class Dashboard:
         text = "  \n".join(lines)
         if self._session_md is not None and self._session_md.content != text:
             self._session_md.content = text
+
+
+def _playback_attachment(sample: zenoh.Sample) -> dict | None:
+    """The ``playback`` object a player attaches to its Status replies (recordings/playback.py), if any."""
+    attachment = sample.attachment
+    if attachment is None:
+        return None
+    try:
+        data = json.loads(attachment.to_bytes())
+    except (ValueError, UnicodeDecodeError):
+        return None
+    playback = data.get("playback") if isinstance(data, dict) else None
+    return playback if isinstance(playback, dict) else None
 
 
 def _layout(info: SessionInfo) -> tuple:

@@ -4,14 +4,18 @@
     cocarry dashboard --connect tcp/10.0.0.5:7447 --port 8081 --session demo
     cocarry dashboard --zenoh-config site/clients/instructor.json5   # a secured router
 
-The page is served on 127.0.0.1 unless ``--host`` says otherwise; the first
-line on stdout is the URL (the port moves up if the requested one is busy).
-Ctrl-C (or SIGTERM) stops it.
+The page is served on 127.0.0.1 unless --host says otherwise. The first line
+on stdout is the instructor's URL: it carries this start's access token
+(?token=...), and only a page opened with it can act on the session. The same
+URL without the token is a read-only view (scene and plots, controls off).
+A fixed token can be given in the environment variable COCARRY_DASHBOARD_TOKEN
+(e.g. behind a reverse proxy: docs/dashboard.md). Ctrl-C (or SIGTERM) stops it.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
 import threading
@@ -19,8 +23,12 @@ from pathlib import Path
 
 from cocarry.web.dashboard import DEFAULT_CONNECT, Dashboard
 
+TOKEN_ENV = "COCARRY_DASHBOARD_TOKEN"
+
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
+    parser.description = __doc__
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.add_argument(
         "--connect",
         action="append",
@@ -38,6 +46,42 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--port", type=int, default=8080, help="web port (default 8080; 0 = any free port)")
     parser.add_argument("--session", default=None, help="session to show first (default: the first one found)")
     parser.add_argument("--update-hz", type=float, default=30.0, help="scene refresh rate, at most 60 (default 30)")
+    add_access_arguments(parser)
+
+
+def add_access_arguments(parser: argparse.ArgumentParser) -> None:
+    """--allow-origin and --no-token (shared with `cocarry playback --dashboard`)."""
+    parser.add_argument(
+        "--allow-origin",
+        action="append",
+        default=[],
+        metavar="ORIGIN",
+        help="also accept the page's websocket from this origin, e.g. https://lab.example.org behind a reverse proxy "
+        "(repeatable; default: only the dashboard's own http://127.0.0.1:PORT, http://localhost:PORT)",
+    )
+    parser.add_argument(
+        "--no-token",
+        action="store_true",
+        help=f"no access token: every page the Origin check lets in controls the session (default: a random token per "
+        f"start, or ${TOKEN_ENV} if set)",
+    )
+
+
+def access_token(args: argparse.Namespace) -> str | bool:
+    if getattr(args, "no_token", False):
+        return False
+    return os.environ.get(TOKEN_ENV) or True
+
+
+def start_message(dash: Dashboard) -> str:
+    """What `cocarry dashboard` prints first: the instructor's URL, and the read-only one."""
+    if dash.token is None:
+        return f"cocarry dashboard: {dash.url}  (port {dash.port}; no access token: every page controls; Zenoh {', '.join(dash.connect)})"
+    return (
+        f"cocarry dashboard: {dash.url}  (port {dash.port}; Zenoh {', '.join(dash.connect)})\n"
+        f"cocarry dashboard: open that URL (it carries this start's access token) to control the session; "
+        f"{dash.viewer_url} without the token is a read-only view"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -49,7 +93,8 @@ def run(args: argparse.Namespace) -> int:
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         dash = Dashboard(connect=args.connect, zenoh_config=args.zenoh_config, host=args.host, port=args.port,
-                         session=args.session, update_hz=args.update_hz)
+                         session=args.session, update_hz=args.update_hz, access_token=access_token(args),
+                         allowed_origins=args.allow_origin)
     except ValueError as exc:
         print(f"cocarry dashboard: {exc}", file=sys.stderr)
         return 2
@@ -59,7 +104,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"cocarry dashboard: cannot start: {exc}", file=sys.stderr)
         return 1
     with dash:
-        print(f"cocarry dashboard: {dash.url}  (port {dash.port}; Zenoh {', '.join(dash.connect)})", flush=True)
+        print(start_message(dash), flush=True)
         stop.wait()
         print("cocarry dashboard: stopping", file=sys.stderr)
     for sig, handler in previous.items():
