@@ -1,11 +1,19 @@
 # One-command set-up: `make demo` and `make test` each create the virtualenv and
-# install everything they need (Python packages from PyPI, Chromium from Debian).
+# install everything they need (Python packages from PyPI, Chromium, protoc and Mono from Debian,
+# and the native client library built with cargo from crates.io).
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup system-deps demo test bench experiments clean
+# The native client (clients/native, Rust). Its build stays in clients/native/target (gitignored);
+# set CARGO_TARGET_DIR to keep one build for several clones of this machine.
+CARGO  ?= $(shell command -v cargo 2>/dev/null || echo $(HOME)/.cargo/bin/cargo)
+CARGO_TARGET_DIR ?= $(CURDIR)/clients/native/target
+export CARGO_TARGET_DIR
+NATIVE := clients/native
+
+.PHONY: setup system-deps native native-header demo test bench experiments clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -16,13 +24,32 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 # Debian's Chromium drives the dashboard tests (Playwright never downloads a browser here).
+# Debian's protobuf-compiler (protoc) builds the native client's messages from protocol/cocarry.proto;
+# Debian's Mono (mcs, mono) compiles and runs the Unity package's plain C# in the tests.
 system-deps:
 	@if [ ! -x /usr/bin/chromium ]; then \
 		echo "installing Debian's chromium (needs root)"; \
 		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium fonts-dejavu-core >/dev/null; \
 	fi
+	@if [ ! -x /usr/bin/protoc ] || [ ! -x /usr/bin/mcs ] || [ ! -x /usr/bin/mono ]; then \
+		echo "installing Debian's protobuf-compiler and mono (needs root)"; \
+		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends \
+			protobuf-compiler mono-mcs mono-runtime libmono-system-core4.0-cil >/dev/null; \
+	fi
 
-setup: $(STAMP) system-deps
+# The native client library and its examples (a cold build of zenoh takes several minutes on 2 cores;
+# later builds reuse $(CARGO_TARGET_DIR)).
+native: system-deps
+	@if [ ! -x "$(CARGO)" ]; then \
+		echo "cargo is not installed: install Rust with rustup (https://rustup.rs), then run make setup again" >&2; exit 1; \
+	fi
+	cd $(NATIVE) && nice -n 5 $(CARGO) build --release --locked --lib --examples
+
+# Regenerate clients/native/include/cocarry.h from src/ffi.rs (cbindgen); commit the result.
+native-header: system-deps
+	cd $(NATIVE) && COCARRY_UPDATE_HEADER=1 $(CARGO) build --release --locked --lib
+
+setup: $(STAMP) system-deps native
 
 demo: setup
 	$(BIN)/cocarry demo

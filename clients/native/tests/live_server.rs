@@ -1,0 +1,170 @@
+//! The native client against a real `cocarry serve` on its own loopback port.
+//!
+//! The server is the project's (`.venv/bin/cocarry`, or `$COCARRY_BIN`): run `make setup` first.
+//! A missing server binary is a failure, not a skip.
+use std::net::TcpListener;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use cocarry::client::{Client, ClientError, HandPose, Options};
+use cocarry::pb;
+use prost::Message;
+
+struct Server {
+    child: Child,
+    endpoint: String,
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        unsafe { libc_kill(self.child.id() as i32, 15) };
+        let deadline = Instant::now() + Duration::from_secs(20);
+        while Instant::now() < deadline {
+            if let Ok(Some(_)) = self.child.try_wait() {
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        let _ = self.child.kill();
+    }
+}
+
+extern "C" {
+    #[link_name = "kill"]
+    fn libc_kill(pid: i32, sig: i32) -> i32;
+}
+
+fn cocarry_bin() -> String {
+    std::env::var("COCARRY_BIN").unwrap_or_else(|_| concat!(env!("CARGO_MANIFEST_DIR"), "/../../.venv/bin/cocarry").to_string())
+}
+
+fn serve(session: &str) -> Server {
+    let port = TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let bin = cocarry_bin();
+    assert!(
+        std::path::Path::new(&bin).exists(),
+        "the cocarry server {bin} is not installed: run `make setup` in the repository (or set COCARRY_BIN)"
+    );
+    let child = Command::new(&bin)
+        .args(["serve", "--listen", &endpoint, "--session", session, "--no-record"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .expect("starting cocarry serve");
+    let mut server = Server { child, endpoint };
+    // ready once its @servers token is visible to a client
+    let deadline = Instant::now() + Duration::from_secs(90);
+    loop {
+        assert!(server.child.try_wait().unwrap().is_none(), "cocarry serve exited early");
+        let mut opts = Options::new(session, "probe");
+        opts.connect = vec![server.endpoint.clone()];
+        if let Ok(c) = Client::open(&opts) {
+            if !c.discover(Duration::from_secs(1)).unwrap_or_default().is_empty() {
+                break;
+            }
+        }
+        assert!(Instant::now() < deadline, "cocarry serve did not come up within 90 s");
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    server
+}
+
+fn open(server: &Server, session: &str, trainee: &str) -> Client {
+    let mut opts = Options::new(session, trainee);
+    opts.connect = vec![server.endpoint.clone()];
+    Client::open(&opts).unwrap_or_else(|e| panic!("open {trainee}: {e}"))
+}
+
+fn still(x: f64) -> HandPose {
+    HandPose { position: [x, 0.0, 1.0], orientation_wxyz: [1.0, 0.0, 0.0, 0.0], tracking_valid: true }
+}
+
+/// Publish at ~90 Hz until `done` or the deadline; returns whether `done` held.
+fn run_until(clients: &mut [&mut Client], secs: f64, mut done: impl FnMut(&[&mut Client]) -> bool) -> bool {
+    let t0 = Instant::now();
+    while t0.elapsed().as_secs_f64() < secs {
+        for c in clients.iter_mut() {
+            c.publish_pose(&still(0.0), true).unwrap();
+        }
+        std::thread::sleep(Duration::from_millis(11));
+        if done(clients) {
+            return true;
+        }
+    }
+    false
+}
+
+#[test]
+fn native_client_against_a_real_server() {
+    let session = "nativetest";
+    let server = serve(session);
+
+    // discovery and a refused Join
+    let stranger = open(&server, session, "nobody");
+    assert_eq!(stranger.discover(Duration::from_secs(2)).unwrap().len(), 1);
+    match stranger.join(Duration::from_secs(5)) {
+        Err(ClientError::Refused(reason)) => assert!(reason.contains("trainee1"), "refusal names the trainees: {reason}"),
+        other => panic!("a Join of an unknown trainee must be refused, got {other:?}"),
+    }
+    drop(stranger);
+
+    // two trainees join and hold still; every pose is answered
+    let mut t1 = open(&server, session, "trainee1");
+    let mut t2 = open(&server, session, "trainee2");
+    let reply = t1.join(Duration::from_secs(5)).expect("trainee1 joins");
+    assert!(reply.config_toml.contains("trainee2"));
+    t2.join(Duration::from_secs(5)).expect("trainee2 joins");
+    let active = run_until(&mut [&mut t1, &mut t2], 20.0, |cs| {
+        cs.iter().all(|c| c.latest_wrench().is_some_and(|(w, _)| w.status == pb::TraineeStatus::Active as i32))
+    });
+    assert!(active, "both trainees ACTIVE");
+    let seq = t1.publish_pose(&still(0.0), true).unwrap();
+    let w = t1.wait_for_wrench(seq, Duration::from_secs(5)).expect("an answer to the last pose");
+    assert_eq!(w.frame, "proxy/trainee1");
+    assert!(t1.latency().count > 0 && t1.latency().p50_ms > 0.0);
+    let (state, _) = t1.latest_state().expect("a SessionState");
+    assert_eq!(state.trainees.len(), 2);
+
+    // a bad pose: refused locally (not sent), then the server's own code when sent unchecked
+    while t1.take_error().is_some() {}
+    let bad = HandPose { orientation_wxyz: [0.5, 0.0, 0.0, 0.0], ..still(0.0) };
+    match t1.publish_pose(&bad, true) {
+        Err(ClientError::InvalidArgument(m)) => assert!(m.contains("ERROR_NON_UNIT_QUATERNION"), "{m}"),
+        other => panic!("the local check must refuse a non-unit quaternion, got {other:?}"),
+    }
+    t1.publish_pose(&bad, false).unwrap();
+    let deadline = Instant::now() + Duration::from_secs(10);
+    let mut code = None;
+    while code.is_none() && Instant::now() < deadline {
+        while let Some(e) = t1.take_error() {
+            if e.code == pb::ErrorCode::ErrorNonUnitQuaternion as i32 {
+                code = Some(e.code);
+            }
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    assert_eq!(code, Some(2), "the server answers ERROR_NON_UNIT_QUATERNION on the error key");
+
+    // a seq far ahead (another client, a replay) locks the trainee out with STALE_SEQUENCE;
+    // the client re-joins by itself and its poses are answered again
+    let rogue = pb::HandlePose {
+        schema_version: 1,
+        session: session.into(),
+        trainee: "trainee1".into(),
+        seq: t1.next_seq() + 1_000_000,
+        client_time_ns: cocarry::client::now_ns(),
+        pose: Some(pb::Pose {
+            position: Some(pb::Vec3 { x: 0.0, y: 0.0, z: 1.0 }),
+            orientation: Some(pb::Quaternion { w: 1.0, x: 0.0, y: 0.0, z: 0.0 }),
+        }),
+        tracking_valid: true,
+    };
+    t1.publish_raw(rogue.encode_to_vec()).unwrap();
+    let recovered = run_until(&mut [&mut t1, &mut t2], 20.0, |cs| {
+        let c = &cs[0];
+        c.counters().rejoins >= 1
+            && c.latest_wrench().is_some_and(|(w, _)| w.answers_seq > 0 && w.answers_seq < 1_000_000 && w.answers_seq + 5 >= c.next_seq())
+    });
+    assert!(recovered, "trainee1 re-joined after STALE_SEQUENCE and its poses are answered again: {:?}", t1.counters());
+}
