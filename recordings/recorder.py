@@ -219,6 +219,11 @@ class SessionRecorder:
     ``rotate_bytes`` / ``rotate_duration_s`` split a long session into parts
     ``<stem>-part0001.mcap``, ``-part0002`` ... (each a complete MCAP with the
     config and build metadata); without rotation the file is ``path`` itself.
+    Once a recording carries checkpoints (``/checkpoint``, as the server's do), a
+    part that is due to end ends just before the next checkpoint, which becomes the
+    first message of the next part: every part then replays on its own, from its
+    first message (a part runs over its size or duration by up to one checkpoint
+    interval). A recording without checkpoints rotates at the first message due.
     ``foxglove=True`` derives /tf and /scene from every SessionState written.
     """
 
@@ -265,6 +270,7 @@ class SessionRecorder:
         self.payload_size = payload_size if payload_size is not None else fg.payload_size_from_toml(config_toml)
         self._clock = clock
         self._rotating = rotate_bytes is not None or rotate_duration_s is not None
+        self._checkpointed = False  # a checkpoint was written: rotate only at checkpoints from now on
         self._counts: dict[str, _TopicCounts] = {}
         self._source_counts: SourceCounts | None = None
         self._dropped: dict[str, int] = {}
@@ -325,9 +331,15 @@ class SessionRecorder:
         part.stream.close()
         self._part = None
 
-    def _maybe_rotate(self, log_time_ns: int) -> None:
+    def _maybe_rotate(self, log_time_ns: int, topic: str) -> None:
         part = self._part
         assert part is not None
+        if topic == CHECKPOINT_TOPIC:
+            self._checkpointed = True
+        elif self._checkpointed:
+            return  # wait for the next checkpoint: it will begin the next part
+        if part.first_log_time_ns is None:
+            return  # nothing in this part yet (a checkpoint that opens it)
         too_big = self.rotate_bytes is not None and part.stream.tell() >= self.rotate_bytes
         too_long = (
             self.rotate_duration_s is not None
@@ -403,7 +415,7 @@ class SessionRecorder:
             raise RuntimeError(f"recorder for {self.path} is closed")
         t0 = time.perf_counter()
         if self._rotating:
-            self._maybe_rotate(int(log_time_ns))
+            self._maybe_rotate(int(log_time_ns), topic)
         part = self._part
         assert part is not None
         channel_id = self._channel(topic, message_type)

@@ -917,7 +917,12 @@ def _checkpoint_count(recording: Recording) -> int:
     stats = recording.last_stats
     if stats is not None and stats["final"] and not recording.issues:
         entry = stats["topics"].get(CHECKPOINT_TOPIC)
-        return int(entry["recorded"]) if entry else 0
+        if not entry:
+            return 0
+        if len(recording.paths) == 1:  # one file, perhaps one part of a rotated recording: its own count
+            return int(entry.get("recorded_in_part", entry["recorded"]))
+        if _first_part(recording) == 1:  # all the parts: the count over them
+            return int(entry["recorded"])
     return len(checkpoints(recording))
 
 

@@ -174,6 +174,8 @@ class ServerConfig:
     echo: bool = False  # bench: echo cocarry/v1/@bench/<server_id>/ping on .../pong from the callback
     recorder_queue: int = 50000
     checkpoint_interval_s: float = 1.0  # a recording gets a SessionCore checkpoint this often (and at its start)
+    rotate_bytes: int | None = None  # recordings split into parts of about this size (each begins with a checkpoint)
+    rotate_duration_s: float | None = None  # ... or this long
 
     def __post_init__(self) -> None:
         keys.check_name(self.server_id, "server id")
@@ -955,6 +957,8 @@ class TrainingServer:
                     "from_initial_state": "true" if srt.core.tick == 0 else "false",
                 },
                 payload_size=tuple(srt.core.cfg.payload.size),
+                rotate_bytes=self.config.rotate_bytes,
+                rotate_duration_s=self.config.rotate_duration_s,
             )
         except (OSError, ValueError) as exc:
             log.error("session %s: cannot record to %s: %s", srt.name, path, exc)

@@ -71,6 +71,10 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
         "--checkpoint-interval", type=float, default=1.0, metavar="S",
         help="a recording gets a checkpoint of the session state every S seconds, for replay from there (default 1)",
     )  # fmt: skip
+    parser.add_argument("--rotate-mb", type=float, metavar="MB",
+                        help="split each recording into parts of about MB megabytes, each beginning with a checkpoint (default: one file)")
+    parser.add_argument("--rotate-s", type=float, metavar="S",
+                        help="split each recording into parts of about S seconds, each beginning with a checkpoint (default: one file)")
     parser.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until Ctrl-C / SIGTERM)")
     parser.add_argument("--server-id", default=None, help="id in the @servers liveliness token (default <host>-<pid>)")
     parser.add_argument("--batch-ms", type=float, default=4.0, help="pacing period of the physics thread (default 4 ms)")
@@ -84,6 +88,10 @@ def build_server_config(args: argparse.Namespace) -> ServerConfig:
     specs = [s if s.config_path is not None else SessionSpec(s.name, n_trainees=args.trainees) for s in specs]
     for spec in specs:
         spec.load()  # fail here, with the file name, not in the middle of start-up
+    if args.rotate_mb is not None and not args.rotate_mb >= 0.005:
+        raise ValueError(f"--rotate-mb must be at least 0.005 (5 kB), got {args.rotate_mb:g}")
+    if args.rotate_s is not None and not args.rotate_s > 0:
+        raise ValueError(f"--rotate-s must be a positive number of seconds, got {args.rotate_s:g}")
     return ServerConfig(
         sessions=tuple(specs),
         listen=tuple(args.listen),
@@ -93,6 +101,8 @@ def build_server_config(args: argparse.Namespace) -> ServerConfig:
         server_id=args.server_id or default_server_id(),
         record_dir=None if args.no_record else args.record,
         checkpoint_interval_s=args.checkpoint_interval,
+        rotate_bytes=None if args.rotate_mb is None else int(args.rotate_mb * 1e6),
+        rotate_duration_s=args.rotate_s,
         batch_ms=args.batch_ms,
         report_unknown_sessions=not args.no_unknown_session_reports,
         echo=args.echo,

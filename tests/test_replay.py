@@ -314,3 +314,67 @@ def test_a_file_that_is_not_a_recording_says_so(tmp_path: Path, capsys: pytest.C
     assert cocarry_main(["replay", str(junk)]) == 2
     text = capsys.readouterr().out
     assert text.startswith("NOT A RECORDING") and "not an MCAP file" in text and "0 outputs compared" not in text
+
+
+# ------------------------------------------------------------ rotation (CLI)
+def test_serve_rotates_and_every_part_replays_identical_on_its_own(tmp_path: Path) -> None:
+    import shutil
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from cocarry.clients.sdk import TraineeClient
+    from cocarry.protocol import frames
+    from tests.test_runtime import endpoint, fast_session_toml, free_port, status_of, wait_until, zenoh_client_retry
+
+    port = free_port()
+    config = tmp_path / "s.toml"
+    config.write_text(fast_session_toml())
+    rec_dir = tmp_path / "rec"
+
+    def parts() -> list[Path]:
+        return sorted(rec_dir.glob("rot-*-part*.mcap"))
+
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "cocarry.server.cli", "serve", "--listen", endpoint(port), "--session", f"rot={config}",
+         "--record", str(rec_dir), "--rotate-s", "0.5", "--checkpoint-interval", "0.2"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path,
+    )  # fmt: skip
+    try:
+        z = zenoh_client_retry(port)
+        try:
+            wait_until(lambda: status_of(z, "rot"), timeout=30.0, what="the server's status")
+        finally:
+            z.close()
+        with TraineeClient("rot", "trainee1", [endpoint(port)]) as client:
+            client.join(timeout=5.0)
+            T = frames.pose_to_matrix(client.my_state(client.wait_for_state(timeout=5.0)).proxy)
+            k = 0
+            # move until the recorder has begun a third part (0.5 s each, in wall-clock log time)
+            while len(parts()) < 3 or k < 100:
+                client.publish_pose(frames.position_quaternion_to_matrix(T[:3, 3] + [0, 0.0005 * (k % 200), 0], [1, 0, 0, 0]))
+                time.sleep(1 / 90)
+                k += 1
+                assert k < 90 * 60, "no third part after a minute"
+        wait_until(lambda: len(parts()) >= 3, timeout=10, what="three parts")
+        proc.send_signal(signal.SIGTERM)
+        _out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    files = parts()
+    assert len(files) >= 3
+    for i, part in enumerate(files):
+        first = next(Recording(part, all_parts=False).messages())
+        assert first.topic == "/checkpoint", (part.name, first.topic)  # each part begins with a checkpoint
+        alone = tmp_path / f"alone{i}"
+        alone.mkdir()
+        copy = Path(shutil.copy(part, alone / part.name))
+        for jobs in (1, 2):  # one pass, and cut at its checkpoints (counted in this part alone)
+            result = replay(copy, jobs=jobs)
+            assert result.ok and result.verdict == "IDENTICAL", (part.name, jobs, result.to_dict())
+            assert result.outputs_compared > 0 and result.checkpoints_verified >= 1
+    whole = replay(files[0], jobs=2)  # all parts, as one recording
+    assert whole.ok and whole.verdict == "IDENTICAL", whole.to_dict()
