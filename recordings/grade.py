@@ -18,14 +18,20 @@ payload, done by the hand, since the session's start or its last reset), its
 lowest balance rate and the time it was flagged as generating energy.
 
 The target position comes from (first found): ``--target``, the rubric's
-``[target] position``, the session config (``task.target`` /
-``payload.target``, a position or a table with ``position``).
+``[target] position``, the scenario's ``[task]`` table as the server recorded
+it (``target = { position = [x, y, z] }``, station frame, m), the session
+config (``task.target`` / ``payload.target``, a position or a table with
+``position``). The report says which (``target``) and which rubric.
 
 The rubric (TOML, see rubrics/default.toml) lists criteria
 ``{metric = "team.time_to_target_s", max = 30, weight = 2}``; ``metric`` is a
 dotted path into the report's ``team`` / ``trainees.<name>`` /
-``trainees.*`` (every trainee must pass). Score = weighted share of criteria
-met, in percent; ``passed`` = score >= ``pass_score``.
+``trainees.*`` (every trainee must pass). Score = weighted share of the
+measured criteria met, in percent; ``passed`` = score >= ``pass_score``. A
+criterion that cannot be measured on this recording (no target, no states ...)
+is reported "not measured" with the reason and left out of the score; one whose
+metric is missing because the team did not do it (the payload never arrived)
+fails (see :func:`apply_rubric`).
 """
 
 from __future__ import annotations
@@ -180,6 +186,7 @@ def load_rubric(path: str | Path | None = None) -> dict[str, Any]:
         if unknown:
             raise ValueError(f"rubric {where}: criteria[{i}] has unknown keys {sorted(unknown)}")
     rubric.setdefault("name", Path(where).stem)
+    rubric["source"] = "the packaged default (recordings/rubrics/default.toml)" if path is None else str(path)
     return rubric
 
 
@@ -208,6 +215,29 @@ def target_from_config(config_toml: str) -> list[float] | None:
     return _position_from(data.get("target"))
 
 
+TARGET_SOURCES = {
+    "cli": "--target on the command line",
+    "rubric": "the rubric's [target] position",
+    "task": "the scenario's [task] target, recorded with the session",
+    "config": "the session config's task.target",
+}
+
+
+def task_of(recording: Recording) -> dict[str, Any]:
+    """The scenario's ``[task]`` table as the server recorded it (``cocarry.user`` metadata ``task``, JSON),
+    or {} (a recording of a scenario without one, or from before tasks were recorded)."""
+    import json
+
+    text = recording.user_metadata.get("task", "")
+    if not text:
+        return {}
+    try:
+        task = json.loads(text)
+    except ValueError:
+        return {}
+    return task if isinstance(task, dict) else {}
+
+
 def _orientation_target(rubric_target: dict[str, Any]) -> np.ndarray | None:
     if "orientation_wxyz" in rubric_target:
         q = np.asarray(rubric_target["orientation_wxyz"], dtype=float)
@@ -222,8 +252,14 @@ def team_metrics(s: Series, target: Sequence[float] | None, tgt: dict[str, Any])
     hold = float(tgt.get("hold_s", 0.5))
     band = float(tgt.get("settle_band", 0.05))
     out: dict[str, Any] = {"samples": int(len(s.t)), "tolerance_m": tol, "hold_s": hold}
+    # a metric without a value: {"name": [status, reason]}, status "not measured" (the recording cannot
+    # tell: no target, no states ...) or "failed" (it tells: the payload never arrived)
+    missing: dict[str, list[str]] = {}
+    out["missing"] = missing
     if len(s.t) == 0:
         out["note"] = "no SessionState in the recording"
+        for name in TEAM_METRICS:
+            missing[name] = ["not measured", "the recording holds no SessionState"]
         return out
     t0 = float(s.t[0])
     out["duration_s"] = float(s.t[-1] - t0)
@@ -242,6 +278,12 @@ def team_metrics(s: Series, target: Sequence[float] | None, tgt: dict[str, Any])
         out["move_distance_m"] = dist
         out["time_to_target_s"] = m.time_to_target(s.t, s.position, target, tol=tol, hold=hold)
         arrival_abs = t0 + out["time_to_target_s"] if not math.isnan(out["time_to_target_s"]) else math.nan
+        if math.isnan(arrival_abs):
+            closest = float(np.min(np.linalg.norm(s.position - target, axis=1)))
+            missing["time_to_target_s"] = ["failed", f"the payload never stayed within {tol:g} m of the target for "
+                                           f"{hold:g} s (closest {closest:.3g} m)"]  # fmt: skip
+            missing["residual_speed_m_s"] = ["failed", "the payload never arrived"]
+            missing["residual_angular_speed_rad_s"] = ["failed", "the payload never arrived"]
         out["final_position_error_m"] = m.final_error(s.position, target)
         out["min_position_error_m"] = float(np.min(np.linalg.norm(s.position - target, axis=1)))
         out["residual_speed_m_s"] = m.residual_velocity(s.t, s.twist[:, :3], arrival_abs)
@@ -256,8 +298,17 @@ def team_metrics(s: Series, target: Sequence[float] | None, tgt: dict[str, Any])
             out["max_lateral_deviation_m"] = float(np.max(np.linalg.norm(lateral, axis=1)))
         else:
             out["note"] = "payload starts at the target: step metrics undefined"
+            for name in STEP_METRICS:
+                missing[name] = ["not measured", "the payload starts at the target: there is no move to measure"]
     else:
-        out["note"] = "no target (pass --target x,y,z, a rubric [target] position, or a config task.target)"
+        out["note"] = "no target (pass --target x,y,z, a rubric [target] position, or a scenario [task] target)"
+        for name in TARGET_METRICS + STEP_METRICS:
+            missing[name] = ["not measured", "no target: pass --target x,y,z, or give the rubric a [target] position "
+                             "or the scenario a [task] target"]  # fmt: skip
+    if "rise_time_s" in out and math.isnan(out["rise_time_s"]):
+        missing["rise_time_s"] = ["failed", "the payload never covered 90 % of the move"]
+    if "settling_time_s" in out and math.isnan(out["settling_time_s"]):
+        missing["settling_time_s"] = ["failed", "the payload never settled within the band of the target"]
     q_target = _orientation_target(tgt)
     if q_target is not None:
         out["final_orientation_error_rad"] = m.orientation_error(s.quaternion[-1], q_target)
@@ -278,13 +329,25 @@ def team_metrics(s: Series, target: Sequence[float] | None, tgt: dict[str, Any])
     out["internal_force_mean_n"] = m.mean_abs(f_int)
     out["internal_torque_mean_nm"] = m.mean_abs(s.internal[:, 3:])
     out["internal_force_fraction"] = m.internal_fraction(f_int, f_team)
+    if math.isnan(out["internal_force_fraction"]):
+        missing["internal_force_fraction"] = ["not measured", "no force on the payload at all"]
     return out
+
+
+TARGET_METRICS = ("time_to_target_s", "final_position_error_m", "min_position_error_m", "residual_speed_m_s",
+                  "residual_angular_speed_rad_s")  # fmt: skip
+STEP_METRICS = ("rise_time_s", "overshoot", "settling_time_s", "max_lateral_deviation_m", "position_noise_m")
+TEAM_METRICS = (*TARGET_METRICS, *STEP_METRICS, "internal_force_fraction", "team_force_peak_n")
 
 
 def trainee_metrics(ts: TraineeSeries, steady_from_s: float) -> dict[str, Any]:
     """One trainee's wrench metrics; ``steady_from_s`` is absolute sim time."""
     f, tau = ts.wrench[:, :3], ts.wrench[:, 3:]
     dt = sample_durations(ts.t)
+    # saturation counts while the trainee is active (a waiting or stale trainee's limits are not theirs to
+    # meet), so every time_*saturated_s is at most time_active_s
+    sat = np.where(ts.status == pb.TRAINEE_STATUS_ACTIVE, ts.saturation, 0)
+    active_s = float(np.sum(dt[ts.status == pb.TRAINEE_STATUS_ACTIVE]))
     out: dict[str, Any] = {
         "source": ts.source,
         "samples": int(len(ts.t)),
@@ -294,10 +357,11 @@ def trainee_metrics(ts: TraineeSeries, steady_from_s: float) -> dict[str, Any]:
         "torque_peak_nm": m.peak(tau),
         "torque_mean_nm": m.mean_abs(tau),
         "torque_rms_nm": m.rms(tau),
-        "time_saturated_s": m.time_saturated(ts.saturation, dt),
-        "time_force_saturated_s": m.time_saturated(ts.saturation & FORCE_BITS, dt),
-        "time_torque_saturated_s": m.time_saturated(ts.saturation & TORQUE_BITS, dt),
+        "time_saturated_s": m.time_saturated(sat, dt),
+        "time_force_saturated_s": m.time_saturated(sat & FORCE_BITS, dt),
+        "time_torque_saturated_s": m.time_saturated(sat & TORQUE_BITS, dt),
     }
+    out["saturated_fraction"] = out["time_saturated_s"] / active_s if active_s > 0 else math.nan
     window = ts.t >= steady_from_s
     out["force_noise_n"] = (
         max(m.noise_value(f[:, k], ts.t, steady_from_s) for k in range(3)) if np.any(window) else math.nan
@@ -305,6 +369,15 @@ def trainee_metrics(ts: TraineeSeries, steady_from_s: float) -> dict[str, Any]:
     for code, name in STATUS_NAMES.items():
         out[f"time_{name}_s"] = float(np.sum(dt[ts.status == code]))
     out.update(energy_metrics(ts))
+    missing: dict[str, list[str]] = {}
+    if active_s == 0:
+        missing["saturated_fraction"] = ["not measured", "the trainee was never active"]
+    if len(ts.energy_t) == 0:
+        for k in (*ENERGY_COLUMNS[:3], "energy_balance_rate_min_w", "time_generating_energy_s"):
+            missing[k] = ["not measured", "no SessionState carries this trainee's energy observer"]
+    if not np.any(window):
+        missing["force_noise_n"] = ["not measured", "no sample in the steady state"]
+    out["missing"] = missing
     return out
 
 
@@ -340,8 +413,29 @@ def _lookup(report: dict[str, Any], path: str) -> list[tuple[str, Any]]:
     return nodes
 
 
+def _why_missing(report: dict[str, Any], where: str) -> tuple[str, str]:
+    """(status, reason) of a metric without a value: the report's own ``missing`` entry beside it,
+    else "not measured"."""
+    parent, _, leaf = where.rpartition(".")
+    found = _lookup(report, parent) if parent else [("", report)]
+    node = found[0][1] if found else None
+    entry = node.get("missing", {}).get(leaf) if isinstance(node, dict) and isinstance(node.get("missing"), dict) else None
+    if entry:
+        return str(entry[0]), str(entry[1])
+    if _lookup(report, where):
+        return "not measured", "the recording does not give this metric"
+    return "not measured", "no such metric in this report (no trainee of that name, or a misspelt metric?)"
+
+
 def apply_rubric(report: dict[str, Any], rubric: dict[str, Any]) -> dict[str, Any]:
-    """Pass/fail per criterion (one per trainee for ``trainees.*``) and the score."""
+    """Pass/fail per criterion (one per trainee for ``trainees.*``) and the score.
+
+    Each criterion's ``status`` is "passed", "failed" or "not measured" (with its ``reason``). A
+    criterion that could not be measured (no target for a target metric, no states ...) is left out
+    of the score, and said so; one whose metric is missing because the team did not do it (the
+    payload never arrived) fails. ``score`` = weighted share of the measured criteria met, in percent
+    (None when none could be measured, which does not pass).
+    """
     results: list[dict[str, Any]] = []
     for c in rubric.get("criteria", []):
         weight = float(c.get("weight", 1.0))
@@ -349,25 +443,35 @@ def apply_rubric(report: dict[str, Any], rubric: dict[str, Any]) -> dict[str, An
         if not found:
             found = [(c["metric"], None)]
         for where, value in found:
-            passed, reason = _check(c, value)
-            results.append({"metric": where, "value": value, "passed": passed, "reason": reason,
-                            "weight": weight / len(found), **{k: c[k] for k in ("max", "min", "equals", "tolerance") if k in c}})  # fmt: skip
-    total = sum(r["weight"] for r in results)
-    got = sum(r["weight"] for r in results if r["passed"])
-    score = 100.0 * got / total if total > 0 else 100.0
+            bounds = {k: c[k] for k in ("max", "min", "equals", "tolerance") if k in c}
+            entry = {"metric": where, "value": value, "weight": weight / len(found), **bounds}
+            if "description" in c:
+                entry["description"] = c["description"]
+            if value is None or (isinstance(value, float) and math.isnan(value)):
+                status, reason = _why_missing(report, where)
+                entry.update(status=status, passed=False if status == "failed" else None, reason=reason)
+            else:
+                passed, reason = _check(c, value)
+                entry.update(status="passed" if passed else "failed", passed=passed, reason=reason)
+            results.append(entry)
+    measured = [r for r in results if r["status"] != "not measured"]
+    total = sum(r["weight"] for r in measured)
+    got = sum(r["weight"] for r in measured if r["passed"])
+    score = 100.0 * got / total if total > 0 else None
     pass_score = float(rubric.get("pass_score", 100.0))
     return {
         "name": rubric.get("name", "rubric"),
+        "source": rubric.get("source", ""),
         "criteria": results,
+        "measured": len(measured),
+        "not_measured": len(results) - len(measured),
         "score": score,
         "pass_score": pass_score,
-        "passed": score >= pass_score - 1e-9,
+        "passed": score is not None and score >= pass_score - 1e-9,
     }
 
 
 def _check(c: dict[str, Any], value: Any) -> tuple[bool, str]:
-    if value is None or (isinstance(value, float) and math.isnan(value)):
-        return False, "not measured"
     if not isinstance(value, (int, float)):
         return False, f"not a number: {value!r}"
     v = float(value)
@@ -419,6 +523,10 @@ def grade_with_series(
     if target is None:
         target = _position_from(tgt.get("position"))
         source = "rubric"
+    task = task_of(recording)
+    if target is None:
+        target = _position_from(task.get("target"))
+        source = "task"
     if target is None:
         target = target_from_config(config_toml)
         source = "config"
@@ -434,6 +542,9 @@ def grade_with_series(
         "file": str(path),
         "session": session,
         "target_source": source,
+        "target": {"position_m": None if target is None else [float(v) for v in target], "source": source,
+                   "described_as": TARGET_SOURCES.get(source, "none: the target metrics are not measured")},
+        "task": task,
         "team": team,
         "trainees": trainees,
         "recording": {k: cond[k] for k in ("complete", "incomplete_parts", "damaged", "damage", "summary")},
@@ -456,14 +567,20 @@ def format_table(report: dict[str, Any]) -> str:
             return "[" + ", ".join(f"{x:.3f}" if isinstance(x, float) else str(x) for x in v) + "]"
         return str(v)
 
-    team = report["team"]
+    target = report.get("target", {})
+    if target.get("position_m") is not None:
+        lines.append(f"target: {fmt(target['position_m'])} m, from {target['described_as']}")
+    else:
+        lines.append("target: none (pass --target x,y,z, or give the rubric a [target] position or the scenario a [task] "
+                     "target): the target metrics are not measured")  # fmt: skip
+    team = {k: v for k, v in report["team"].items() if k != "missing"}
     lines.append("team:")
     width = max((len(k) for k in team), default=10)
     for k, v in team.items():
         lines.append(f"  {k:<{width}}  {fmt(v)}")
     names = list(report["trainees"])
     if names:
-        keys = list(report["trainees"][names[0]].keys())
+        keys = [k for k in report["trainees"][names[0]].keys() if k != "missing"]
         kw = max(len(k) for k in keys)
         cw = max(10, *(len(n) for n in names))
         lines.append("trainees:")
@@ -472,10 +589,15 @@ def format_table(report: dict[str, Any]) -> str:
             lines.append(f"  {k:<{kw}}" + "".join(f"  {fmt(report['trainees'][n].get(k)):>{cw}}" for n in names))
     rub = report.get("rubric")
     if rub:
-        lines.append(f"rubric {rub['name']}: score {rub['score']:.1f} / 100 (pass at {rub['pass_score']:g}): "
-                     f"{'PASS' if rub['passed'] else 'FAIL'}")  # fmt: skip
+        score = "no criterion could be measured" if rub["score"] is None else f"score {rub['score']:.1f} / 100"
+        skipped = f", {rub['not_measured']} not measured (left out of the score)" if rub.get("not_measured") else ""
+        lines.append(f"rubric {rub['name']} ({rub.get('source') or 'given'}): {score} (pass at {rub['pass_score']:g}"
+                     f"{skipped}): {'PASS' if rub['passed'] else 'FAIL'}")  # fmt: skip
+        marks = {"passed": "[x]", "failed": "[ ]", "not measured": "[-]"}
         for c in rub["criteria"]:
-            lines.append(f"  [{'x' if c['passed'] else ' '}] {c['metric']}: {c['reason']}")
+            status = c.get("status", "passed" if c["passed"] else "failed")
+            note = f" (not measured: {c['reason']})" if status == "not measured" else f": {c['reason']}"
+            lines.append(f"  {marks[status]} {c['metric']}{note}")
     summary = report.get("recording", {}).get("summary")
     if summary:
         lines.append(("WARNING: " if report["recording"].get("damaged") else "note: ") + summary)

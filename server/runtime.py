@@ -121,6 +121,16 @@ class SessionSpec:
                 raise ValueError(f"session {self.name!r}: {self.config_path}: {exc}") from exc
         return default_config(n_trainees=self.n_trainees), CoreParams()
 
+    def task(self) -> dict[str, Any]:
+        """The config's ``[task]`` table (grading: target ...), recorded with the session; {} if none."""
+        from cocarry.server.session import session_task
+
+        try:
+            text = self.config_toml if self.config_toml is not None else Path(self.config_path).read_text() if self.config_path else ""
+        except OSError:
+            return {}
+        return session_task(text)
+
     @classmethod
     def parse(cls, text: str) -> "SessionSpec":
         """``NAME`` or ``NAME=CONFIG.toml`` (the ``--session`` argument)."""
@@ -273,6 +283,7 @@ class TrainingServer:
             if self.config.record_dir is not None:
                 params = dataclasses.replace(params, recording=True)
             self._sessions[spec.name] = _SessionRuntime(self, SessionCore(cfg, spec.name, params))
+            self._sessions[spec.name].task = spec.task()
         self._inbox: collections.deque[tuple[str, bytes, int]] = collections.deque(maxlen=self.config.inbox_size)
         self._presence_events: collections.deque[tuple[str, str, bool]] = collections.deque(maxlen=4096)
         self.inbox_dropped = 0
@@ -955,6 +966,7 @@ class TrainingServer:
                     "server_id": self.config.server_id,
                     "start_tick": str(srt.core.tick),
                     "from_initial_state": "true" if srt.core.tick == 0 else "false",
+                    **({"task": json.dumps(srt.task)} if getattr(srt, "task", None) else {}),
                 },
                 payload_size=tuple(srt.core.cfg.payload.size),
                 rotate_bytes=self.config.rotate_bytes,

@@ -156,12 +156,25 @@ def test_cli_target_overrides_config_and_rubric_scores(scripted: Path, tmp_path:
     assert "FAIL" in capsys.readouterr().out
 
 
-def test_default_rubric_loads_and_missing_metric_fails() -> None:
+def test_default_rubric_loads_and_unmeasured_criteria_are_left_out_of_the_score() -> None:
     rubric = load_rubric()
     assert rubric["name"] == "default" and len(rubric["criteria"]) >= 5
-    res = apply_rubric({"team": {"time_to_target_s": None}, "trainees": {}}, {"criteria": [{"metric": "team.time_to_target_s", "max": 5}]})
-    assert res["criteria"][0]["passed"] is False and res["criteria"][0]["reason"] == "not measured"
-    assert res["score"] == 0.0 and not res["passed"]
+    assert rubric["source"].startswith("the packaged default")
+    criteria = [{"metric": "team.time_to_target_s", "max": 5}, {"metric": "team.overshoot", "max": 0.2}]
+    # nothing measured: no score, no pass, and each says why
+    res = apply_rubric({"team": {"time_to_target_s": None}, "trainees": {}}, {"criteria": criteria})
+    assert [c["status"] for c in res["criteria"]] == ["not measured", "not measured"]
+    assert res["criteria"][1]["reason"].startswith("no such metric")
+    assert res["score"] is None and not res["passed"] and res["not_measured"] == 2
+    # one measured and met, one not measurable (its reason given by the report): 100 %, passed
+    team = {"time_to_target_s": None, "overshoot": 0.1, "missing": {"time_to_target_s": ["not measured", "no target"]}}
+    res = apply_rubric({"team": team, "trainees": {}}, {"criteria": criteria})
+    assert res["criteria"][0]["status"] == "not measured" and res["criteria"][0]["reason"] == "no target"
+    assert res["score"] == 100.0 and res["passed"] and res["measured"] == 1
+    # a metric missing because the team failed it fails
+    team["missing"]["time_to_target_s"] = ["failed", "the payload never arrived"]
+    res = apply_rubric({"team": team, "trainees": {}}, {"criteria": criteria})
+    assert res["criteria"][0]["status"] == "failed" and res["score"] == 50.0 and not res["passed"]
 
 
 def test_bad_rubric_and_target_are_refused(scripted: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -195,7 +208,9 @@ def test_no_target_gives_nulls_not_crashes(tmp_path: Path) -> None:
     carol = r["trainees"]["carol"]  # only in WrenchOuts: her coupling's energy is not known
     assert carol["energy_to_payload_j"] is None and carol["time_generating_energy_s"] is None
     assert "time_to_target_s" not in r["team"] and "no target" in r["team"]["note"]
-    assert any(c["reason"] == "not measured" for c in r["rubric"]["criteria"])
+    unmeasured = {c["metric"]: c["reason"] for c in r["rubric"]["criteria"] if c["status"] == "not measured"}
+    assert "no target" in unmeasured["team.time_to_target_s"]
+    assert r["target"]["position_m"] is None and r["rubric"]["not_measured"] >= 3
 
 
 # ------------------------------------------------- damaged and unclosed files
@@ -248,3 +263,81 @@ def test_a_file_that_is_not_a_recording_is_refused_by_name(tmp_path: Path, capsy
     junk.write_bytes(b"\0" * 500)
     assert cocarry_main(["grade", str(junk), "--no-plots", "--out", str(tmp_path / "g")]) == 2
     assert "NOT A RECORDING" in capsys.readouterr().err
+
+
+# ------------------------------------------- the shipped scenarios, graded out of the box
+@pytest.fixture(scope="module")
+def demo_team(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from cocarry.server.demo import simulate_team
+
+    return simulate_team(tmp_path_factory.mktemp("team") / "carry.mcap", seconds=8.0)  # the demo's scenario and team
+
+
+@pytest.fixture(scope="module")
+def poor_team(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from cocarry.server.demo import TEAM, TeamMember, simulate_team
+
+    refuses = TeamMember("trainee2", (0.0,) * 6, 4.0, "holds still instead of carrying")
+    return simulate_team(tmp_path_factory.mktemp("poor") / "poor.mcap", team=(TEAM[0], refuses), seconds=8.0)
+
+
+def test_every_shipped_scenario_carries_a_task_with_a_target() -> None:
+    from cocarry.server.demo import scenario_path
+    from cocarry.server.session import parse_session_toml, session_task
+
+    names = sorted(p.stem for p in scenario_path().parent.glob("*.toml"))
+    assert {"carry", "antagonism", "single", "team4", "real_robot"} <= set(names)
+    for name in names:
+        text = scenario_path(name).read_text()
+        parse_session_toml(text)  # the [task] table is no physics key
+        task = session_task(text)
+        assert len(task["target"]["position"]) == 3 and task["description"], name
+
+
+def test_the_demo_team_in_the_shipped_scenario_passes_the_default_rubric(demo_team: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert cocarry_main(["grade", str(demo_team), "--no-plots", "--out", str(tmp_path), "--json", "--strict"]) == 0
+    out = capsys.readouterr()
+    report = json.loads(out.out)
+    assert report["target"] == {"position_m": [0.5, 0.3, 0.0], "source": "task",
+                                "described_as": "the scenario's [task] target, recorded with the session"}  # fmt: skip
+    assert report["task"]["description"].startswith("carry the payload")
+    rub = report["rubric"]
+    assert rub["passed"] and rub["score"] >= 70 and rub["not_measured"] == 0, rub
+    assert rub["source"].startswith("the packaged default")
+    assert "target: [0.500, 0.300, 0.000] m, from the scenario's [task] target" in out.err
+    assert "rubric default (the packaged default (recordings/rubrics/default.toml)): score" in out.err and ": PASS" in out.err
+    # a realistic team: the payload arrives, nobody sits at a limit, and saturation fits inside the active time
+    assert report["team"]["time_to_target_s"] < 8.0
+    for name, tm in report["trainees"].items():
+        assert tm["time_saturated_s"] <= tm["time_active_s"] and tm["saturated_fraction"] < 0.25, (name, tm)
+        assert 0.3 < tm["load_share"] < 0.7
+
+
+def test_a_poor_team_fails_with_the_reasons(poor_team: Path) -> None:
+    report = grade(poor_team)
+    rub = report["rubric"]
+    assert not rub["passed"] and rub["score"] < 50, rub
+    why = {c["metric"]: (c["status"], c["reason"]) for c in rub["criteria"]}
+    assert why["team.time_to_target_s"][0] == "failed" and "never stayed within 0.05 m of the target" in why["team.time_to_target_s"][1]
+    assert why["team.residual_speed_m_s"] == ("failed", "the payload never arrived")
+    assert why["team.final_position_error_m"][0] == "failed" and "> max 0.05" in why["team.final_position_error_m"][1]
+    assert why["trainees.trainee2.saturated_fraction"][0] == "failed"
+    for tm in report["trainees"].values():
+        assert tm["time_saturated_s"] <= tm["time_active_s"]
+
+
+def test_the_server_records_the_scenarios_task_and_grade_uses_it(tmp_path: Path) -> None:
+    from cocarry.server.demo import scenario_path
+    from cocarry.server.runtime import SessionSpec
+    from tests.test_runtime import make_server, free_port, wait_until
+
+    with make_server(free_port(), SessionSpec("rt", config_path=scenario_path("carry")), record_dir=tmp_path) as server:
+        wait_until(lambda: server.core("rt").tick > 200, timeout=20, what="200 ticks")
+        path = Path(server.status("rt").recording_path)
+    report = grade(path)
+    assert report["target"]["source"] == "task" and report["target"]["position_m"] == [0.5, 0.3, 0.0]
+    # nobody joined: the payload never went anywhere (failed), and what needs trainees is not measured, saying why
+    why = {c["metric"]: (c["status"], c["reason"]) for c in report["rubric"]["criteria"]}
+    assert why["team.time_to_target_s"][0] == "failed" and not report["rubric"]["passed"]
+    assert why["trainees.trainee1.saturated_fraction"] == ("not measured", "the trainee was never active")
+    assert why["team.internal_force_fraction"] == ("not measured", "no force on the payload at all")

@@ -358,7 +358,7 @@ def test_demo_runs_server_and_both_trainees(tmp_path):
     for name, t in summary["trainees"].items():
         assert t["accepted"] > 20, (name, t)
     assert summary["ticks"] > 1000 and summary["recording"].startswith(str(tmp_path))
-    assert "cocarry demo: trainee1: antagonist" in out.stderr
+    assert "cocarry demo: trainee1: leads" in out.stderr and "cocarry demo: trainee2: follows" in out.stderr
 
 
 def test_zenoh_config_file_is_used(tmp_path):
