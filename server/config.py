@@ -59,6 +59,52 @@ def _positive(value: float, name: str) -> None:
         raise ValueError(f"{name} must be a positive finite number, got {value!r}")
 
 
+def _within(value: Any, name: str, low: float, high: float, unit: str = "", low_open: bool = False) -> float:
+    """``value`` as a float if it lies in [low, high] (``(low, high]`` with ``low_open``), else a
+    ``ValueError`` naming the key and the bound. Every number a session takes goes through one of
+    these at load, and a live ``set_parameter`` rebuilds the config, so it goes through the same."""
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number, got {value!r}") from None
+    above = number > low if low_open else number >= low
+    if not (math.isfinite(number) and above and number <= high):
+        left = "(" if low_open else "["
+        raise ValueError(f"{name} must be in {left}{low:g}, {high:g}]{' ' + unit if unit else ''}, got {value!r}")
+    return number
+
+
+def _all_within(values: tuple[float, ...], name: str, low: float, high: float, unit: str = "", low_open: bool = False) -> None:
+    for v in values:
+        _within(v, name, low, high, unit, low_open)
+
+
+# Physically meaningful ranges (the loop's arithmetic is safe inside them: see tests/test_hardening.py, which
+# sets every key to 0, -1, 1e-300, 1e300, ±inf, nan and huge integers on a running session).
+MAX_POSITION_M = 100.0  # m: no pose of a session lies farther from the station origin (the handles' bound too)
+MAX_ANGLE_RAD = 4 * math.pi  # rad: ZYX angles of a configured pose
+MASS_RANGE_KG = (0.1, 1e5)  # payload: a tool to a loaded container
+SIZE_RANGE_M = (0.01, 50.0)  # payload box edge
+TIME_CONSTANT_RANGE_S = (0.0, 100.0)  # sensor time constants (dt1, dt2, t3 also ≥ dt)
+FORCE_LIMIT_RANGE_N = (0.01, 1e5)  # a trainee's saturation box (a strong robot pushes ~1e4 N)
+TORQUE_LIMIT_RANGE_NM = (0.001, 1e4)
+MAX_PROXY_OFFSET_M = 10.0  # a grip more than 10 m from the payload's centre of mass is no grip
+ESTIMATE_FACTOR_RANGE = (0.5, 2.0)  # the controller's model of the robot: off by at most a factor of two
+MAX_ORBIT_RATE = 0.1  # rad/s (a 63 s orbit; LEO is ≈ 1.1e-3)
+MOTOR_RANGES = {  # per parameter: (low, high, unit) of a small servo to a big industrial drive
+    "La": (1e-6, 1.0, "H"),
+    "Ra": (1e-3, 1e3, "Ω"),
+    "Cm": (1e-4, 100.0, "N m/A"),
+    "Ce": (1e-4, 100.0, "V s/rad"),
+    "Jm": (1e-8, 10.0, "kg m²"),
+    "Bm": (0.0, 100.0, "N m s/rad"),
+    "gear": (1.0, 1e5, ""),
+}
+MAX_JOINT_DAMPING = 1e5  # N s/m, N m s/rad
+MAX_GRAVITY = 100.0  # m/s² per component (10 g)
+MIN_DT, MAX_DT = 1e-5, 0.01  # s, the physics step
+
+
 @dataclass(frozen=True)
 class PoseConfig:
     """A pose: position (m) and ZYX angles ``zyx = (θz, θy, θx)`` (rad), R = Rz(θz) Ry(θy) Rx(θx)."""
@@ -69,6 +115,8 @@ class PoseConfig:
     def __post_init__(self) -> None:
         object.__setattr__(self, "position", _vec(self.position, 3, "pose.position"))
         object.__setattr__(self, "zyx", _vec(self.zyx, 3, "pose.zyx"))
+        _all_within(self.position, "pose.position", -MAX_POSITION_M, MAX_POSITION_M, "m")
+        _all_within(self.zyx, "pose.zyx", -MAX_ANGLE_RAD, MAX_ANGLE_RAD, "rad")
 
     def matrix(self) -> np.ndarray:
         """4×4 homogeneous transform."""
@@ -85,17 +133,20 @@ class PayloadConfig:
     initial_pose: PoseConfig = field(default_factory=PoseConfig)
 
     def __post_init__(self) -> None:
-        _positive(self.mass, "payload.mass")
+        object.__setattr__(self, "mass", _within(self.mass, "payload.mass", *MASS_RANGE_KG, "kg"))
         size = _vec(self.size, 3, "payload.size")
-        for s in size:
-            _positive(s, "payload.size")
+        _all_within(size, "payload.size", *SIZE_RANGE_M, "m")
         object.__setattr__(self, "size", size)
         inertia = _vec(self.inertia, 3, "payload.inertia")
+        # 0 (derived from the box) or a rigid body's: at most that of the whole mass 50 m from the axis
+        _all_within(inertia, "payload.inertia", 0.0, self.mass * 2500.0, "kg m²")
         if inertia == (0.0, 0.0, 0.0):
             a, b, c = size
             m = self.mass
             inertia = (m * (b * b + c * c) / 12, m * (a * a + c * c) / 12, m * (a * a + b * b) / 12)
         Ixx, Iyy, Izz = inertia
+        if min(inertia) < self.mass * 1e-6:  # (an inertia below m·(1 mm)² about every axis is a point mass)
+            raise ValueError(f"payload.inertia {inertia} is below mass × (1 mm)² = {self.mass * 1e-6:g} kg m² about an axis")
         if min(inertia) <= 0 or Ixx + Iyy < Izz or Iyy + Izz < Ixx or Ixx + Izz < Iyy:
             raise ValueError(f"payload.inertia {inertia} violates the triangle inequality of a rigid body")
         object.__setattr__(self, "inertia", inertia)
@@ -127,9 +178,8 @@ class SensorConfig:
         if self.saturation not in ("project", "clip", "scale"):
             raise ValueError(f"sensor.saturation must be 'project', 'clip' or 'scale', got {self.saturation!r}")
         for name in ("dt1", "dt2", "t3"):
-            _positive(getattr(self, name), f"sensor.{name}")
-        if not (math.isfinite(self.t4) and self.t4 >= 0):
-            raise ValueError(f"sensor.t4 must be ≥ 0, got {self.t4}")
+            object.__setattr__(self, name, _within(getattr(self, name), f"sensor.{name}", *TIME_CONSTANT_RANGE_S, "s", low_open=True))
+        object.__setattr__(self, "t4", _within(self.t4, "sensor.t4", *TIME_CONSTANT_RANGE_S, "s"))
 
 
 @dataclass(frozen=True)
@@ -148,8 +198,8 @@ class MotorConfig:
     def __post_init__(self) -> None:
         for f in fields(self):
             values = _vec(getattr(self, f.name), 6, f"motor.{f.name}")
-            if f.name != "Bm" and min(values) <= 0:
-                raise ValueError(f"motor.{f.name} must be positive, got {values}")
+            low, high, unit = MOTOR_RANGES[f.name]
+            _all_within(values, f"motor.{f.name}", low, high, unit, low_open=low == 0.0 and f.name != "Bm")
             object.__setattr__(self, f.name, values)
 
     def scaled(self, factors: "MotorConfig | dict[str, float]") -> "MotorConfig":
@@ -215,8 +265,14 @@ class RobotConfig:
         for name in ("joint_damping", "kp", "kd", "ka"):
             object.__setattr__(self, name, _vec(getattr(self, name), 6, f"robot.{name}"))
         object.__setattr__(self, "gravity", _vec(self.gravity, 3, "robot.gravity"))
-        if min(self.carriage_masses + self.wrist_masses + self.wrist_inertia) <= 0:
-            raise ValueError("robot masses and inertias must be positive")
+        _all_within(self.carriage_masses, "robot.carriage_masses", 1e-2, 1e4, "kg")
+        _all_within(self.wrist_masses, "robot.wrist_masses", 1e-3, 1e3, "kg")
+        _all_within(self.wrist_inertia, "robot.wrist_inertia", 1e-6, 1e2, "kg m²")
+        for offset in offsets:
+            _all_within(offset, "robot.wrist_offsets", -2.0, 2.0, "m")
+        _all_within(self.link_com_offset, "robot.link_com_offset", -1.0, 1.0, "m")
+        _all_within(self.joint_damping, "robot.joint_damping", 0.0, MAX_JOINT_DAMPING, "N s/m or N m s/rad")
+        _all_within(self.gravity, "robot.gravity", -MAX_GRAVITY, MAX_GRAVITY, "m/s²")
         if min(self.kp) <= 0 or min(self.kd) <= 0 or min(self.ka) <= 0:
             raise ValueError("robot.kp, kd and ka must be positive")
         if any(a * d <= p for a, d, p in zip(self.ka, self.kd, self.kp)):
@@ -224,8 +280,13 @@ class RobotConfig:
         unknown = set(self.estimate_motor) - {f.name for f in fields(MotorConfig)}
         if unknown:
             raise ValueError(f"robot.estimate_motor: unknown motor parameters {sorted(unknown)}")
-        _positive(self.estimate_mass, "robot.estimate_mass")
-        _positive(self.estimate_damping, "robot.estimate_damping")
+        object.__setattr__(self, "estimate_motor", {
+            k: _within(v, f"robot.estimate_motor.{k}", *ESTIMATE_FACTOR_RANGE, "× the true value") for k, v in self.estimate_motor.items()
+        })  # fmt: skip
+        object.__setattr__(self, "estimate_mass", _within(self.estimate_mass, "robot.estimate_mass", *ESTIMATE_FACTOR_RANGE, "× the true value"))
+        object.__setattr__(
+            self, "estimate_damping", _within(self.estimate_damping, "robot.estimate_damping", *ESTIMATE_FACTOR_RANGE, "× the true value")
+        )
         if not 0 < self.singular_min_cos < 1:
             raise ValueError("robot.singular_min_cos must be in (0, 1)")
         if not (math.isfinite(self.max_wrist_rate) and 1.0 <= self.max_wrist_rate <= 1000.0):
@@ -251,10 +312,13 @@ class TraineeConfig:
             raise ValueError(f"trainee name {self.name!r} must be non-empty without '/', '*', '$'")
         if self.role not in ("vr", "real"):
             raise ValueError(f"trainee {self.name}: role must be 'vr' or 'real', got {self.role!r}")
-        object.__setattr__(self, "force_limit", float(self.force_limit))
-        object.__setattr__(self, "torque_limit", float(self.torque_limit))
-        _positive(self.force_limit, f"trainee {self.name}: force_limit")
-        _positive(self.torque_limit, f"trainee {self.name}: torque_limit")
+        object.__setattr__(self, "force_limit", _within(self.force_limit, f"trainee {self.name}: force_limit", *FORCE_LIMIT_RANGE_N, "N"))
+        object.__setattr__(
+            self, "torque_limit", _within(self.torque_limit, f"trainee {self.name}: torque_limit", *TORQUE_LIMIT_RANGE_NM, "N m")
+        )
+        offset = math.sqrt(sum(c * c for c in self.proxy.position))
+        if offset > MAX_PROXY_OFFSET_M:
+            raise ValueError(f"trainee {self.name}: proxy.position is {offset:.3g} m from the payload's centre of mass (at most {MAX_PROXY_OFFSET_M:g} m)")
 
     @property
     def limits(self) -> np.ndarray:
@@ -279,8 +343,7 @@ class NonInertialConfig:
     def __post_init__(self) -> None:
         if self.model not in ("none", "orbital"):
             raise ValueError(f"non_inertial.model must be 'none' or 'orbital', got {self.model!r}")
-        if not (math.isfinite(self.orbit_rate) and self.orbit_rate >= 0):
-            raise ValueError("non_inertial.orbit_rate must be ≥ 0")
+        object.__setattr__(self, "orbit_rate", _within(self.orbit_rate, "non_inertial.orbit_rate", 0.0, MAX_ORBIT_RATE, "rad/s"))
 
 
 @dataclass(frozen=True)
@@ -303,8 +366,11 @@ class SessionConfig:
         if len(set(names)) != len(names):
             raise ValueError(f"trainee names must be unique, got {names}")
         _positive(self.dt, "dt")
-        if self.dt > 0.01:
-            raise ValueError(f"dt = {self.dt} s is too coarse for the motors (La/Ra = 1 ms); use ≤ 0.01 s")
+        if self.dt > MAX_DT:
+            raise ValueError(f"dt = {self.dt} s is too coarse for the motors (La/Ra = 1 ms); use ≤ {MAX_DT:g} s")
+        _within(self.dt, "dt", MIN_DT, MAX_DT, "s")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed < 2**63:
+            raise ValueError(f"seed must be an integer in [0, 2^63), got {self.seed!r}")
         if self.sensor.dt1 < self.dt or self.sensor.dt2 < self.dt or self.sensor.t3 < self.dt:
             raise ValueError("sensor.dt1, dt2 and t3 must each be at least one physics step dt")
         demand = self.wrist_demand()
@@ -374,25 +440,63 @@ class SessionConfig:
             data["payload"]["inertia"] = [0.0, 0.0, 0.0]
         for key, value in overrides.items():
             node: Any = data
-            parts = key.split(".")
+            parts = key.split(".") if isinstance(key, str) else [""]
             for part in parts[:-1]:
-                try:
-                    node = node[int(part)] if isinstance(node, list) else node[part]
-                except (KeyError, IndexError, ValueError):
-                    raise ValueError(f"unknown config key {key!r}") from None
+                node = _child(node, part, key)
             last = parts[-1]
             if isinstance(node, list):
-                raise ValueError(f"config key {key!r} names a list element, not a field")
-            if last not in node:
-                raise ValueError(f"unknown config key {key!r}; known here: {sorted(node)}")
+                index = _index(last, node, key)
+                old = node[index]
+                if isinstance(old, list):
+                    raise ValueError(f"config key {key!r} names a vector; set one component, e.g. {key}.0")
+                node[index] = _number_like(old, value, key)
+                continue
+            if not isinstance(node, dict) or last not in node:
+                known = sorted(node) if isinstance(node, dict) else []
+                raise ValueError(f"unknown config key {key!r}" + (f"; known here: {known}" if known else ""))
             old = node[last]
-            if isinstance(old, (int, float)) and not isinstance(old, bool) and isinstance(value, str):
-                value = float(value)
-            node[last] = value
+            if isinstance(old, list) and not isinstance(value, (list, tuple)):
+                comps = "x, y, z" if len(old) == 3 else f"0..{len(old) - 1}"
+                raise ValueError(
+                    f"config key {key!r} names a {len(old)}-vector, not a number; set one component with "
+                    f"{key}.0 … {key}.{len(old) - 1} ({comps})"
+                )
+            node[last] = _number_like(old, value, key)
         try:
             return SessionConfig.from_dict(data)
         except (TypeError, ValueError) as exc:
             raise ValueError(f"override {overrides} rejected: {exc}") from exc
+
+
+def _index(part: str, node: list, key: str) -> int:
+    """A list index spelt canonically (``0``, ``12``; never ``-1``, ``+1``, ``01``) inside ``node``."""
+    if not (part.isdigit() and part.isascii() and (part == "0" or not part.startswith("0"))) or int(part) >= len(node):
+        raise ValueError(f"unknown config key {key!r}: {part!r} is not an index 0..{len(node) - 1}")
+    return int(part)
+
+
+def _child(node: Any, part: str, key: str) -> Any:
+    if isinstance(node, list):
+        return node[_index(part, node, key)]
+    if isinstance(node, dict) and part in node:
+        return node[part]
+    raise ValueError(f"unknown config key {key!r}")
+
+
+def _number_like(old: Any, value: Any, key: str) -> Any:
+    """``value`` for a field now holding ``old``: numbers for numbers (a string parsed), kept otherwise."""
+    if isinstance(old, (int, float)) and not isinstance(old, bool) and isinstance(value, str):
+        try:
+            return float(value)
+        except ValueError:
+            raise ValueError(f"config key {key!r} takes a number, got {value!r}") from None
+    if isinstance(old, str) and not isinstance(value, str):
+        raise ValueError(f"config key {key!r} takes a name ({old!r} now), not {value!r}")
+    if isinstance(old, int) and not isinstance(old, bool) and isinstance(value, float):
+        if not (math.isfinite(value) and value == int(value)):
+            raise ValueError(f"config key {key!r} takes an integer, got {value!r}")
+        return int(value)
+    return value
 
 
 def _to_plain(obj: Any) -> Any:
@@ -472,3 +576,48 @@ def default_config(n_trainees: int = 2, overrides: dict[str, Any] | None = None)
         )
     cfg = SessionConfig(trainees=tuple(trainees))
     return cfg.with_overrides(overrides) if overrides else cfg
+
+
+RUNTIME_RANGES: dict[str, tuple[float, float, str]] = {
+    # [runtime] keys (session.CoreParams): (low, high, unit); the loop's schedule arithmetic is safe inside them
+    "wrench_every_ticks": (1, 1000, "ticks"),
+    "state_rate_hz": (0.1, 1e9, "Hz"),  # (above the tick rate: one SessionState a tick)
+    "max_extrapolation_s": (0.0, 1.0, "s"),
+    "max_extrapolation_speed": (0.0, 100.0, "m/s"),
+    "max_extrapolation_rate": (0.0, 100.0, "rad/s"),
+    "stale_after_s": (1e-4, 10.0, "s"),
+    "release_timeout_s": (1e-4, 60.0, "s"),
+    "max_jump_m": (1e-4, 10.0, "m"),
+    "max_rotation_jump_rad": (1e-4, math.pi, "rad"),
+    "nominal_rate_hz": (1.0, 1e4, "Hz"),
+    "real_nominal_rate_hz": (1.0, 1e4, "Hz"),
+    "rate_limit_factor": (1.0, 100.0, "× nominal"),
+    "burst": (1.0, 1e4, "messages"),
+    "error_interval_s": (1e-3, 60.0, "s"),
+}
+RUNTIME_FLAGS = ("answer_promptly", "reanchor", "recording")
+"""Boolean [runtime] keys: a set_parameter value must be 0 or 1."""
+
+
+def check_runtime_values(values: dict[str, Any]) -> None:
+    """The ranges of the ``[runtime]`` table (``SessionCore``'s ``CoreParams`` calls this when built, so a
+    TOML and a live set_parameter meet the same bounds). ``ValueError`` names the key and the bound."""
+    for name, (low, high, unit) in RUNTIME_RANGES.items():
+        if name in values:
+            value = values[name]
+            if isinstance(value, bool):
+                raise ValueError(f"runtime.{name} must be a number, got {value!r}")
+            _within(value, f"runtime.{name}", low, high, unit)
+    for name in RUNTIME_FLAGS:
+        if name in values and not isinstance(values[name], bool):
+            raise ValueError(f"runtime.{name} must be true or false, got {values[name]!r}")
+
+
+OUTPUT_ENVELOPE = {
+    # What a session may publish (session.SessionCore._output_fault): beyond it the session pauses itself and
+    # says why. A handle cannot be sent farther than MAX_POSITION_M, so neither can the payload be carried there.
+    "position_m": MAX_POSITION_M,  # payload CoM from the station origin
+    "speed_m_s": 50.0,  # payload linear speed (a carried load moves at ~1 m/s)
+    "spin_rad_s": 50.0,  # payload angular speed
+    "wrench": 1e6,  # N or N m, per component of a real robot's wrench (a VR trainee's: its own box)
+}
