@@ -56,6 +56,45 @@ def _progress_bar(enabled: bool, desc: str) -> tuple[tqdm | None, object]:
     return bar, update
 
 
+def _override_error(key: str, raw: str, exc: Exception) -> str:
+    """A --set value the config refuses, said in the user's terms: the key, what it takes."""
+    text = str(exc)
+    if "could not convert" in text or "invalid literal" in text:
+        return f"--set {raw}: config key {key!r} takes a number, got {raw.partition('=')[2].strip()!r}: give a number"
+    if key not in text:
+        text = f"config key {key!r}: {text}"
+    return f"--set {raw}: {text}"
+
+
+def _check_overrides(path: Path, overrides: dict, raw: list[str]) -> int | str:
+    """Each --set tried on the recording's config: an exit status (2) after saying what is wrong,
+    "no change" when the values are the recording's own, else "ok"."""
+    from cocarry.recordings.reader import Recording, condition
+    from cocarry.recordings.replay import make_core
+
+    try:
+        recording = Recording(path)
+        config_toml, session = recording.config_toml, recording.session
+    except FileNotFoundError as exc:
+        print(f"cocarry replay: {exc}", file=sys.stderr)
+        return 2
+    except ValueError as exc:
+        cond = condition(recording)
+        print(f"cocarry replay: NOT A RECORDING: {path} " + ("is not an MCAP file" if cond["not_mcap"] else f"({exc})"),
+              file=sys.stderr)  # fmt: skip
+        return 2
+    by_key = {item.partition("=")[0].strip(): item for item in raw}
+    for key, value in overrides.items():
+        try:
+            make_core(config_toml, session, {key: value})
+        except (ValueError, TypeError) as exc:
+            print(f"cocarry replay: {_override_error(key, by_key.get(key, key), exc)}", file=sys.stderr)
+            return 2
+    if make_core(config_toml, session, overrides).config_toml() == make_core(config_toml, session).config_toml():
+        return "no change"
+    return "ok"
+
+
 def run(args: argparse.Namespace) -> int:
     from cocarry.recordings.replay import counterfactual, parse_overrides, replay
 
@@ -64,6 +103,20 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"cocarry replay: {exc}", file=sys.stderr)
         return 2
+    if overrides:
+        checked = _check_overrides(args.file, overrides, args.overrides)
+        if isinstance(checked, int):
+            return checked
+        if checked == "no change":
+            report = {"counterfactual": "no change", "file": str(args.file), "overrides": overrides,
+                      "note": "every --set value equals the recording's own: the counterfactual is the recording itself"}  # fmt: skip
+            if args.json:
+                print(json.dumps(report, sort_keys=True, default=str))
+            else:
+                keys = ", ".join(f"{k} = {v!r}" for k, v in overrides.items())
+                print(f"counterfactual {overrides}: no change ({keys} already in the recording); nothing to compare, "
+                      "so nothing was written: give a different value")  # fmt: skip
+            return 0
     bar, update = _progress_bar(sys.stderr.isatty(), "replay")
     try:
         if overrides:

@@ -242,7 +242,7 @@ def run(args: argparse.Namespace) -> int:
         try:
             server.start()
         except (SessionConflictError, RuntimeError) as exc:
-            print(f"cocarry demo: {exc} (another `cocarry serve`/demo running? try --listen tcp/127.0.0.1:<port>)", file=sys.stderr)
+            print(f"cocarry demo: {exc}", file=sys.stderr)
             return 3
         for cmd in _trainee_commands(args):
             # own process group: Ctrl-C reaches the demo, which then stops the trainees in order

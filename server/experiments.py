@@ -501,7 +501,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.description = __doc__
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.add_argument("name", choices=NAMES + ("all",), help="which experiment")
-    parser.add_argument("--out", type=Path, default=Path("out/experiments"), help="directory for JSON + PNG (default out/experiments)")
+    parser.add_argument("--out", type=Path, metavar="DIR", default=Path("out/experiments"), help="directory for JSON + PNG (default out/experiments)")
     parser.add_argument("--json", action="store_true", help="print one JSON object with all metrics on stdout")
     parser.add_argument("--quiet", action="store_true", help="no progress bars on stderr")
     grid = parser.add_argument_group("stability map grid (default: the full grid; --coarse: a handful of points)")

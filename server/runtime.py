@@ -342,7 +342,15 @@ class TrainingServer:
         try:
             self._zenoh = zenoh.open(self.config.zenoh())
         except zenoh.ZError as exc:
-            raise RuntimeError(f"cannot open Zenoh ({exc}); is another server already listening on the endpoint?") from exc
+            from cocarry.server.cli import zenoh_error
+
+            text = zenoh_error(exc)
+            if "already in use" in text:
+                where = ", ".join(self.config.listen) or "its endpoint"
+                raise RuntimeError(f"cannot listen on {where}: the address is already in use (another `cocarry serve` or "
+                                   "`cocarry demo` running there?); stop it, or choose another port with "
+                                   "--listen tcp/127.0.0.1:<port>") from exc  # fmt: skip
+            raise RuntimeError(f"cannot open Zenoh ({text}); is another server already listening on the endpoint?") from exc
         try:
             self._declare_all()
         except BaseException:
