@@ -187,3 +187,25 @@ def test_the_demo_names_each_trainee_and_points_to_cocarry_status(tmp_path: Path
     summary = [line for line in err.splitlines() if re.match(r"cocarry demo: trainee\d: (active|waiting|stale|released),", line)]
     assert [line.split(":")[1].strip() for line in summary] == ["trainee1", "trainee2"], err
     assert "cocarry grade " in err
+
+
+def test_readme_and_docs_link_only_files_in_the_repository() -> None:
+    repo = Path(__file__).resolve().parents[1]
+    tracked = set(subprocess.run(["git", "ls-files"], cwd=repo, capture_output=True, text=True, check=True).stdout.split())
+    tracked_dirs = {str(Path(f).parent) for f in tracked} | {str(p) for f in tracked for p in Path(f).parents}
+    docs = ["README.md", "docs/architecture.md", "docs/instructor.md"]
+    missing = []
+    for doc in docs:
+        text = (repo / doc).read_text()
+        links = re.findall(r"\]\(([^)#\s]+)", text)  # markdown links
+        paths = re.findall(r"`((?:\.\./)?(?:server|recordings|protocol|clients|web|docs|tests)/[\w./-]+|README\.md|pyproject\.toml)`", text)
+        for target in links + paths:
+            if target.startswith(("http://", "https://", "mailto:")):
+                continue
+            rel = str((Path(doc).parent / target) if target.startswith("../") else Path(target))
+            rel = str(Path(rel)).rstrip("/")
+            if "*" in rel or "<" in rel:
+                continue
+            if rel not in tracked and rel not in tracked_dirs:
+                missing.append((doc, target))
+    assert not missing, missing
