@@ -77,7 +77,7 @@ from google.protobuf.message import Message
 
 from cocarry.protocol import codec, frames, keys
 from cocarry.protocol import cocarry_pb2 as pb
-from cocarry.server.config import SessionConfig
+from cocarry.server.config import SessionConfig, check_runtime_values
 from cocarry.server.spatial import RotationVectorBetween, TransInv
 
 ROLE_OF_CONFIG = {"vr": pb.ROLE_VR_HANDLE, "real": pb.ROLE_REAL_ROBOT}
@@ -169,6 +169,7 @@ class CoreParams:
             raise ValueError(f"runtime.max_rotation_jump_rad must be a finite angle in (0, π] rad, got {value!r}")
         if self.stale_after_s > self.release_timeout_s:
             raise ValueError("runtime.stale_after_s must not exceed runtime.release_timeout_s")
+        check_runtime_values(dataclasses.asdict(self))  # the ranges, with the config's (server/config.py)
 
     def with_value(self, name: str, value: Any) -> "CoreParams":
         """A copy with one field replaced (``ValueError`` on an unknown name or bad value)."""
@@ -177,9 +178,11 @@ class CoreParams:
             raise ValueError(f"unknown config key 'runtime.{name}'; known: {sorted(known)}")
         old = getattr(self, name)
         if isinstance(old, bool):
+            if value not in (0, 1):  # (True, False, 0, 1, 0.0, 1.0)
+                raise ValueError(f"runtime.{name} is a flag: 0 (false) or 1 (true), got {value!r}")
             value = bool(value)
         elif isinstance(old, int):
-            if float(value) != int(value):
+            if not (math.isfinite(float(value)) and float(value) == int(value)):
                 raise ValueError(f"runtime.{name} must be an integer, got {value!r}")
             value = int(value)
         else:
@@ -552,6 +555,13 @@ class SessionCore:
             "real": p.rate_limit_factor * p.real_nominal_rate_hz,
         }
         self._roles = np.array([ROLE_OF_CONFIG[t.role] for t in self.cfg.trainees])
+        # The output guard's bound on each trainee's wrench: its box, or the largest it had in this session (the t3
+        # filter after the box lets a wrench decay into a box narrowed live, so it stays within the widest one).
+        from cocarry.server.config import OUTPUT_ENVELOPE
+
+        boxes = np.array([t.limits * (1 + 1e-6) + 1e-6 if t.role == "vr" else np.full(6, OUTPUT_ENVELOPE["wrench"]) for t in self.cfg.trainees])
+        old = getattr(self, "_wrench_bound", None)
+        self._wrench_bound = boxes if old is None or old.shape != boxes.shape else np.maximum(old, boxes)
 
     # ---- inputs -----------------------------------------------------------------
     @property
@@ -830,7 +840,7 @@ class SessionCore:
                 f"trainee {trainee!r} is configured as {pb.Role.Name(expected)}, the Join says {pb.Role.Name(msg.role)}",
             )
         slot.last_seq = None  # a (re)joining client may start its seq numbering again
-        slot.tokens = self.params.burst
+        # (the rate bucket is left as it is: a Join must not buy a flood a fresh burst)
         return (
             pb.JoinReply(schema_version=SCHEMA_VERSION, accepted=True, reason="", config_toml=self.config_toml()),
             None,
@@ -910,6 +920,8 @@ class SessionCore:
     def _set_parameter(self, key: str, value: float) -> tuple[bool, str, int | None]:
         if not math.isfinite(value):
             return False, f"set_parameter {key}: value {value!r} is not finite", pb.ERROR_BAD_COMMAND
+        if key == RUNTIME_TABLE + ".recording":
+            return False, f"set_parameter {key}: use the start_recording / stop_recording commands", pb.ERROR_BAD_COMMAND
         if key.startswith(RUNTIME_TABLE + "."):
             try:
                 self.params = self.params.with_value(key[len(RUNTIME_TABLE) + 1 :], value)
@@ -1126,7 +1138,11 @@ class SessionCore:
         """One tick through :meth:`SessionModel.step` (and none while paused)."""
         if not self.paused:
             try:
-                self.state = self.model.step(self.state, self._step_inputs())
+                new = self.model.step(self.state, self._step_inputs())
+                fault = self._output_fault(self.model.flatten(new), new.wrench[None])
+                if fault is not None:
+                    raise ArithmeticError(f"output guard: {fault}; nothing of it was published")
+                self.state = new
             except PHYSICS_ERRORS as exc:
                 self._physics_refused(out, f"physics step {self.tick} failed ({exc})")
         self.tick += 1
@@ -1140,8 +1156,37 @@ class SessionCore:
         """The physics refused to step (a bug or an impossible state): keep the last good state,
         pause, and say so; the instructor can reset."""
         self.paused = True
-        self._reject(None, "", pb.ERROR_UNSPECIFIED, f"{what}; session paused, send reset")
+        self._reject(None, "", pb.ERROR_UNSPECIFIED, f"{what}; session paused, send reset (then resume)")
         self._flush_errors(out, force_due=False)
+
+    def _output_fault(self, flat: np.ndarray, wrenches: np.ndarray) -> str | None:
+        """Why a stretch's physics must not be published (None: it may). The output guard: every
+        number finite, each trainee's wrench inside its saturation box (a real robot's: inside
+        config.OUTPUT_ENVELOPE), the payload inside the envelope's reach and speeds. Checked on every
+        stretch before any of it becomes a WrenchOut or a SessionState (a few µs)."""
+        from cocarry.server.config import OUTPUT_ENVELOPE as env
+
+        if not (np.isfinite(flat).all() and np.isfinite(wrenches).all()):
+            return "the physics state or a wrench is not finite (NaN or infinite)"
+        bound = self._wrench_bound
+        over = np.abs(wrenches) > bound
+        if over.any():
+            _k, i, c = np.argwhere(over)[0]
+            value = float(wrenches[_k, i, c])
+            return (f"trainee {self.slots[i].name!r}'s wrench component {c} is {value:.4g}, outside its box ±{bound[i, c]:.4g} "
+                    f"(N or N m)")  # fmt: skip
+        at = self.model.flat_offsets
+        T = flat[at["payload_T"] : at["payload_T"] + 16]
+        V = flat[at["payload_V"] : at["payload_V"] + 6]
+        reach = math.sqrt(T[3] * T[3] + T[7] * T[7] + T[11] * T[11])
+        speed, spin = math.sqrt(float(V[:3] @ V[:3])), math.sqrt(float(V[3:] @ V[3:]))
+        if reach > env["position_m"]:
+            return f"the payload is {reach:.4g} m from the station origin (envelope {env['position_m']:g} m)"
+        if speed > env["speed_m_s"]:
+            return f"the payload moves at {speed:.4g} m/s (envelope {env['speed_m_s']:g} m/s)"
+        if spin > env["spin_rad_s"]:
+            return f"the payload turns at {spin:.4g} rad/s (envelope {env['spin_rad_s']:g} rad/s)"
+        return None
 
     def _advance_compiled(self, k: int, out: list[tuple[str, Message]]) -> int:
         """``k`` quiet ticks in one :meth:`SessionModel.advance_flat` call, WrenchOuts from its traces;
@@ -1150,6 +1195,9 @@ class SessionCore:
             return self._defer_compiled(k)
         try:
             flat, wrenches, saturated = self.model.advance_flat(self._flat, self.tick, self._handle_commands(), k)
+            fault = self._output_fault(flat, wrenches)
+            if fault is not None:
+                raise ArithmeticError(f"output guard: {fault}; nothing of it was published")
         except PHYSICS_ERRORS as exc:
             self._physics_refused(out, f"physics steps {self.tick}..{self.tick + k - 1} failed ({exc})")
             self._advance_one(out)  # paused now: the tick goes on without physics
@@ -1581,10 +1629,18 @@ class SessionCore:
         if memo_slot == self._state_slot and memo_tick > self.tick:
             return memo_tick  # still the first such tick after now (_derive forgets it when the rate changes)
         slot = self._state_slot
+        # (the rate's bounds, config.RUNTIME_RANGES, keep the estimate within a tick or two of the answer;
+        # past a few steps the search jumps back to the estimate's neighbourhood instead of walking)
         t = max(self.tick + 1, math.ceil((slot + 1) / (self.cfg.dt * self.params.state_rate_hz)))
-        while t > self.tick + 1 and self._state_slot_at(t - 1) > slot:
+        for _ in range(8):
+            if not (t > self.tick + 1 and self._state_slot_at(t - 1) > slot):
+                break
             t -= 1
-        while self._state_slot_at(t) <= slot:
+        else:
+            t = self.tick + 1  # (unreachable inside the bounds) walk forward from the next tick
+        for _ in range(1 << 20):
+            if self._state_slot_at(t) > slot:
+                break
             t += 1
         self._next_state_memo = (slot, t)
         return t
