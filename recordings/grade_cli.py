@@ -62,6 +62,8 @@ def run(args: argparse.Namespace) -> int:
             bar.close()
             print(f"cocarry grade: NOT A RECORDING: {exc}; give the .mcap file that `cocarry serve --record` or "
                   "`cocarry demo` wrote", file=sys.stderr)  # fmt: skip
+            if args.json:
+                print(json.dumps({"file": str(args.file), "verdict": "NOT A RECORDING", "error": str(exc)}))
             return 2
     stem = Path(args.file).name.removesuffix(".mcap")
     out_dir = args.out if args.out is not None else Path(args.file).parent / f"{stem}.grade"
