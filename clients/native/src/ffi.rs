@@ -425,7 +425,7 @@ pub unsafe extern "C" fn cocarry_config_toml(client: *mut CocarryClient, buf: *m
     })
 }
 
-/// The ids of the servers that own this client's session (liveliness `cocarry/v1/@servers/*/<session>`),
+/// The ids of the servers that own this client's session (the liveliness tokens `cocarry/v1/@servers/<server_id>/<session>`),
 /// newline-separated into `buf`; `*count` gets how many. Waits up to `timeout_ms`.
 ///
 /// # Safety

@@ -248,12 +248,17 @@ static class ClientCheck
             double d = 0.1;
             t1.UnityOffset = Frames.ToUnity(new Vec3d(-d, 0, 0));
             double expect = k * d / 2;
+            // settled: both forces in the band and the payload at rest, for half a second
             Func<bool> settledHalf = () =>
             {
                 var a = Latest(t1); var b = Latest(t2);
-                return Math.Abs(a.force.x + expect) < 0.1 * expect && Math.Abs(b.force.x - expect) < 0.1 * expect;
+                PayloadState ps;
+                bool still = t1.Client.TryGetState(out ps) && ps.payloadLinearVelocity.Magnitude < 0.005;
+                return still && Math.Abs(a.force.x + expect) < 0.1 * expect && Math.Abs(b.force.x - expect) < 0.1 * expect;
             };
-            bool half = RunUntil(both, settledHalf, 30, 20);
+            var settleWatch = System.Diagnostics.Stopwatch.StartNew();
+            bool half = RunUntil(both, settledHalf, 40, 45);
+            o.Add("half_settle_s", settleWatch.Elapsed.TotalSeconds);
             var w1 = Latest(t1); var w2 = Latest(t2);
             PayloadState st;
             t1.Client.TryGetState(out st);
@@ -261,7 +266,7 @@ static class ClientCheck
              .Add("half_t1_fx", w1.force.x).Add("half_t2_fx", w2.force.x)
              .Add("half_t1_unity_fz", Frames.ToUnity(w1.force).z)
              .Add("half_t1_sat", w1.saturation).Add("half_t2_sat", w2.saturation)
-             .Add("half_payload_x", st.payloadPosition.x).Add("state_has_self", st.hasSelf).Add("state_trainees", st.traineeCount);
+             .Add("half_payload_x", st.payloadPosition.x).Add("half_payload_speed", st.payloadLinearVelocity.Magnitude).Add("state_has_self", st.hasSelf).Add("state_trainees", st.traineeCount);
 
             // antagonism: trainee 1 pulls 0.3 m; trainee 2 (limit 200 N) saturates
             t1.UnityOffset = Frames.ToUnity(new Vec3d(-0.3, 0, 0));
