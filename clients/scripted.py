@@ -189,7 +189,9 @@ class ScriptedStats:
     """What a scripted trainee did (returned by :meth:`ScriptedTrainee.run`)."""
 
     sent: int = 0
-    lost: int = 0
+    lost: int = 0  # not sent on purpose (the simulated network loss, ``loss``)
+    received_by_server: int | None = None  # of those sent, how many the server took in (its Status); None: not counted
+    publisher_lost: int | None = None  # sent but never reached the server (Zenoh dropped them, or the link)
     wrenches: int = 0
     errors: int = 0
     round_trips_ms: list[float] = field(default_factory=list)
@@ -201,6 +203,8 @@ class ScriptedStats:
         return {
             "sent": self.sent,
             "lost": self.lost,
+            "received_by_server": self.received_by_server,
+            "publisher_lost": self.publisher_lost,
             "wrenches": self.wrenches,
             "errors": self.errors,
             "round_trip_ms": {
@@ -253,11 +257,27 @@ class ScriptedTrainee:
             mine = client.my_state(state)
             base_T = frames.pose_to_matrix(mine.proxy) if mine is not None else np.eye(4)
             key = keys.measured_wrench_key(cfg.session, cfg.trainee) if cfg.real_robot else keys.handle_key(cfg.session, cfg.trainee)
-            publisher = client.zenoh_session.declare_publisher(key, express=True, priority=zenoh.Priority.INTERACTIVE_HIGH)
+            # BLOCK (SPEC.md, "Congestion control"): a scripted trainee's every pose is meant to arrive; a put waits
+            # only while Zenoh's queue is full. What goes missing all the same is counted against the server's Status.
+            publisher = client.zenoh_session.declare_publisher(
+                key, express=True, priority=zenoh.Priority.INTERACTIVE_HIGH, congestion_control=zenoh.CongestionControl.BLOCK
+            )
             try:
                 robot = _RealRobotHand(cfg, limits, mass_props) if cfg.real_robot else None
+                try:
+                    base = client.server_received(timeout=cfg.wait_for_server_s)
+                except Exception:  # noqa: BLE001 - no Status (an old server): loss is not counted
+                    base = None
                 self._loop(client, publisher, base_T, robot, stop)
                 time.sleep(cfg.linger_s)  # collect the answers to the last samples before closing
+                if base is not None:
+                    from cocarry.clients.sdk import delivery_count
+
+                    try:
+                        count = delivery_count(self.stats.sent, lambda: client.server_received(timeout=2.0) - base)
+                        self.stats.received_by_server, self.stats.publisher_lost = count["received_by_server"], count["lost"]
+                    except Exception:  # noqa: BLE001 - the server went away at the end: not counted
+                        pass
             finally:
                 publisher.undeclare()
             self.stats.wrenches = client.wrenches_received

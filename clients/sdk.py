@@ -153,7 +153,8 @@ class TraineeClient:
             listens) or "peer".
         client_name: sent in the Join.
         history: how many received wrench/state/error messages to keep.
-        drop_when_congested: Zenoh congestion control of the input publisher.
+        drop_when_congested: Zenoh congestion control of the input publisher (SPEC.md, "Congestion
+            control"). Whatever it drops is counted: :meth:`start_delivery_count` then :meth:`delivery`.
             False (default, BLOCK): every input reaches the server even when
             this machine is CPU-starved, which scripted trainees, replay and
             tests need (measured: with DROP a loaded 2-core box lost the tail
@@ -584,6 +585,23 @@ class TraineeClient:
         """The server's Status (rates, latency, rejection counts)."""
         return self._query(keys.status_key(self.session), None, pb.Status, timeout)
 
+    def server_received(self, timeout: float = 2.0) -> int:
+        """How many of this trainee's inputs the server has taken in so far, accepted or refused (its Status),
+        the trainee's whole session long: compare two readings with what was sent between them."""
+        status = self.query_status(timeout)
+        report = next((t for t in status.trainees if t.trainee == self.trainee), None)
+        return 0 if report is None else int(report.accepted) + sum(int(r.count) for r in report.rejected)
+
+    def start_delivery_count(self, timeout: float = 2.0) -> None:
+        """Start counting publisher loss: the inputs sent from now on against those the server receives."""
+        self._delivery_base = (self.sent, self.server_received(timeout))
+
+    def delivery(self, timeout: float = 2.0, settle_s: float = 2.0) -> dict[str, int]:
+        """Inputs sent since :meth:`start_delivery_count`, received by the server, and lost on the way
+        (Zenoh's congestion control dropped them, or the link): waits up to ``settle_s`` for the last ones."""
+        base_sent, base_received = getattr(self, "_delivery_base", (0, 0))
+        return delivery_count(self.sent - base_sent, lambda: self.server_received(timeout) - base_received, settle_s)
+
     def query_config(self, timeout: float = 2.0) -> pb.JoinReply:
         """The running session config (``reply.config_toml``), without joining."""
         return self._query(keys.config_key(self.session), None, pb.JoinReply, timeout)
@@ -623,6 +641,19 @@ class TraineeClient:
     def stop_recording(self, timeout: float = 2.0) -> pb.CommandReply:
         """Stop recording."""
         return self.send_command(pb.Command(stop_recording=True), timeout)
+
+
+def delivery_count(sent: int, received: Callable[[], int], settle_s: float = 2.0) -> dict[str, int]:
+    """``{"sent", "received_by_server", "lost"}``: ``received()`` polled until it reaches ``sent`` or stops
+    growing for a while (the inputs still in flight), at most ``settle_s``."""
+    deadline = time.monotonic() + settle_s
+    got, last_change = received(), time.monotonic()
+    while got < sent and time.monotonic() < deadline and time.monotonic() - last_change < 0.5:
+        time.sleep(0.05)
+        now = received()
+        if now != got:
+            got, last_change = now, time.monotonic()
+    return {"sent": int(sent), "received_by_server": int(got), "lost": max(0, int(sent) - int(got))}
 
 
 def _copy(msg: R | None) -> R | None:

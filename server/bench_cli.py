@@ -1,4 +1,4 @@
-"""``cocarry bench physics|latency|replay|dashboard``: benchmarks that print figures (``--json``: one JSON object)."""
+"""``cocarry bench physics|latency|replay|dashboard|attack``: benchmarks that print figures (``--json``: one JSON object)."""
 
 from __future__ import annotations
 
@@ -27,6 +27,10 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
         configure_replay_parser(p)
     except ImportError:
         pass
+    p = sub.add_parser("attack", help="an honest trainee's latency with and without a fuzz + flood attack (issue 15)")
+    from cocarry.server.bench_attack import configure_attack_parser
+
+    configure_attack_parser(p)
     p = sub.add_parser("dashboard", help="server tick figures with 0 and with N browsers on the dashboard")
     from cocarry.web.bench_dashboard import configure_dashboard_parser
 
@@ -42,6 +46,12 @@ def run(args: argparse.Namespace) -> int:
 
         result = run_physics_bench(args)
         print(json.dumps(result) if args.json else format_physics(result))
+        return 0
+    if args.bench == "attack":
+        from cocarry.server.bench_attack import format_attack, run_attack_bench
+
+        result = run_attack_bench(args)
+        print(json.dumps(result) if args.json else format_attack(result))
         return 0
     if args.bench == "latency":
         from cocarry.server.bench_latency import run_latency_bench

@@ -70,7 +70,8 @@ def _within(value: Any, name: str, low: float, high: float, unit: str = "", low_
     above = number > low if low_open else number >= low
     if not (math.isfinite(number) and above and number <= high):
         left = "(" if low_open else "["
-        raise ValueError(f"{name} must be in {left}{low:g}, {high:g}]{' ' + unit if unit else ''}, got {value!r}")
+        what = "a positive number in" if low_open and low == 0 else "in"
+        raise ValueError(f"{name} must be {what} {left}{low:g}, {high:g}]{' ' + unit if unit else ''}, got {value!r}")
     return number
 
 
@@ -103,6 +104,7 @@ MOTOR_RANGES = {  # per parameter: (low, high, unit) of a small servo to a big i
 MAX_JOINT_DAMPING = 1e5  # N s/m, N m s/rad
 MAX_GRAVITY = 100.0  # m/s² per component (10 g)
 MIN_DT, MAX_DT = 1e-5, 0.01  # s, the physics step
+MAX_GAIN_DT = (1.5, 0.75, 0.125)  # robot.ka·dt, kd·dt², kp·dt³: a triple pole at 0.5/dt (the default is at 0.25/dt)
 
 
 @dataclass(frozen=True)
@@ -371,6 +373,15 @@ class SessionConfig:
         _within(self.dt, "dt", MIN_DT, MAX_DT, "s")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed < 2**63:
             raise ValueError(f"seed must be an integer in [0, 2^63), got {self.seed!r}")
+        # The robot's loop e⃛ + ka·ë + kd·ė + kp·e = 0 runs at the physics step: its poles must stay well inside
+        # 1/dt (the default's triple pole at 250 rad/s is 0.25/dt at 1 ms); these bounds allow a pole at 0.5/dt.
+        for name, power, high in (("ka", 1, MAX_GAIN_DT[0]), ("kd", 2, MAX_GAIN_DT[1]), ("kp", 3, MAX_GAIN_DT[2])):
+            worst = max(getattr(self.robot, name))
+            if worst * self.dt**power > high:
+                raise ValueError(
+                    f"robot.{name} up to {worst:.4g} is too fast for the physics step dt = {self.dt:g} s: "
+                    f"{name}·dt^{power} must be at most {high:g} (here {name} ≤ {high / self.dt**power:.4g})"
+                )
         if self.sensor.dt1 < self.dt or self.sensor.dt2 < self.dt or self.sensor.t3 < self.dt:
             raise ValueError("sensor.dt1, dt2 and t3 must each be at least one physics step dt")
         demand = self.wrist_demand()

@@ -36,25 +36,34 @@ Error on ``cocarry/v1/<that session>/error``. Behind routers with many servers
 turn this off (``report_unknown_sessions=False``) so each server only receives
 its own sessions' traffic.
 
-Session ownership: a session has one server. At start-up the server asks
-for the session's ``@servers`` liveliness tokens (``token_check_s``) and
-refuses a session that already has one (:class:`SessionConflictError`). That
-one query can miss a competitor whose token has not crossed the routers yet
-(two servers starting at once through different routers, or two sites whose
-link comes up later), so after claiming a session the server keeps watching
-``cocarry/v1/@servers/*/<session>`` (a liveliness subscriber, plus a
-liveliness query every ``conflict_check_s``). Each claim carries its wall-clock
-time: a regular queryable on the server's own token key answers with it (the
-reply attachment ``{"claimed_ns": ..., "server_id": ...}``, payload a
-``Status`` naming session and server), and the query that asks for it carries
-the asker's claim the same way, so both servers learn of the conflict as soon
-as either sees the other. The server with the smaller ``(claimed_ns,
-server_id)`` keeps the session (the earlier claim; server ids break ties and
-serve when the other's claim time cannot be read). The other one stops
-serving that session: it logs an error, publishes an Error on the session's
-error key and undeclares everything of that session; with no session left
-``serve_forever`` raises :class:`SessionConflictError` (``cocarry serve``
-exits 3).
+Session ownership: a session has one server, and a server that holds a session keeps it. At start-up
+the server asks for the session's ``@servers`` liveliness tokens (the query ends at its final reply; its
+timeout ``claim_check_s`` only matters on a slow network or a loaded machine) and refuses a session that
+already has one (:class:`SessionConflictError`, ``cocarry serve`` exits 3). That one query can miss a
+competitor whose token has not crossed the routers yet (two servers starting at once through different
+routers), so after claiming a session the server keeps watching ``cocarry/v1/@servers/*/<session>`` (a
+liveliness subscriber, plus a liveliness query every ``conflict_check_s``). For ``settle_s`` (3 s) after
+its claim the session is *settling*: a competitor seen then is asked for its claim (a regular queryable
+on its token key answers with the attachment ``{"claimed_ns", "server_id", "held"}``), and the newcomer
+gives the session up, with the start-up refusal's message, to a competitor that holds the session, that
+claimed it earlier (``(claimed_ns, server_id)``, the same on both sides), or that does not say. After
+``settle_s`` the session is *held*: nothing another server says (a token, a claim, a claim query: in the
+unsecured default any process on the network can say it) makes this server give it up; the conflict is
+logged and announced once on the session's error key. Only with ``trust_claims`` (default: when the Zenoh
+config carries access control or usrpwd credentials, i.e. a secured site where only servers may declare
+``@servers`` tokens) does a held session still go to an earlier claim, as when two sites that each served
+it are linked up later: that server logs an error, publishes an Error on the session's error key and
+undeclares everything of that session; with no session left ``serve_forever`` raises
+:class:`SessionConflictError` (exit 3).
+
+Queries never run on the physics thread's time. Zenoh's callbacks rate-limit them per querier and kind
+(``query_rate_hz``; a querier is told apart by the source info it sends, else all share one bucket; joins
+also per trainee key) and answer the rest with ``reply_err``; Status is built by the physics thread at
+most every ``status_every_s`` for all queries waiting, and replied by a reply thread; the config comes
+from a cache; commands and joins wait in a bounded queue for the physics thread (they change the session).
+Inputs go through a per-trainee-key bucket in the callback (``input_prefilter`` × the session's own
+limit) before they reach the inbox, so a flood costs the loop nothing; the session's own token bucket
+stays the rule (it counts and records what it refuses) and Status counts both as ERROR_RATE_LIMITED.
 
 Recording: with ``record_dir`` every session is recorded from tick 0 to
 ``<record_dir>/<session>-<UTC time>.mcap`` (``cocarry serve`` defaults to
@@ -68,6 +77,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import queue
 import json
 import logging
 import math
@@ -177,9 +187,15 @@ class ServerConfig:
     inbox_size: int = 8192  # input messages buffered between Zenoh callbacks and the physics
     report_unknown_sessions: bool = True
     token_check_s: float = 0.5  # how long to wait for other servers' tokens before claiming a session
+    claim_check_s: float = 10.0  # the start-up token query's timeout (it ends at its final reply, at once on an idle network)
+    settle_s: float = 3.0  # after claiming, a session defers to any other claimant this long; then it is held
+    trust_claims: bool | None = None  # a held session yields to an earlier claim (None: only with Zenoh access control)
     conflict_check_s: float = 1.0  # after the claim: re-query the session's @servers tokens this often (0: subscriber only)
     claim_query_s: float = 1.0  # timeout of a query for another server's claim time
     status_latency_alpha: float = 0.1
+    query_rate_hz: float = 50.0  # queries a second per client and kind (status, config, control, join), burst as many
+    status_every_s: float = 0.01  # the physics thread builds a session's Status for waiting queries at most this often
+    input_prefilter: float = 2.0  # inputs per trainee key beyond this × its rate limit are dropped in the Zenoh callback
     gil_switch_interval_s: float | None = 0.0005  # callbacks get the GIL within ~0.5 ms of a physics burst
     echo: bool = False  # bench: echo cocarry/v1/@bench/<server_id>/ping on .../pong from the callback
     recorder_queue: int = 50000
@@ -236,6 +252,44 @@ def _json_list(items: list[str] | tuple[str, ...]) -> str:
     return "[" + ", ".join(f'"{e}"' for e in items) + "]"
 
 
+class _Buckets:
+    """Token buckets by key (thread-safe, bounded: past ``max_keys`` keys, new ones share one bucket)."""
+
+    def __init__(self, max_keys: int = 4096) -> None:
+        self._state: dict[Any, list[float]] = {}
+        self._lock = threading.Lock()
+        self._max_keys = max_keys
+
+    def take(self, key: Any, rate: float, burst: float, now: float | None = None) -> bool:
+        now = time.monotonic() if now is None else now
+        with self._lock:
+            state = self._state.get(key)
+            if state is None:
+                if len(self._state) >= self._max_keys:
+                    key = "*"
+                    state = self._state.get(key)
+                if state is None:
+                    state = self._state[key] = [burst, now]
+            tokens = min(burst, state[0] + (now - state[1]) * rate)
+            state[1] = now
+            if tokens < 1.0:
+                state[0] = tokens
+                return False
+            state[0] = tokens - 1.0
+            return True
+
+
+def _querier(query: zenoh.Query) -> str:
+    """Who asks: the querier's Zenoh id when it says (source info), else one shared name for all who do not."""
+    try:
+        info = query.source_info
+        if info is not None and info.source_id is not None:
+            return str(info.source_id.zid)
+    except Exception:  # noqa: BLE001 - no source info in this Zenoh build
+        pass
+    return "anonymous"
+
+
 class _SessionRuntime:
     """Runtime bookkeeping of one session (used only from the physics thread, except counters read by status)."""
 
@@ -252,6 +306,7 @@ class _SessionRuntime:
         self.queryables: dict[str, Any] = {}
         self.token: Any = None
         self.claimed_ns = 0  # wall clock when this server claimed the session (0: not yet)
+        self.claimed_mono = 0.0  # monotonic clock then (the settling period runs on it)
         self.claim_queryable: Any = None  # answers other servers' questions about the claim
         self.recorder: Any = None  # recordings.recorder.RecorderThread
         self.next_checkpoint_tick = 0  # the recording's next SessionCore checkpoint is due at this tick
@@ -263,6 +318,10 @@ class _SessionRuntime:
         self.rate_start_ns = 0
         self.tick_rate_hz = 0.0
         self.published = 0
+        self.status_waiting: collections.deque[Any] = collections.deque(maxlen=4096)  # status queries (Zenoh threads)
+        self.status_built_ns = 0  # when the physics thread last built this session's Status for them
+        self.config_reply: tuple[Any, Any, bytes] = (None, None, b"")  # (cfg, params, JoinReply bytes)
+        self.prefiltered: collections.Counter[str] = collections.Counter()  # trainee -> inputs dropped in the callback
 
     def has_unanswered(self) -> bool:
         return any(s.answer_pending for s in self.core.slots)
@@ -288,6 +347,12 @@ class TrainingServer:
         self._presence_events: collections.deque[tuple[str, str, bool]] = collections.deque(maxlen=4096)
         self.inbox_dropped = 0
         self._wake = threading.Event()
+        self._query_buckets = _Buckets()
+        self._input_buckets = _Buckets()
+        self.queries_limited = 0
+        self._commands: collections.deque[tuple[str, _SessionRuntime, Any, int]] = collections.deque(maxlen=1024)
+        self._replies: "queue.SimpleQueue[tuple[list[Any], bytes] | None]" = queue.SimpleQueue()
+        self._reply_thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._stopped = threading.Event()
         self._thread: threading.Thread | None = None
@@ -297,9 +362,10 @@ class TrainingServer:
         # learnt from other servers' claim queries: (session, server id) -> claimed_ns.
         self._foreign_tokens: dict[str, set[str]] = {}  # kept by the liveliness subscriber (PUT/DELETE)
         self._polled_tokens: dict[str, set[str]] = {}  # our sessions' tokens found by the last poll (replaced each poll)
-        self._claimants: dict[tuple[str, str], int] = {}
+        self._claimants: dict[tuple[str, str], tuple[int, bool]] = {}  # -> (claimed_ns, held)
         self._foreign_lock = threading.Lock()
         self._claims_wake = threading.Event()
+        self._trust_auto: bool | None = None
         self._claims_thread: threading.Thread | None = None
         self._drop_requests: collections.deque[tuple[str, str]] = collections.deque()  # (session, reason)
         self._dropped: dict[str, _SessionRuntime] = {}  # sessions given up to another server
@@ -369,6 +435,8 @@ class TrainingServer:
         self._thread.start()
         self._claims_thread = threading.Thread(target=self._watch_claims, name="cocarry-claims", daemon=True)
         self._claims_thread.start()
+        self._reply_thread = threading.Thread(target=self._reply_loop, name="cocarry-replies", daemon=True)
+        self._reply_thread.start()
         log.info(
             "server %s serving session(s) %s; zenoh %s",
             self.config.server_id,
@@ -430,15 +498,21 @@ class TrainingServer:
     def _claim(self, z: zenoh.Session, srt: _SessionRuntime) -> None:
         mine = keys.server_token_key(self.config.server_id, srt.name)
         owners = []
-        for reply in z.liveliness().get(keys.servers_of(srt.name), timeout=self.config.token_check_s):
+        # The query ends with its final reply (at once on an idle network); its timeout only matters when an
+        # answer is slow, as on a loaded machine, where a short one let a second server in (issue 15).
+        for reply in z.liveliness().get(keys.servers_of(srt.name), timeout=max(self.config.claim_check_s, self.config.token_check_s)):
             if reply.ok is not None and str(reply.ok.key_expr) != mine:
                 owners.append(str(reply.ok.key_expr))
+        with self._foreign_lock:  # and any token the liveliness subscriber's history brought meanwhile
+            owners += [keys.server_token_key(sid, srt.name) for sid in sorted(self._foreign_tokens.get(srt.name, ()))
+                       if keys.server_token_key(sid, srt.name) not in owners]  # fmt: skip
         if owners:
             raise SessionConflictError(
                 f"session {srt.name!r} is already served by another server ({', '.join(owners)}); "
                 f"stop that server, or pick another session name with --session NAME"
             )
         srt.claimed_ns = time.time_ns()
+        srt.claimed_mono = time.monotonic()
         # the claim queryable first: whoever sees the token can at once ask when it was claimed
         srt.claim_queryable = z.declare_queryable(
             mine, lambda query, name=srt.name: self._on_claim_query(name, query), complete=True
@@ -456,12 +530,14 @@ class TrainingServer:
             srt.publishers[key] = z.declare_publisher(key, priority=zenoh.Priority.INTERACTIVE_HIGH)
         srt.publishers[core.state_key] = z.declare_publisher(core.state_key)
         srt.publishers[core.error_key] = z.declare_publisher(core.error_key)
+        # Queries are taken in Zenoh's callbacks, rate-limited per querier there, and never wait in the physics
+        # thread's way: Status is built for all waiting queries at most every status_every_s and replied by the
+        # reply thread, the config from a cache, commands and joins handed to the physics thread (they change it).
         srt.queryables = {
-            "status": z.declare_queryable(keys.status_key(srt.name)),
-            "config": z.declare_queryable(keys.config_key(srt.name)),
-            "control": z.declare_queryable(keys.control_key(srt.name)),
-            "join": z.declare_queryable(keys.all_joins(srt.name)),
-        }
+            kind: z.declare_queryable(key, lambda query, kind=kind, srt=srt: self._on_query(kind, srt, query))
+            for kind, key in (("status", keys.status_key(srt.name)), ("config", keys.config_key(srt.name)),
+                              ("control", keys.control_key(srt.name)), ("join", keys.all_joins(srt.name)))
+        }  # fmt: skip
         srt.declared.extend(srt.queryables.values())
         srt.declared.append(
             z.liveliness().declare_subscriber(
@@ -497,6 +573,10 @@ class TrainingServer:
             self._thread.join(timeout=10.0)
             self._thread = None
         self._claims_wake.set()
+        if self._reply_thread is not None:
+            self._replies.put(None)
+            self._reply_thread.join(timeout=10.0)
+            self._reply_thread = None
         if self._claims_thread is not None and self._claims_thread.is_alive():
             self._claims_thread.join(timeout=10.0)
             self._claims_thread = None
@@ -543,14 +623,35 @@ class TrainingServer:
     # ---- Zenoh callbacks (never touch a SessionCore) --------------------------------
     def _on_input(self, sample: zenoh.Sample) -> None:
         receive_ns = time.time_ns()
+        key = str(sample.key_expr)
+        if not self._prefilter(key):
+            return
         payload = sample.payload
         # Bound what sits in the queue: anything over the limit is rejected as oversized
         # anyway, so keep just enough bytes to prove it (the recording holds the same bytes).
         data = payload.to_bytes() if len(payload) <= codec.MAX_MESSAGE_BYTES else payload.to_bytes()[: codec.MAX_MESSAGE_BYTES + 1]
         if len(self._inbox) == self._inbox.maxlen:
             self.inbox_dropped += 1
-        self._inbox.append((str(sample.key_expr), data, receive_ns))
+        self._inbox.append((key, data, receive_ns))
         self._wake.set()
+
+    def _prefilter(self, key: str) -> bool:
+        """Whether an input may go on to the physics thread: a bucket per trainee key at ``input_prefilter`` ×
+        the session's own limit (which stays the rule: it counts and records what it refuses), so a flood is
+        cut here, in Zenoh's thread, before it costs the loop anything; the drops are counted as rate-limited.
+        Keys of no served trainee share one bucket."""
+        parts = key.split("/")
+        srt = self._sessions.get(parts[2]) if len(parts) == 5 else None
+        slot = srt.core._by_name.get(parts[3]) if srt is not None else None
+        factor = self.config.input_prefilter
+        if slot is None:
+            return self._input_buckets.take("*", 2000.0, 2000.0)  # unknown session or trainee: reported, not flooded
+        p = srt.core.params
+        rate = srt.core._refill_per_s[slot.role]
+        if self._input_buckets.take(key, rate * factor, p.burst * factor):
+            return True
+        srt.prefiltered[slot.name] += 1
+        return False
 
     def _on_presence(self, session: str, sample: zenoh.Sample) -> None:
         parsed = keys.parse_presence_key(str(sample.key_expr))
@@ -579,15 +680,41 @@ class TrainingServer:
         if srt is None:
             return  # given up meanwhile: no reply, the asker sees our token go
         asker = _parse_claim(query.attachment)
-        if asker is not None and asker[1] != self.config.server_id:
-            with self._foreign_lock:
-                self._claimants[(session, asker[1])] = asker[0]
+        held = self._held(srt)
+        if asker is not None and asker[1] != self.config.server_id and (not held or self.trusts_claims):
+            with self._foreign_lock:  # (a held session is not given up because someone says it claimed it first)
+                self._claimants[(session, asker[1])] = (asker[0], asker[2])
             self._claims_wake.set()
         query.reply(
             keys.server_token_key(self.config.server_id, session),
             self._claim_status(session),
-            attachment=_claim_attachment(srt.claimed_ns, self.config.server_id),
+            attachment=_claim_attachment(srt.claimed_ns, self.config.server_id, held),
         )
+
+    def _held(self, srt: _SessionRuntime) -> bool:
+        """Whether ``srt`` is past its settling period: held, never deferred to another claimant after that
+        (unless :attr:`trusts_claims`)."""
+        return srt.claimed_mono > 0 and time.monotonic() - srt.claimed_mono >= self.config.settle_s
+
+    @property
+    def trusts_claims(self) -> bool:
+        """Whether a held session still yields to another server's earlier claim: only where a claim cannot be
+        forged, i.e. Zenoh access control decides who may declare ``@servers`` tokens (``trust_claims``)."""
+        if self.config.trust_claims is not None:
+            return self.config.trust_claims
+        if self._trust_auto is None:
+            conf = self.config.zenoh()
+
+            def value(key: str) -> str:
+                try:
+                    return conf.get_json(key).strip()
+                except Exception:  # noqa: BLE001 - no such key in this config
+                    return "null"
+
+            # a secured site (`cocarry security init`): the server logs in to routers whose ACL lets only
+            # servers declare @servers tokens, or runs the access control itself
+            self._trust_auto = value("access_control/enabled") == "true" or value("transport/auth/usrpwd/user") not in ("null", '""')
+        return self._trust_auto
 
     def _claim_status(self, session: str) -> bytes:
         # no SessionCore access here (a Zenoh thread): the names are all the asker needs
@@ -630,18 +757,30 @@ class TrainingServer:
                 self._polled_tokens[name] = found
 
     def _resolve_conflicts(self, tries: collections.Counter[tuple[str, str]], warned: set[tuple[str, str]]) -> None:
+        """Who keeps a session two servers claim. A session still settling (``settle_s`` after its claim)
+        defers to a server that holds it, or claimed it earlier (``(claimed_ns, server_id)``, as two
+        newcomers both compute it), or does not say: the newcomer refuses the session as at start. A held
+        session is never given up because of what another server says (a token, a claim: in the unsecured
+        default anyone on the network can say it); the conflict is logged and announced on the session's
+        error key instead. Only with :attr:`trusts_claims` does a held session still go to an earlier claim."""
         me = self.config.server_id
+        trust = self.trusts_claims
         for name, srt in list(self._sessions.items()):
             with self._foreign_lock:
                 others = set(self._foreign_tokens.get(name, ())) | self._polled_tokens.get(name, set())
                 asked = {sid: ns for (session, sid), ns in self._claimants.items() if session == name}
+            held = self._held(srt)
             for other in sorted(others | set(asked)):
                 if other == me or (name, other) in warned:
                     continue
-                claimed = asked.get(other)
-                if claimed is None and other in others:
-                    claimed = self._ask_claim(name, srt, other)
-                if claimed is None:
+                if held and not trust:
+                    warned.add((name, other))
+                    self._announce_kept(name, srt, other)
+                    continue
+                claim = asked.get(other)
+                if claim is None and other in others:
+                    claim = self._ask_claim(name, srt, other)
+                if claim is None:
                     tries[(name, other)] += 1
                     if tries[(name, other)] < 3:
                         self._claims_wake.set()  # ask again soon (the other's queryable may still be on its way)
@@ -653,8 +792,12 @@ class TrainingServer:
                         del tries[(name, other)]  # it went away while we asked: no conflict left
                         continue
                     log.warning("session %s: server %s does not say when it claimed the session; comparing server ids only", name, other)
-                    claimed = -1  # unknown: only the server ids decide, the same way on both sides
-                mine_first = (srt.claimed_ns, me) < (claimed, other) if claimed >= 0 else me < other
+                    claim = (-1, False)  # unknown: only the server ids decide, the same way on both sides
+                claimed, other_held = claim
+                if not held and other_held:
+                    mine_first = False  # a newcomer defers to a server holding the session
+                else:
+                    mine_first = (srt.claimed_ns, me) < (claimed, other) if claimed >= 0 else me < other
                 if mine_first:
                     warned.add((name, other))
                     log.warning(
@@ -662,29 +805,57 @@ class TrainingServer:
                         name, other, claimed if claimed >= 0 else "unknown", srt.claimed_ns,
                     )
                 else:
-                    self._drop_requests.append((name, self._conflict_reason(name, srt, other, claimed)))
+                    reason = self._conflict_reason(name, srt, other, claimed) if held else self._refusal_reason(name, other, other_held)
+                    self._drop_requests.append((name, reason))
                     self._wake.set()
                     break  # this session is lost: no need to compare it with anyone else
             with self._foreign_lock:
                 for sid in asked:  # handled; a claim query arriving meanwhile stays for the next round
                     self._claimants.pop((name, sid), None)
 
-    def _ask_claim(self, name: str, srt: _SessionRuntime, other: str) -> int | None:
-        """When ``other`` claimed ``name`` (None if it did not answer); the question carries our own claim."""
+    def _refusal_reason(self, name: str, other: str, other_held: bool) -> str:
+        """Why a newcomer (a session still settling) gives the session up: the start-up refusal's words."""
+        why = "it holds the session" if other_held else "it claimed the session first"
+        return (
+            f"session {name!r} is already served by another server ({keys.server_token_key(other, name)}: {why}; "
+            f"this server {self.config.server_id!r} had claimed it {self.config.settle_s:g} s ago at most and stops serving it); "
+            f"stop that server, or pick another session name with --session NAME"
+        )
+
+    def _announce_kept(self, name: str, srt: _SessionRuntime, other: str) -> None:
+        """A held session claimed by another server (or by anyone declaring its token): keep it, say so once."""
+        message = (
+            f"server {other!r} claims session {name!r} too; server {self.config.server_id!r} holds it "
+            f"(since {srt.claimed_ns} ns, Unix time) and keeps serving it. If {other!r} is a real server, stop it; "
+            f"a session is given up only by its own server (see docs/deployment.md, trust)"
+        )
+        log.warning("%s", message)
+        z = self._zenoh
+        if z is None:
+            return
+        err = pb.Error(schema_version=keys.SCHEMA_VERSION, session=name, code=pb.ERROR_UNSPECIFIED, message=message, count=1)
+        try:
+            z.put(keys.error_key(name), err.SerializeToString())
+        except zenoh.ZError:
+            log.warning("session %s: could not publish the conflict notice", name)
+
+    def _ask_claim(self, name: str, srt: _SessionRuntime, other: str) -> tuple[int, bool] | None:
+        """When ``other`` claimed ``name`` and whether it holds it (None if it did not answer); the question
+        carries our own claim."""
         z = self._zenoh
         if z is None:
             return None
         replies = z.get(
             keys.server_token_key(other, name),
             payload=self._claim_status(name),
-            attachment=_claim_attachment(srt.claimed_ns, self.config.server_id),
+            attachment=_claim_attachment(srt.claimed_ns, self.config.server_id, self._held(srt)),
             timeout=self.config.claim_query_s,
         )
         for reply in replies:
             if reply.ok is not None:
                 claim = _parse_claim(reply.ok.attachment)
                 if claim is not None and claim[1] == other:
-                    return claim[0]
+                    return claim[0], claim[2]
         return None
 
     def _conflict_reason(self, name: str, srt: _SessionRuntime, other: str, claimed: int) -> str:
@@ -736,6 +907,8 @@ class TrainingServer:
                     self._apply_drops()
                 self._drain_inputs()
                 self._drain_presence()
+                if self._commands:
+                    self._serve_commands()
                 for srt in self._sessions.values():
                     self._serve_queries(srt)
                 now = time.monotonic_ns()
@@ -846,37 +1019,101 @@ class TrainingServer:
                     srt.core.params.release_timeout_s,
                 )
 
-    def _serve_queries(self, srt: _SessionRuntime) -> None:
-        q = srt.queryables
-        for kind, handler in (
-            ("status", self._reply_status),
-            ("config", self._reply_config),
-            ("control", self._reply_control),
-            ("join", self._reply_join),
-        ):
-            queryable = q.get(kind)
-            if queryable is None:
-                continue
-            while True:
+    def _on_query(self, kind: str, srt: _SessionRuntime, query: zenoh.Query) -> None:
+        """Zenoh thread: rate-limit the querier, then queue the query for whoever answers it."""
+        who = _querier(query)
+        rate = self.config.query_rate_hz
+        limited = not self._query_buckets.take((kind, who), rate, rate)
+        if kind == "join" and not limited:  # joins also per trainee key, whoever asks
+            limited = not self._query_buckets.take(("join", str(query.key_expr)), 5.0, 10.0)
+        if limited:
+            self.queries_limited += 1
+            try:
+                query.reply_err(f"rate limited: more than {rate:g} {kind} queries a second from this client".encode())
+            except zenoh.ZError:
+                pass
+            query.drop()
+            return
+        if kind == "status":
+            srt.status_waiting.append(query)
+        elif kind == "config":
+            self._replies.put(([query], self._config_reply(srt)))
+        elif len(self._commands) == self._commands.maxlen:
+            self.queries_limited += 1
+            query.reply_err(b"server busy: too many commands and joins waiting")
+            query.drop()
+        else:
+            self._commands.append((kind, srt, query, time.time_ns()))
+            self._wake.set()
+
+    def _config_reply(self, srt: _SessionRuntime) -> bytes:
+        cfg, params, data = srt.config_reply
+        core = srt.core
+        if cfg is not core.cfg or params is not core.params:  # (frozen: a change replaces them)
+            cfg, params = core.cfg, core.params
+            from cocarry.server.session import session_toml
+
+            text = session_toml(cfg, params)
+            data = pb.JoinReply(schema_version=keys.SCHEMA_VERSION, accepted=True, config_toml=text).SerializeToString()
+            srt.config_reply = (cfg, params, data)
+        return data
+
+    def _reply_loop(self) -> None:
+        """The reply thread: answers queries with bytes made elsewhere, so no reply costs the physics thread."""
+        while True:
+            job = self._replies.get()
+            if job is None:
+                return
+            queries, data = job
+            for query in queries:
                 try:
-                    query = queryable.try_recv()
+                    query.reply(query.key_expr, data)
                 except zenoh.ZError:
-                    break
-                if query is None:
-                    break
-                try:
-                    handler(srt, query)
-                except Exception:  # noqa: BLE001 - a bad query must not stop the loop
-                    log.exception("session %s: %s query failed", srt.name, kind)
+                    pass
+                except Exception:  # noqa: BLE001 - a bad query must not stop the replies
+                    log.exception("reply failed")
                 finally:
                     query.drop()
 
-    def _reply_status(self, srt: _SessionRuntime, query: zenoh.Query) -> None:
-        query.reply(query.key_expr, self.status(srt.name).SerializeToString())
+    def _serve_queries(self, srt: _SessionRuntime) -> None:
+        """Physics thread: one Status for every status query waiting, at most every ``status_every_s``."""
+        waiting = srt.status_waiting
+        if not waiting:
+            return
+        now = time.monotonic_ns()
+        if now - srt.status_built_ns < self.config.status_every_s * 1e9:
+            return
+        srt.status_built_ns = now
+        queries = []
+        while waiting:
+            try:
+                queries.append(waiting.popleft())
+            except IndexError:
+                break
+        try:
+            data = self.status(srt.name).SerializeToString()
+        except Exception:  # noqa: BLE001
+            log.exception("session %s: status failed", srt.name)
+            data = b""
+        self._replies.put((queries, data))
 
-    def _reply_config(self, srt: _SessionRuntime, query: zenoh.Query) -> None:
-        reply = pb.JoinReply(schema_version=keys.SCHEMA_VERSION, accepted=True, config_toml=srt.core.config_toml())
-        query.reply(query.key_expr, reply.SerializeToString())
+    def _serve_commands(self) -> None:
+        """Physics thread: apply the commands and joins the callbacks queued (they change the core)."""
+        handlers = {"control": self._reply_control, "join": self._reply_join}
+        while self._commands:
+            try:
+                kind, srt, query, _receive_ns = self._commands.popleft()
+            except IndexError:
+                break
+            if srt.name not in self._sessions:
+                query.drop()
+                continue
+            try:
+                handlers[kind](srt, query)
+            except Exception:  # noqa: BLE001 - a bad query must not stop the loop
+                log.exception("session %s: %s query failed", srt.name, kind)
+            finally:
+                query.drop()
 
     def _reply_control(self, srt: _SessionRuntime, query: zenoh.Query) -> None:
         payload = query.payload.to_bytes() if query.payload is not None else b""
@@ -942,7 +1179,15 @@ class TrainingServer:
         msg.recording_path = srt.recording_path
         for report in msg.trainees:
             report.latency_ms = srt.latency_ms.get(report.trainee, 0.0)
-        extra = {"ERROR_UNKNOWN_SESSION": self.unknown_session_rejected, "INBOX_OVERFLOW": self.inbox_dropped}
+            cut = srt.prefiltered.get(report.trainee, 0)  # dropped in the Zenoh callback, before the session's bucket
+            if cut:
+                entry = next((e for e in report.rejected if e.reason == "ERROR_RATE_LIMITED"), None)
+                if entry is None:
+                    report.rejected.append(pb.RejectCount(reason="ERROR_RATE_LIMITED", count=cut))
+                else:
+                    entry.count += cut
+        extra = {"ERROR_UNKNOWN_SESSION": self.unknown_session_rejected, "INBOX_OVERFLOW": self.inbox_dropped,
+                 "QUERY_RATE_LIMITED": self.queries_limited}
         for entry in msg.rejected:
             if entry.reason in extra:
                 entry.count += extra.pop(entry.reason)
@@ -1019,21 +1264,21 @@ class TrainingServer:
             self._closers.append(closer)
 
 
-def _claim_attachment(claimed_ns: int, server_id: str) -> bytes:
+def _claim_attachment(claimed_ns: int, server_id: str, held: bool = False) -> bytes:
     """The claim record riding in claim queries and replies (Status has no field for it yet)."""
-    return json.dumps({"claimed_ns": int(claimed_ns), "server_id": server_id}).encode()
+    return json.dumps({"claimed_ns": int(claimed_ns), "server_id": server_id, "held": bool(held)}).encode()
 
 
-def _parse_claim(attachment: Any) -> tuple[int, str] | None:
-    """(claimed_ns, server_id) of a claim attachment, None if missing or malformed."""
+def _parse_claim(attachment: Any) -> tuple[int, str, bool] | None:
+    """(claimed_ns, server_id, held) of a claim attachment, None if missing or malformed."""
     if attachment is None:
         return None
     try:
         record = json.loads(attachment.to_bytes())
-        claimed, server_id = int(record["claimed_ns"]), str(record["server_id"])
+        claimed, server_id, held = int(record["claimed_ns"]), str(record["server_id"]), record.get("held", False) is True
     except (ValueError, TypeError, KeyError, AttributeError):
         return None
-    return (claimed, server_id) if claimed > 0 and keys.is_valid_name(server_id) else None
+    return (claimed, server_id, held) if claimed > 0 and keys.is_valid_name(server_id) else None
 
 
 def _undeclare(entity: Any) -> None:

@@ -77,6 +77,11 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                         help="split each recording into parts of about S seconds, each beginning with a checkpoint (default: one file)")
     parser.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until Ctrl-C / SIGTERM)")
     parser.add_argument("--server-id", default=None, help="id in the @servers liveliness token (default <host>-<pid>)")
+    parser.add_argument(
+        "--trust-server-claims", action="store_true", default=None,
+        help="let a held session go to another server that claimed it earlier (two sites linked up later); "
+        "default: only with Zenoh access control, where no one else can declare a server's token",
+    )
     parser.add_argument("--batch-ms", type=float, default=4.0, help="pacing period of the physics thread (default 4 ms)")
     parser.add_argument("--echo", action="store_true", help="diagnostics: echo cocarry/v1/@bench/<server-id>/ping on .../pong (latency floor)")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -106,6 +111,7 @@ def build_server_config(args: argparse.Namespace) -> ServerConfig:
         batch_ms=args.batch_ms,
         report_unknown_sessions=not args.no_unknown_session_reports,
         echo=args.echo,
+        trust_claims=args.trust_server_claims,
     )
 
 

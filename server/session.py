@@ -837,7 +837,8 @@ class SessionCore:
         if msg.role not in (pb.ROLE_UNSPECIFIED, expected):
             return refuse(
                 slot, trainee, pb.ERROR_WRONG_ROLE,
-                f"trainee {trainee!r} is configured as {pb.Role.Name(expected)}, the Join says {pb.Role.Name(msg.role)}",
+                f"trainee {trainee!r} is configured as {pb.Role.Name(expected)}, the Join says "
+                f"{pb.Role.Name(msg.role) if msg.role in pb.Role.values() else f'role {msg.role} (no such role)'}",
             )
         slot.last_seq = None  # a (re)joining client may start its seq numbering again
         # (the rate bucket is left as it is: a Join must not buy a flood a fresh burst)

@@ -44,7 +44,8 @@ def status_server_ids(z: zenoh.Session, session: str, timeout: float = 1.0) -> l
 def serve(tmp: Path, router_port: int, session: str, server_id: str) -> Proc:
     """`cocarry serve` connected to one router; no --mode: --connect without --listen means client mode."""
     return Proc(["serve", "--connect", endpoint(router_port), "--session", session, "--server-id", server_id,
-                 "--no-record", "--no-unknown-session-reports"], tmp / f"serve-{server_id}.log")
+                 "--no-record", "--no-unknown-session-reports", "--trust-server-claims"],  # (two sites linking up: issue 15)
+                tmp / f"serve-{server_id}.log")
 
 
 def stop_all(*procs: Proc | None) -> None:
@@ -158,9 +159,9 @@ def test_a_server_that_loses_one_session_keeps_serving_the_others(tmp_path: Path
     rb, _ = start_router(tmp_path, site_b, name="site-b")
     rbridge = None
     owner = TrainingServer(ServerConfig(sessions=(SessionSpec("shared"),), connect=(endpoint(site_a),), server_id="owner",
-                                        report_unknown_sessions=False))
+                                        report_unknown_sessions=False, trust_claims=True))
     late = TrainingServer(ServerConfig(sessions=(SessionSpec("shared"), SessionSpec("own")), connect=(endpoint(site_b),),
-                                       server_id="late"))  # reports unknown sessions: must not report "shared" once given up
+                                       server_id="late", trust_claims=True))  # reports unknown sessions: must not report "shared" once given up
     try:
         owner.start()
         late.start()
