@@ -406,7 +406,7 @@ class TrainingServer:
         if self._zenoh is not None:
             return
         try:
-            self._zenoh = zenoh.open(self.config.zenoh())
+            self._zenoh = zenoh.open(self._zenoh_config())
         except zenoh.ZError as exc:
             from cocarry.server.cli import zenoh_error
 
@@ -443,6 +443,24 @@ class TrainingServer:
             ", ".join(self._sessions),
             self._endpoints_text(),
         )
+
+    def _zenoh_config(self) -> zenoh.Config:
+        """The server's Zenoh config plus ingress downsampling of every served trainee's input key (Zenoh drops
+        a flood's excess before any Python runs: security.input_interceptors), appended to the file's own."""
+        from cocarry.server import security
+
+        conf = self.config.zenoh()
+        rates: dict[str, float] = {}
+        for srt in self._sessions.values():
+            rates.update(security.input_rate_limits(srt.name, srt.core.cfg, srt.core.params))
+        block = security.input_interceptors(rates, rule_id=f"cocarry-server-{self.config.server_id}").get("downsampling", [])
+        if block:
+            try:
+                existing = json.loads(conf.get_json("downsampling") or "[]") or []
+            except Exception:  # noqa: BLE001 - no such key
+                existing = []
+            conf.insert_json5("downsampling", json.dumps([*existing, *block]))
+        return conf
 
     def _endpoints_text(self) -> str:
         listen = list(self.config.listen) or ([] if self.config.connect or self.config.zenoh_config else [DEFAULT_LISTEN])

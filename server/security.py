@@ -125,6 +125,47 @@ def trainee_names(cfg: Any) -> tuple[str, ...]:
     return tuple(t.name for t in cfg.trainees)
 
 
+INPUT_DOWNSAMPLE_FACTOR = 8.0
+"""Zenoh's downsampling lets a trainee key through at this × the session's rate limit (3 × 90 Hz for a VR
+trainee: 2,160 Hz). It drops the excess in Zenoh, before any Python runs, with a minimum interval per key:
+the session's own token bucket (which counts what it refuses) stays the rule below it, and a burst of
+honest poses bunched closer than 1/2,160 s is all that it could ever drop."""
+
+
+def input_rate_limits(session: str, cfg: Any, params: Any = None) -> dict[str, float]:
+    """Each input key of ``session`` (handle of a VR trainee, measured_wrench of a real robot) -> the most
+    messages a second Zenoh lets through (:data:`INPUT_DOWNSAMPLE_FACTOR` × the session's limit)."""
+    if params is None:
+        from cocarry.server.session import CoreParams
+
+        params = CoreParams()
+    out: dict[str, float] = {}
+    for t in cfg.trainees:
+        if t.role == "real":
+            out[keys.measured_wrench_key(session, t.name)] = INPUT_DOWNSAMPLE_FACTOR * params.rate_limit_factor * params.real_nominal_rate_hz
+        else:
+            out[keys.handle_key(session, t.name)] = INPUT_DOWNSAMPLE_FACTOR * params.rate_limit_factor * params.nominal_rate_hz
+    return out
+
+
+def input_interceptors(rates: Mapping[str, float], size_limit: int | None = None, rule_id: str = "cocarry-inputs") -> dict[str, Any]:
+    """Zenoh ingress interceptors for trainee inputs: ``downsampling`` one rule per input key (``rates``: key
+    -> Hz) and, with ``size_limit``, a ``low_pass_filter`` dropping input puts bigger than that many bytes
+    (at a router: the server never sees them, so it cannot count them; keep it above codec.MAX_MESSAGE_BYTES
+    so that the oversized inputs a server counts still reach it)."""
+    conf: dict[str, Any] = {}
+    if rates:
+        conf["downsampling"] = [{
+            "id": rule_id, "flows": ["ingress"], "messages": ["put"],
+            "rules": [{"key_expr": key, "freq": float(freq)} for key, freq in sorted(rates.items())],
+        }]  # fmt: skip
+        if size_limit is not None:
+            conf["low_pass_filter"] = [{
+                "id": f"{rule_id}-size", "flows": ["ingress"], "messages": ["put"], "key_exprs": sorted(rates), "size_limit": int(size_limit),
+            }]  # fmt: skip
+    return conf
+
+
 def make_principals(
     sessions: Mapping[str, Any],
     instructors: Sequence[str] = ("instructor",),
@@ -504,12 +545,15 @@ def write_site(
     hosts: Sequence[str] = ("localhost", "127.0.0.1"),
     identify_by: Sequence[str] = ("usernames",),
     password: Any = new_password,
+    input_rates: Mapping[str, float] | None = None,
 ) -> Site:
     """Write a site's security files into ``directory``.
 
     * ``credentials.txt`` (0600): the router's usrpwd dictionary;
-    * ``router.json5``: router on ``listen`` with usrpwd, the ACL and (``tls``
-      ``"tls"``/``"mtls"``) TLS;
+    * ``router.json5``: router on ``listen`` with usrpwd, the ACL, (``tls``
+      ``"tls"``/``"mtls"``) TLS, and Zenoh's ingress downsampling per trainee input key
+      (:func:`input_interceptors`, ``input_rates``: key -> Hz, default :func:`input_rate_limits`) with a
+      low-pass size filter at twice ``codec.MAX_MESSAGE_BYTES``;
     * ``clients/<user>.json5`` (0600, holds the password): one per principal,
       connecting to ``connect_to`` (default: ``listen``) in client mode (servers
       included; a router principal gets a router config that connects here);
@@ -539,7 +583,13 @@ def write_site(
                 client_certs[p.user] = make_certificate(ca, tls_dir / "clients", p.user, dns_names=(), ip_addresses=("127.0.0.1",))
     acl = access_control(principals, identify_by)
     router_path = directory / "router.json5"
-    router_path.write_text(dump_json5(router_config(listen, dictionary_file=dictionary_file.resolve(), acl=acl, tls=listen_tls)))
+    if input_rates is None:
+        input_rates = {k: v for name, cfg in sessions.items() for k, v in input_rate_limits(name, cfg).items()}
+    from cocarry.protocol import codec
+
+    router = merge(router_config(listen, dictionary_file=dictionary_file.resolve(), acl=acl, tls=listen_tls),
+                   input_interceptors(input_rates, size_limit=2 * codec.MAX_MESSAGE_BYTES))
+    router_path.write_text(dump_json5(router))
     endpoints = list(connect_to) if connect_to is not None else list(listen)
     client_configs: dict[str, Path] = {}
     for p in principals:

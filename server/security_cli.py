@@ -52,10 +52,12 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         specs = [SessionSpec.parse(text) for text in args.session] or [SessionSpec("demo")]
-        sessions = {}
+        sessions, input_rates = {}, {}
         for spec in specs:
             spec = spec if spec.config_path is not None else SessionSpec(spec.name, n_trainees=args.trainees)
-            sessions[spec.name] = spec.load()[0]
+            cfg, params = spec.load()
+            sessions[spec.name] = cfg
+            input_rates.update(sec.input_rate_limits(spec.name, cfg, params))  # the router's downsampling per trainee key
         identify = ("usernames", "cert_common_names") if args.identify_by == "both" else (args.identify_by,)
         if "cert_common_names" in identify and args.tls != "mtls":
             raise ValueError("--identify-by cert_common_names/both needs --tls mtls (only client certificates carry a CN)")
@@ -71,6 +73,7 @@ def run(args: argparse.Namespace) -> int:
             tls=args.tls,
             hosts=tuple(args.host or ("localhost", "127.0.0.1")),
             identify_by=identify,
+            input_rates=input_rates,
         )
     except (ValueError, OSError) as exc:
         print(f"cocarry security: {exc}", file=sys.stderr)

@@ -446,3 +446,70 @@ def test_guard_a_session_driven_out_of_its_envelope_pauses_itself_and_the_others
         z.close()
     finally:
         server.stop()
+
+
+# ---- 5. queries off the physics thread, rate-limited; inputs limited before they cost the loop -------
+def test_a_query_flood_is_rate_limited_and_the_trainee_keeps_being_answered():
+    port = free_port()
+    server = TrainingServer(ServerConfig(sessions=(SessionSpec(S, config_toml=fast_session_toml(release_timeout_s=5.0)),),
+                                         listen=(endpoint(port),), server_id=f"queries-{port}"))
+    server.start()
+    try:
+        z = zenoh_client(port)
+        with PoseSender(z, S, "trainee1", initial_proxy(2, 0)) as good:
+            wait_until(lambda: len(good.answers) > 10, 10.0, "the trainee answered")
+            handlers = [z.get(keys.status_key(S), timeout=5.0) for _ in range(600)]  # at once, none waited for
+            handlers += [z.get(keys.config_key(S), timeout=5.0) for _ in range(200)]
+            ok = errors = 0
+            for h in handlers:
+                for reply in h:
+                    ok += reply.ok is not None
+                    errors += reply.err is not None and b"rate limited" in reply.err.payload.to_bytes()
+            rate = server.config.query_rate_hz
+            assert errors > 0 and ok >= rate, (ok, errors)
+            assert ok + errors == len(handlers)  # every query answered, one way or the other
+            n = len(good.answers)
+            wait_until(lambda: len(good.answers) > n + 20, 10.0, "the trainee still answered")
+            st = wait_until(lambda: status_of(z, S), 5.0, "a status once the flood is over")
+            assert rejected(st, "QUERY_RATE_LIMITED") == errors
+            assert server.loop_error is None
+        z.close()
+    finally:
+        server.stop()
+
+
+def test_security_init_writes_per_trainee_downsampling_and_a_size_filter(tmp_path):
+    out = tmp_path / "site"
+    rc = subprocess.run([*COCARRY, "security", "init", "--out", str(out), "--session", "room", "--trainees", "3", "--json"],
+                        capture_output=True, text=True, timeout=120)
+    assert rc.returncode == 0, rc.stderr
+    from cocarry.server import security
+
+    conf = security.zenoh_config(json.loads((out / "router.json5").read_text()))  # a config Zenoh itself accepts
+    down = json.loads(conf.get_json("downsampling"))
+    rules = {r["key_expr"]: r["freq"] for block in down for r in block["rules"]}
+    assert rules == {keys.handle_key("room", f"trainee{i}"): 8 * 270.0 for i in (1, 2, 3)}
+    (size,) = json.loads(conf.get_json("low_pass_filter"))
+    assert size["size_limit"] == 8192 and sorted(size["key_exprs"]) == sorted(rules)
+    # the server adds the same limits to its own session
+    srv = TrainingServer(ServerConfig(sessions=(SessionSpec("room", n_trainees=3),), server_id="dsmp"))
+    own = json.loads(srv._zenoh_config().get_json("downsampling"))
+    assert {r["key_expr"] for block in own for r in block["rules"]} == set(rules)
+
+
+# ---- 7. the attack bench -----------------------------------------------------------------------
+@pytest.mark.timeout(900)
+def test_bench_attack_small_run_json_shape_and_no_crash():
+    run = subprocess.run([*COCARRY, "bench", "attack", "--seconds", "1", "--fuzz", "2000", "--flood-factor", "10", "--json"],
+                         capture_output=True, text=True, timeout=800)
+    assert run.returncode == 0, run.stderr[-3000:]
+    result = json.loads(run.stdout)
+    for phase in ("baseline", "attack", "after"):
+        lat = result[phase]["honest_latency_ms"]
+        assert set(lat) >= {"n", "p50", "p99"} and lat["n"] > 0, (phase, lat)
+        assert isinstance(result[phase]["tick_overruns"], int)
+    assert result["attacker"]["fuzz_inputs"] + result["attacker"]["fuzz_queries"] == 2000
+    assert result["attacker"]["flood_sent"] > 0
+    assert set(result["rss_mb"]) == {"before", "after", "growth"} and result["rss_mb"]["before"] > 0
+    assert result["crashes"] == 0 and result["server_alive_at_end"] and result["server_tracebacks"] == 0, result.get("server_first_traceback")
+    assert result["server_counted"]["trainee2:ERROR_RATE_LIMITED"] > 0
