@@ -89,7 +89,6 @@ def test_header_declares_every_exported_function() -> None:
     """Every `#[no_mangle] extern "C"` of src/ffi.rs is in the checked-in header, and nothing else is."""
     src = (NATIVE / "src" / "ffi.rs").read_text()
     exported = set(re.findall(r'#\[no_mangle\]\s*pub (?:unsafe )?extern "C" fn (\w+)', src))
-    exported |= {m for m in re.findall(r"convert3!\(\s*(?:///[^\n]*\n\s*)*(\w+),", src)}
     header = HEADER.read_text()
     declared = set(re.findall(r"\b(cocarry_\w+)\(", header))
     assert exported and exported == declared, f"only in ffi.rs: {exported - declared}; only in cocarry.h: {declared - exported}"

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 from pathlib import Path
 
@@ -46,8 +47,10 @@ def run_check(exe: Path, *args: str, timeout: float = 240) -> dict:
 
 
 def test_plain_csharp_uses_no_unityengine() -> None:
+    # (compiling them with mcs and no UnityEngine assembly, as check_exe does, is the real proof)
     for path in PLAIN:
-        assert "UnityEngine" not in path.read_text(), f"{path.name} must stay plain C# (no UnityEngine)"
+        code = re.sub(r"//[^\n]*", "", path.read_text())
+        assert "UnityEngine" not in code, f"{path.name} must stay plain C# (no UnityEngine)"
 
 
 def test_monobehaviour_compiles_against_the_unityengine_surface(tmp_path: Path) -> None:

@@ -398,6 +398,42 @@ enum CocarryStatus cocarry_latency(struct CocarryClient *client, struct CocarryL
 enum CocarryStatus cocarry_reset_latency(struct CocarryClient *client);
 
 /**
+ * Unity vector (position, velocity, force) to the station frame (SPEC §10).
+ *
+ * # Safety
+ * `input` readable, `out` writable.
+ */
+enum CocarryStatus cocarry_unity_to_server_vector(const struct CocarryVec3 *input,
+                                                  struct CocarryVec3 *out);
+
+/**
+ * Station-frame vector (position, velocity, force) to Unity (SPEC §10).
+ *
+ * # Safety
+ * `input` readable, `out` writable.
+ */
+enum CocarryStatus cocarry_server_to_unity_vector(const struct CocarryVec3 *input,
+                                                  struct CocarryVec3 *out);
+
+/**
+ * Unity pseudo-vector (torque, angular velocity) to the station frame (SPEC §10).
+ *
+ * # Safety
+ * `input` readable, `out` writable.
+ */
+enum CocarryStatus cocarry_unity_to_server_pseudovector(const struct CocarryVec3 *input,
+                                                        struct CocarryVec3 *out);
+
+/**
+ * Station-frame pseudo-vector (torque, angular velocity) to Unity (SPEC §10).
+ *
+ * # Safety
+ * `input` readable, `out` writable.
+ */
+enum CocarryStatus cocarry_server_to_unity_pseudovector(const struct CocarryVec3 *input,
+                                                        struct CocarryVec3 *out);
+
+/**
  * Unity quaternion (x, y, z, w) to a station quaternion (w, x, y, z) (SPEC §10).
  *
  * # Safety

@@ -732,43 +732,53 @@ pub unsafe extern "C" fn cocarry_reset_latency(client: *mut CocarryClient) -> Co
     })
 }
 
-macro_rules! convert3 {
-    ($(#[$doc:meta])* $name:ident, $f:path) => {
-        $(#[$doc])*
-        ///
-        /// # Safety
-        /// `input` readable, `out` writable.
-        #[no_mangle]
-        pub unsafe extern "C" fn $name(input: *const CocarryVec3, out: *mut CocarryVec3) -> CocarryStatus {
-            guard(|| {
-                if input.is_null() || out.is_null() {
-                    return fail(COCARRY_INVALID_ARGUMENT, "input or out is NULL");
-                }
-                let v = &*input;
-                let [x, y, z] = $f([v.x, v.y, v.z]);
-                *out = CocarryVec3 { x, y, z };
-                COCARRY_OK
-            })
+fn convert3(input: *const CocarryVec3, out: *mut CocarryVec3, f: fn(frames::V3) -> frames::V3) -> CocarryStatus {
+    guard(|| unsafe {
+        if input.is_null() || out.is_null() {
+            return fail(COCARRY_INVALID_ARGUMENT, "input or out is NULL");
         }
-    };
+        let v = &*input;
+        let [x, y, z] = f([v.x, v.y, v.z]);
+        *out = CocarryVec3 { x, y, z };
+        COCARRY_OK
+    })
 }
 
-convert3!(
-    /// Unity vector (position, velocity, force) to the station frame (SPEC §10).
-    cocarry_unity_to_server_vector, frames::unity_to_server_vector
-);
-convert3!(
-    /// Station-frame vector to Unity (SPEC §10).
-    cocarry_server_to_unity_vector, frames::server_to_unity_vector
-);
-convert3!(
-    /// Unity pseudo-vector (torque, angular velocity) to the station frame (SPEC §10).
-    cocarry_unity_to_server_pseudovector, frames::unity_to_server_pseudovector
-);
-convert3!(
-    /// Station-frame pseudo-vector to Unity (SPEC §10).
-    cocarry_server_to_unity_pseudovector, frames::server_to_unity_pseudovector
-);
+/// Unity vector (position, velocity, force) to the station frame (SPEC §10).
+///
+/// # Safety
+/// `input` readable, `out` writable.
+#[no_mangle]
+pub unsafe extern "C" fn cocarry_unity_to_server_vector(input: *const CocarryVec3, out: *mut CocarryVec3) -> CocarryStatus {
+    convert3(input, out, frames::unity_to_server_vector)
+}
+
+/// Station-frame vector (position, velocity, force) to Unity (SPEC §10).
+///
+/// # Safety
+/// `input` readable, `out` writable.
+#[no_mangle]
+pub unsafe extern "C" fn cocarry_server_to_unity_vector(input: *const CocarryVec3, out: *mut CocarryVec3) -> CocarryStatus {
+    convert3(input, out, frames::server_to_unity_vector)
+}
+
+/// Unity pseudo-vector (torque, angular velocity) to the station frame (SPEC §10).
+///
+/// # Safety
+/// `input` readable, `out` writable.
+#[no_mangle]
+pub unsafe extern "C" fn cocarry_unity_to_server_pseudovector(input: *const CocarryVec3, out: *mut CocarryVec3) -> CocarryStatus {
+    convert3(input, out, frames::unity_to_server_pseudovector)
+}
+
+/// Station-frame pseudo-vector (torque, angular velocity) to Unity (SPEC §10).
+///
+/// # Safety
+/// `input` readable, `out` writable.
+#[no_mangle]
+pub unsafe extern "C" fn cocarry_server_to_unity_pseudovector(input: *const CocarryVec3, out: *mut CocarryVec3) -> CocarryStatus {
+    convert3(input, out, frames::server_to_unity_pseudovector)
+}
 
 /// Unity quaternion (x, y, z, w) to a station quaternion (w, x, y, z) (SPEC §10).
 ///
