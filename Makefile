@@ -41,7 +41,7 @@ system-deps:
 # later builds reuse $(CARGO_TARGET_DIR)).
 native: system-deps
 	@if [ ! -x "$(CARGO)" ]; then \
-		echo "cargo is not installed: install Rust with rustup (https://rustup.rs), then run make setup again" >&2; exit 1; \
+		echo "cargo is not installed: install Rust with rustup, then run make setup again" >&2; exit 1; \
 	fi
 	cd $(NATIVE) && nice -n 5 $(CARGO) build --release --locked --lib --examples
 
