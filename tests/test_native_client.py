@@ -143,3 +143,32 @@ def test_latency_example_prints_round_trips(n: int) -> None:
         assert t["sent"] >= 100 and t["errors"] == 0
         assert t["answered"] >= 0.5 * t["sent"], t  # answers are counted per new seq
         assert 0 < t["p50_ms"] <= t["p99_ms"] <= t["max_ms"]
+
+
+def test_native_client_through_an_mtls_router_with_its_client_config(tmp_path: Path) -> None:
+    """The JSON5 client config of `cocarry security init` (mTLS + user/password, default-deny ACL)
+    opens the native client as it opens the Python SDK: poses go through and are answered."""
+    from test_secured_clients import accepted, start_site, stop_site
+
+    build_native()
+    site = start_site(tmp_path, "--tls", "mtls", "--identify-by", "both", scheme="tls")
+    try:
+        before = accepted(site.status(), "trainee1")
+        proc = subprocess.run(
+            [str(RELEASE / "examples" / "latency"), "--zenoh-config", str(site.configs["lab.trainee1"]),
+             "--session", "lab", "--trainees", "trainee1", "--seconds", "1", "--warmup", "0.2", "--json"],
+            capture_output=True, text=True, timeout=120,
+        )
+        assert proc.returncode == 0, proc.stderr
+        t = json.loads(proc.stdout)["per_trainee"][0]
+        assert t["sent"] >= 80 and t["answered"] > 0 and t["errors"] == 0, t
+        assert accepted(site.status(), "trainee1") - before >= 0.9 * t["sent"]  # the server counted them
+        # trainee2's config cannot publish as trainee1 (the router's ACL): nothing is answered
+        proc = subprocess.run(
+            [str(RELEASE / "examples" / "latency"), "--zenoh-config", str(site.configs["lab.trainee2"]),
+             "--session", "lab", "--trainees", "trainee1", "--seconds", "0.5", "--warmup", "0", "--json"],
+            capture_output=True, text=True, timeout=120,
+        )
+        assert proc.returncode != 0 or json.loads(proc.stdout)["per_trainee"][0]["answered"] == 0
+    finally:
+        stop_site(site)

@@ -3,6 +3,7 @@
 //!
 //!     cargo run --release --example latency -- --connect tcp/127.0.0.1:7447 --session demo \
 //!         --trainees trainee1,trainee2 --seconds 5 --rate 90 [--json]
+//!     ... --zenoh-config site/clients/lab.trainee1.json5 --session lab --trainees trainee1   (secured router)
 //!
 //! With --json it prints exactly one JSON object on stdout.
 use std::time::{Duration, Instant};
@@ -15,7 +16,8 @@ fn main() {
         args.iter().position(|a| a == name).and_then(|i| args.get(i + 1)).cloned().unwrap_or_else(|| default.to_string())
     };
     let json = args.iter().any(|a| a == "--json");
-    let connect = get("--connect", "tcp/127.0.0.1:7447");
+    let connect = get("--connect", "");
+    let zenoh_config = get("--zenoh-config", "");
     let session = get("--session", "demo");
     let names: Vec<String> = get("--trainees", "trainee1,trainee2").split(',').map(String::from).collect();
     let seconds: f64 = get("--seconds", "5").parse().unwrap_or(5.0);
@@ -25,7 +27,12 @@ fn main() {
     let mut clients = Vec::new();
     for name in &names {
         let mut opts = Options::new(&session, name);
-        opts.connect = vec![connect.clone()];
+        if !connect.is_empty() {
+            opts.connect = vec![connect.clone()];
+        }
+        if !zenoh_config.is_empty() {
+            opts.zenoh_config = Some(zenoh_config.clone());
+        }
         opts.client_name = "cocarry-native-latency".into();
         match Client::open(&opts).and_then(|c| c.join(Duration::from_secs(5)).map(|_| c)) {
             Ok(c) => clients.push(c),

@@ -111,7 +111,26 @@ fn native_client_against_a_real_server() {
 
     // two trainees join and hold still; every pose is answered
     let mut t1 = open(&server, session, "trainee1");
-    let mut t2 = open(&server, session, "trainee2");
+    // trainee2 opens with a Zenoh JSON5 config given as text (a file path works the same way)
+    let mut opts = Options::new(session, "trainee2");
+    opts.zenoh_config = Some(format!(
+        "{{ mode: \"client\", connect: {{ endpoints: [\"{}\"] }}, scouting: {{ multicast: {{ enabled: false }} }} }}",
+        server.endpoint
+    ));
+    let mut t2 = Client::open(&opts).expect("open trainee2 from a JSON5 config");
+    assert_eq!(t2.endpoints(), [server.endpoint.clone()]);
+    // a config that is not JSON5, or names a router mode, is refused before connecting
+    for bad in ["{ mode: ", "{ mode: \"router\" }"] {
+        let mut o = Options::new(session, "trainee2");
+        o.zenoh_config = Some(bad.to_string());
+        assert!(matches!(Client::open(&o), Err(ClientError::InvalidArgument(_))), "{bad} must be refused");
+    }
+    let mut o = Options::new(session, "trainee2");
+    o.zenoh_config = Some("/nonexistent/cocarry.json5".into());
+    match Client::open(&o) {
+        Err(ClientError::InvalidArgument(m)) => assert!(m.contains("/nonexistent/cocarry.json5"), "{m}"),
+        other => panic!("a missing config file must be refused naming it, got {:?}", other.err()),
+    }
     let reply = t1.join(Duration::from_secs(5)).expect("trainee1 joins");
     assert!(reply.config_toml.contains("trainee2"));
     t2.join(Duration::from_secs(5)).expect("trainee2 joins");
