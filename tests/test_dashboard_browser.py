@@ -21,7 +21,7 @@ from PIL import Image
 
 from cocarry.protocol import cocarry_pb2 as pb
 from cocarry.protocol import keys
-from cocarry.web.dashboard import Dashboard
+from cocarry.web.dashboard import AXIS_COLORS, Dashboard
 
 from test_dashboard import (
     SESSION,
@@ -175,6 +175,22 @@ def test_instructor_session_in_headless_chromium(browser) -> None:
             assert watch.trainee(1).saturation == 0
             assert count_red(arrows) < base_red + 150, "red before anything saturates"
 
+            # 2b. The live plots have data: trainee 2's wrench plot shows its pull (legend values under the pointer,
+            # and its lines drawn on the canvas), the team plot a non-zero internal force.
+            page.get_by_role("tab", name="Trainees").click(no_wait_after=True)
+            limit2 = cfg.trainees[1].force_limit
+            title2 = "trainee2: wrench at its proxy, proxy frame"
+            wrench_values = wait_until(
+                lambda: (v := plot_values(page, title2)) and all(math.isfinite(x) for x in v) and abs(v[0]) > 0.2 * limit2 and v,
+                "trainee 2's wrench plot to show its pull", poll_s=SHOT_POLL_S, timeout_s=DEADLINE_S)
+            line_px = wait_until(lambda: (n := series_pixels(page, title2, AXIS_COLORS)) > 40 and n,
+                                 "trainee 2's wrench lines on the plot canvas", poll_s=SHOT_POLL_S, timeout_s=DEADLINE_S)
+            page.get_by_role("tab", name="Team").click(no_wait_after=True)
+            team_values = wait_until(
+                lambda: (v := plot_values(page, "team: combined vs internal (squeeze) wrench")) and all(math.isfinite(x) for x in v) and v[1] > 1.0 and v,
+                "the team plot to show the squeeze", poll_s=SHOT_POLL_S, timeout_s=DEADLINE_S)
+            page.get_by_role("tab", name="Control").click(no_wait_after=True)
+
             # 3. Pause, through the button, is seen by the server.
             page.get_by_role("button", name="Pause").click()
             wait_until(lambda: server_status(z).paused, "the server to pause after the Pause click", timeout_s=DEADLINE_S)
@@ -206,4 +222,122 @@ def test_instructor_session_in_headless_chromium(browser) -> None:
     assert len(np.unique(final.reshape(-1, 3) // 16, axis=0)) > 20, "the view is nearly uniform"
     assert count_red(final) > base_red + 1500
     print(f"red px idle {base_red} -> saturated {count_red(final)}; new blue px {new_pixels(is_blue, arrows, idle)}, "
-          f"new green px {new_pixels(is_green, arrows, idle)} with the arrows; screenshot {ARTIFACTS / 'dashboard.png'}")
+          f"new green px {new_pixels(is_green, arrows, idle)} with the arrows; screenshot {ARTIFACTS / 'dashboard.png'}; "
+          f"trainee 2's plot legend {wrench_values} ({line_px} line px), team {team_values}")
+
+
+# ---- plots and playback ---------------------------------------------------------------
+
+
+def plot_values(page, title: str) -> list[float]:
+    """The values a uPlot chart's legend shows with the pointer over its plot area (uPlot shows "--" where a
+    series has no data); [] while the chart is not there. The chart is found by its title."""
+    chart = page.locator(".uplot").filter(has=page.get_by_text(title, exact=True)).first
+    if chart.count() == 0 or not chart.is_visible():
+        return []
+    over = chart.locator(".u-over")
+    box = over.bounding_box()
+    if box is None:
+        return []
+    # Towards the right end: the newest samples (the left end of a young window has none yet).
+    page.mouse.move(box["x"] + 0.9 * box["width"], box["y"] + 0.5 * box["height"])
+    values = []
+    for cell in chart.locator(".u-series .u-value").all()[1:]:  # [0] is the time column
+        text = cell.inner_text().strip()
+        try:
+            values.append(float(text.replace("−", "-")))
+        except ValueError:
+            values.append(math.nan)
+    return values
+
+
+def series_pixels(page, title: str, colors: tuple[str, ...]) -> int:
+    """Pixels of a chart's canvas drawn in one of the series' colours (a line, not the axes or the grid)."""
+    chart = page.locator(".uplot").filter(has=page.get_by_text(title, exact=True)).first
+    path = ARTIFACTS / "plot.png"
+    chart.locator("canvas").first.screenshot(path=str(path))
+    im = np.asarray(Image.open(path).convert("RGB")).astype(int)
+    total = 0
+    for color in colors:
+        rgb = np.array([int(color[i:i + 2], 16) for i in (1, 3, 5)])
+        total += int((np.abs(im - rgb).sum(axis=-1) < 60).sum())
+    return total
+
+
+@pytest.fixture(scope="module")
+def played(tmp_path_factory):
+    from cocarry.recordings.bench_replay import synthesize_recording
+
+    path = tmp_path_factory.mktemp("playback") / "lesson.mcap"
+    synthesize_recording(path, seconds=6.0, session="lesson", events=False)
+    return path
+
+
+@pytest.mark.timeout(900)
+def test_playback_is_read_only_and_seekable_in_headless_chromium(browser, played) -> None:
+    from cocarry.recordings.playback import PlaybackConfig, Player
+
+    from test_dashboard import free_port
+
+    ARTIFACTS.mkdir(exist_ok=True)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with Player(PlaybackConfig(played, listen=(endpoint,), speed=1.0, loop=True)) as player, \
+            Dashboard(connect=[endpoint], port=0) as dash:
+        wait_until(lambda: dash.node("trainee2/force") is not None, "the dashboard to build the scene", timeout_s=DEADLINE_S)
+        page = browser.new_page(viewport=VIEWPORT)
+        page.set_default_timeout(DEADLINE_MS)
+        page.goto(dash.url)
+        page.get_by_role("button", name="Pause playback").wait_for(timeout=DEADLINE_MS)
+        page.get_by_text("recording played back", exact=False).first.wait_for(timeout=DEADLINE_MS)
+
+        # Read-only: nothing that would act on a live session is on the page.
+        for live in ("Start recording", "Stop recording", "Reset", "Kick", "Pause", "Resume"):
+            assert not page.get_by_role("button", name=live, exact=True).is_visible(), f"{live!r} shown in a playback"
+        assert page.get_by_text("recording on").count() == 0 and page.get_by_text("recording off").count() == 0
+        sliders = [s for s in page.get_by_role("slider").all() if s.is_visible()]
+        assert len(sliders) == 1, "only the time slider: no editable gains or limits"
+        time_slider = sliders[0]
+
+        # Pause, then seek with the time slider (keyboard: End = the end, Home = the start) and its number box.
+        page.get_by_role("button", name="Pause playback").click(no_wait_after=True)
+        wait_until(lambda: player.paused, "the player to pause", timeout_s=DEADLINE_S)
+        start, end = player.times[0], player.times[-1]
+        time_slider.focus()
+        time_slider.press("End")
+        wait_until(lambda: abs(player.position - end) < 1e-6, "the player to seek to the end", timeout_s=DEADLINE_S)
+        wait_until(lambda: (s := dash.latest_state()) is not None and abs(s.sim_time - end) < 0.05,
+                   "the played state at the end to reach the dashboard", timeout_s=DEADLINE_S)
+        page.get_by_text(f"{end - start:.2f} / {end - start:.2f} s", exact=False).first.wait_for(timeout=DEADLINE_MS)
+        time_slider.press("Home")
+        wait_until(lambda: abs(player.position - start) < 1e-6, "the player to seek to the start", timeout_s=DEADLINE_S)
+        number = next(i for i in page.locator("input[type=text]").all() if i.is_visible() and i.input_value().startswith("0"))
+        number.fill("2.5")
+        number.press("Enter")
+        wait_until(lambda: abs(player.position - (start + 2.5)) < 1e-6, "the player to seek 2.5 s in", timeout_s=DEADLINE_S)
+        assert player.paused, "a seek started the playback"
+
+        # Speed, then play: the clock runs on from the seek point.
+        next(i for i in page.locator("input:not([type=hidden])").all() if i.is_visible() and i.input_value() == "1×").click(no_wait_after=True)
+        page.get_by_role("option", name="4×").click(no_wait_after=True)
+        wait_until(lambda: player.describe()["speed"] == 4.0, "the player to run at 4×", timeout_s=DEADLINE_S)
+        page.get_by_role("button", name="Play", exact=True).click(no_wait_after=True)
+        wait_until(lambda: not player.paused and player.position > start + 2.6, "the playback to run on", timeout_s=DEADLINE_S)
+        page.screenshot(path=str(ARTIFACTS / "playback.png"))
+
+        # The plots of a playback have data too.
+        page.get_by_role("tab", name="Trainees").click(no_wait_after=True)
+        title = "trainee1: wrench at its proxy, proxy frame"
+        values = wait_until(lambda: (v := plot_values(page, title)) and all(math.isfinite(x) for x in v) and any(x != 0 for x in v) and v,
+                            "trainee 1's wrench plot to show values", poll_s=SHOT_POLL_S, timeout_s=DEADLINE_S)
+
+        # A viewer without the token sees the playback, with its controls disabled.
+        viewer = browser.new_page(viewport=VIEWPORT)
+        viewer.set_default_timeout(DEADLINE_MS)
+        viewer.goto(dash.viewer_url)
+        viewer.get_by_text("Read-only view", exact=False).first.wait_for(timeout=DEADLINE_MS)
+        wait_until(lambda: viewer.get_by_role("button", name="Pause playback").is_disabled()
+                   and viewer.get_by_role("button", name="Play", exact=True).is_disabled(),
+                   "the viewer's playback buttons to be disabled", timeout_s=DEADLINE_S)
+        viewer.close()
+        page.close()
+    print(f"playback: seeks to the end, the start and +2.5 s, 4×, play; trainee 1's plot legend {values}")

@@ -1214,7 +1214,8 @@ class Dashboard:
             self._command_md = server.gui.add_markdown("**last command** –")
             with server.gui.add_folder("Playback", visible=False) as playback_folder:
                 playback_md = server.gui.add_markdown("*playback*")
-                playback_time = server.gui.add_slider("time [s]", 0.0, 1.0, 0.01, 0.0, hint="seek: the recording's simulated time")
+                playback_time = server.gui.add_slider("time [s]", 0.0, 1.0, 0.01, 0.0,
+                                                     hint="seek: seconds of simulated time from the recording's first state")
                 playback_play = server.gui.add_button("Play", icon=viser.Icon.PLAYER_PLAY)
                 playback_pause = server.gui.add_button("Pause playback", icon=viser.Icon.PLAYER_PAUSE)
                 playback_speed = server.gui.add_dropdown("speed", PLAYBACK_SPEEDS, initial_value="1×", hint="playback speed, × real time")
@@ -1261,10 +1262,8 @@ class Dashboard:
         def _(_: object) -> None:
             if getattr(self._refreshing, "playback", False):
                 return  # our own refresh following the playback clock
-            info = self.playback_info()
-            start = 0.0 if info is None else float(info.get("start", 0.0))
             self._seek_sent_at = time.monotonic()
-            command = pb.Command(set_parameter=pb.SetParameter(key="playback.time", value=float(playback_time.value) - start))
+            command = pb.Command(set_parameter=pb.SetParameter(key="playback.time", value=float(playback_time.value)))
             self._enqueue(f"seek to {playback_time.value:.2f} s", command, coalesce="playback.time")
 
         @playback_speed.on_update
@@ -1569,10 +1568,14 @@ class Dashboard:
         speed = float(playback.get("speed", 1.0))
         self._refreshing.playback = True
         try:
-            if (pc.time.min, pc.time.max) != (start, max(end, start + pc.time.step)):
-                pc.time.min, pc.time.max = start, max(end, start + pc.time.step)
-            if time.monotonic() - self._seek_sent_at > SEEK_HOLD_S:
-                pc.time.value = min(max(position, pc.time.min), pc.time.max)
+            # The slider counts from the recording's start; its end (rounded up to a step) seeks to the last state.
+            span = max(math.ceil((end - start) / pc.time.step - 1e-9) * pc.time.step, pc.time.step)
+            if (pc.time.min, pc.time.max) != (0.0, span):
+                pc.time.min, pc.time.max = 0.0, span
+            with self._lock:
+                seeking = "playback.time" in self._pending
+            if not seeking and time.monotonic() - self._seek_sent_at > SEEK_HOLD_S:
+                pc.time.value = min(max(round(position - start, 2), 0.0), span)
             label = f"{speed:g}×"
             if label in pc.speed.options and pc.speed.value != label:
                 pc.speed.value = label
