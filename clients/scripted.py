@@ -270,6 +270,7 @@ class ScriptedTrainee:
                     base = None
                 self._loop(client, publisher, base_T, robot, stop)
                 time.sleep(cfg.linger_s)  # collect the answers to the last samples before closing
+                last = client.latest_wrench()  # (before the count below, which may outlast the release timeout)
                 if base is not None:
                     from cocarry.clients.sdk import delivery_count
 
@@ -283,7 +284,6 @@ class ScriptedTrainee:
             self.stats.wrenches = client.wrenches_received
             self.stats.errors = len(client.errors)
             self.stats.round_trips_ms = [ns * 1e-6 for ns in client.round_trips_ns]
-            last = client.latest_wrench()
             if last is not None:
                 self.stats.final_status = pb.TraineeStatus.Name(last.status)
                 self.stats.last_wrench = frames.msg_to_wrench(last.wrench).tolist()

@@ -120,6 +120,7 @@ def configure_attack_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--flood-factor", type=float, default=100.0, help="flood rate as a multiple of the session's rate limit (default 100)")
     p.add_argument("--rate", type=float, default=90.0, help="the honest trainee's pose rate (default 90 Hz)")
     p.add_argument("--seed", type=int, default=1, help="the fuzz's random seed")
+    p.add_argument("--downsample-inputs", action="store_true", help="run the server with --downsample-inputs")
     if not any(a.dest == "json" for a in p._actions):
         p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
 
@@ -158,7 +159,8 @@ def run_attack_bench(args: argparse.Namespace) -> dict[str, Any]:
         log_path = Path(tmp) / "serve.log"
         log = open(log_path, "w")
         proc = subprocess.Popen([sys.executable, "-m", "cocarry.server.cli", "serve", "--listen", ep, "--session", f"{SESSION}={path}",
-                                 "--no-record", "--server-id", f"attack-{port}"], stdout=subprocess.DEVNULL, stderr=log, text=True)
+                                 "--no-record", "--server-id", f"attack-{port}", *(["--downsample-inputs"] if args.downsample_inputs else [])],
+                                stdout=subprocess.DEVNULL, stderr=log, text=True)
         conf = zenoh.Config()
         conf.insert_json5("mode", '"client"')
         conf.insert_json5("connect/endpoints", f'["{ep}"]')
@@ -264,6 +266,7 @@ def run_attack_bench(args: argparse.Namespace) -> dict[str, Any]:
     machine["load_after"] = [round(v, 2) for v in os.getloadavg()]
     return {
         "bench": "attack",
+        "server_downsample_inputs": bool(args.downsample_inputs),
         "honest_rate_hz": args.rate,
         "rate_limit_hz": limit_hz,
         "flood_target_hz": args.flood_factor * limit_hz,

@@ -105,6 +105,7 @@ log = logging.getLogger("cocarry.runtime")
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 DEFAULT_RECORD_DIR = Path("out/recordings")
 BENCH_PREFIX = "cocarry/v1/@bench"
+DROP = zenoh.CongestionControl.DROP
 
 
 class SessionConflictError(RuntimeError):
@@ -196,6 +197,10 @@ class ServerConfig:
     query_rate_hz: float = 50.0  # queries a second per client and kind (status, config, control, join), burst as many
     status_every_s: float = 0.01  # the physics thread builds a session's Status for waiting queries at most this often
     input_prefilter: float = 2.0  # inputs per trainee key beyond this × its rate limit are dropped in the Zenoh callback
+    # Zenoh ingress downsampling of every trainee input key on the server's own session (security.input_interceptors):
+    # a flood's excess dies in Zenoh before any Python runs, but so does the second of two inputs put back to back
+    # (a minimum interval per key), uncounted; off by default so that every malformed input is counted once.
+    downsample_inputs: bool = False
     gil_switch_interval_s: float | None = 0.0005  # callbacks get the GIL within ~0.5 ms of a physics burst
     echo: bool = False  # bench: echo cocarry/v1/@bench/<server_id>/ping on .../pong from the callback
     recorder_queue: int = 50000
@@ -445,11 +450,14 @@ class TrainingServer:
         )
 
     def _zenoh_config(self) -> zenoh.Config:
-        """The server's Zenoh config plus ingress downsampling of every served trainee's input key (Zenoh drops
-        a flood's excess before any Python runs: security.input_interceptors), appended to the file's own."""
+        """The server's Zenoh config; with ``downsample_inputs`` plus ingress downsampling of every served trainee's
+        input key (Zenoh drops a flood's excess before any Python runs: security.input_interceptors), appended to
+        the file's own."""
         from cocarry.server import security
 
         conf = self.config.zenoh()
+        if not self.config.downsample_inputs:
+            return conf
         rates: dict[str, float] = {}
         for srt in self._sessions.values():
             rates.update(security.input_rate_limits(srt.name, srt.core.cfg, srt.core.params))
@@ -545,9 +553,11 @@ class TrainingServer:
         # The wrenches outrank the state on the link.
         for name in core.trainee_names:
             key = core.wrench_keys[name]
-            srt.publishers[key] = z.declare_publisher(key, priority=zenoh.Priority.INTERACTIVE_HIGH)
-        srt.publishers[core.state_key] = z.declare_publisher(core.state_key)
-        srt.publishers[core.error_key] = z.declare_publisher(core.error_key)
+            srt.publishers[key] = z.declare_publisher(key, priority=zenoh.Priority.INTERACTIVE_HIGH, congestion_control=DROP)
+        # DROP, all of them, chosen (SPEC.md §1): the physics thread never waits on a full queue; a WrenchOut is
+        # superseded 4 ms later, a SessionState 17 ms later, an Error's count rides in the next one
+        srt.publishers[core.state_key] = z.declare_publisher(core.state_key, congestion_control=DROP)
+        srt.publishers[core.error_key] = z.declare_publisher(core.error_key, congestion_control=DROP)
         # Queries are taken in Zenoh's callbacks, rate-limited per querier there, and never wait in the physics
         # thread's way: Status is built for all waiting queries at most every status_every_s and replied by the
         # reply thread, the config from a cache, commands and joins handed to the physics thread (they change it).
@@ -932,7 +942,10 @@ class TrainingServer:
                 now = time.monotonic_ns()
                 wake_at = now + int(self.config.batch_ms * 1e6)
                 for srt in self._sessions.values():
-                    wake_at = min(wake_at, self._advance_session(srt, now))
+                    try:
+                        wake_at = min(wake_at, self._advance_session(srt, now))
+                    except Exception as exc:  # noqa: BLE001 - one session's failure must not stop the others
+                        self._session_failed(srt, f"the server failed to advance it ({type(exc).__name__}: {exc})", exc)
                 delay = (wake_at - time.monotonic_ns()) * 1e-9
                 if delay > 0:
                     self._wake.wait(delay)
@@ -969,6 +982,41 @@ class TrainingServer:
             return now  # still behind: come straight back after draining inputs
         next_tick = core.tick + (1 if srt.has_unanswered() else srt.batch_ticks - core.tick % srt.batch_ticks)
         return srt.t0_ns + next_tick * srt.dt_ns
+
+    def _session_failed(self, srt: _SessionRuntime, why: str, exc: BaseException | None = None) -> None:
+        """The last line behind the core's own guard: pause the session (a recorded pause command, so a
+        replay pauses where it did), say why on its error key, and go on serving the other sessions."""
+        if exc is not None:
+            log.error("session %s: %s", srt.name, why, exc_info=exc)
+        else:
+            log.error("session %s: %s", srt.name, why)
+        try:
+            pause = pb.Command(schema_version=keys.SCHEMA_VERSION, session=srt.name, pause=True).SerializeToString()
+            _reply, recorded = srt.core.command(pause, time.time_ns())
+            if srt.recorder is not None:
+                srt.recorder.put_input(recorded)
+        except Exception:  # noqa: BLE001 - the core itself is broken: stop ticking it
+            log.exception("session %s: could not pause it", srt.name)
+        srt.t0_ns = time.monotonic_ns() - srt.core.tick * srt.dt_ns  # no catching up on the ticks lost meanwhile
+        err = pb.Error(schema_version=keys.SCHEMA_VERSION, session=srt.name, code=pb.ERROR_UNSPECIFIED, count=1,
+                       message=f"session {srt.name!r} paused: {why}; nothing of it was published; send reset, then resume")
+        try:
+            pub = srt.publishers.get(srt.core.error_key)
+            if pub is not None:
+                pub.put(err.SerializeToString())
+        except zenoh.ZError:
+            pass
+
+    @staticmethod
+    def _finite_output(msg: Message) -> bool:
+        """Whether an output about to be published is finite where a trainee's hands or eyes would feel it."""
+        if isinstance(msg, pb.WrenchOut):
+            f, t = msg.wrench.force, msg.wrench.torque
+            return math.isfinite(f.x + f.y + f.z + t.x + t.y + t.z)
+        if isinstance(msg, pb.SessionState):
+            p, v, w = msg.payload_pose.position, msg.payload_twist.linear, msg.payload_twist.angular
+            return math.isfinite(p.x + p.y + p.z + v.x + v.y + v.z + w.x + w.y + w.z)
+        return True
 
     def _drain_inputs(self) -> None:
         inbox = self._inbox
@@ -1161,6 +1209,9 @@ class TrainingServer:
         core = srt.core
         alpha = self.config.status_latency_alpha
         for key, msg in outputs:
+            if not self._finite_output(msg):  # (the core's guard stops these first: this is the belt to its braces)
+                self._session_failed(srt, f"a non-finite {type(msg).__name__} for {key}")
+                return
             if isinstance(msg, pb.WrenchOut):
                 msg.server_time_ns = now_ns
                 if msg.answers_seq and srt.answered_seq.get(msg.trainee) != msg.answers_seq:

@@ -82,6 +82,11 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
         help="let a held session go to another server that claimed it earlier (two sites linked up later); "
         "default: only with Zenoh access control, where no one else can declare a server's token",
     )
+    parser.add_argument(
+        "--downsample-inputs", action="store_true",
+        help="let Zenoh drop inputs beyond 8x a trainee's rate limit before any Python runs (a flood costs nothing; "
+        "the second of two inputs put back to back is dropped uncounted)",
+    )
     parser.add_argument("--batch-ms", type=float, default=4.0, help="pacing period of the physics thread (default 4 ms)")
     parser.add_argument("--echo", action="store_true", help="diagnostics: echo cocarry/v1/@bench/<server-id>/ping on .../pong (latency floor)")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -112,6 +117,7 @@ def build_server_config(args: argparse.Namespace) -> ServerConfig:
         report_unknown_sessions=not args.no_unknown_session_reports,
         echo=args.echo,
         trust_claims=args.trust_server_claims,
+        downsample_inputs=args.downsample_inputs,
     )
 
 

@@ -492,9 +492,11 @@ def test_security_init_writes_per_trainee_downsampling_and_a_size_filter(tmp_pat
     (size,) = json.loads(conf.get_json("low_pass_filter"))
     assert size["size_limit"] == 8192 and sorted(size["key_exprs"]) == sorted(rules)
     # the server adds the same limits to its own session
-    srv = TrainingServer(ServerConfig(sessions=(SessionSpec("room", n_trainees=3),), server_id="dsmp"))
+    srv = TrainingServer(ServerConfig(sessions=(SessionSpec("room", n_trainees=3),), server_id="dsmp", downsample_inputs=True))
     own = json.loads(srv._zenoh_config().get_json("downsampling"))
     assert {r["key_expr"] for block in own for r in block["rules"]} == set(rules)
+    plain = TrainingServer(ServerConfig(sessions=(SessionSpec("room", n_trainees=3),), server_id="plain"))
+    assert json.loads(plain._zenoh_config().get_json("downsampling")) == []  # off by default: every input counted
 
 
 # ---- 7. the attack bench -----------------------------------------------------------------------
