@@ -135,6 +135,15 @@ def _rss_mb(pid: int) -> float | None:
     return None
 
 
+def _cpu_s(pid: int) -> float | None:
+    """User + system CPU seconds of a process so far (/proc)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return None
+
+
 def run_attack_bench(args: argparse.Namespace) -> dict[str, Any]:
     """Run the three phases; returns one JSON-able dict."""
     import zenoh
@@ -196,6 +205,7 @@ def run_attack_bench(args: argparse.Namespace) -> dict[str, Any]:
 
             def phase(seconds: float | None, until: Any = None) -> dict[str, Any]:
                 before = status()
+                cpu0 = _cpu_s(proc.pid)
                 with driver.lock:
                     driver.latencies_ms = []
                 driver.measuring = True
@@ -210,7 +220,9 @@ def run_attack_bench(args: argparse.Namespace) -> dict[str, Any]:
                 after = status()
                 with driver.lock:
                     latencies = list(driver.latencies_ms)
-                out = {"seconds": wall, "honest_latency_ms": _percentiles(latencies), "answered_poses": len(latencies)}
+                cpu1 = _cpu_s(proc.pid)
+                out = {"seconds": wall, "honest_latency_ms": _percentiles(latencies), "answered_poses": len(latencies),
+                       "server_cpu_fraction": None if cpu0 is None or cpu1 is None else (cpu1 - cpu0) / wall}
                 if before is not None and after is not None:
                     out["tick_overruns"] = int(after.tick_overruns - before.tick_overruns)
                     out["ticks_per_s"] = (after.tick - before.tick) / wall
