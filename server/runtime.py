@@ -194,7 +194,7 @@ class ServerConfig:
     conflict_check_s: float = 1.0  # after the claim: re-query the session's @servers tokens this often (0: subscriber only)
     claim_query_s: float = 1.0  # timeout of a query for another server's claim time
     status_latency_alpha: float = 0.1
-    query_rate_hz: float = 50.0  # queries a second per client and kind (status, config, control, join), burst as many
+    query_rate_hz: float = 200.0  # queries a second per querier and kind (status, config, control, join), burst as many
     status_every_s: float = 0.01  # the physics thread builds a session's Status for waiting queries at most this often
     input_prefilter: float = 2.0  # inputs per trainee key beyond this × its rate limit are dropped in the Zenoh callback
     # Zenoh ingress downsampling of every trainee input key on the server's own session (security.input_interceptors):
