@@ -297,6 +297,14 @@ def test_dashboard_attaches_and_builds_scene() -> None:
         for name in ("trainee1", "trainee2"):
             for part in ("proxy", "ghost", "end_effector", "force", "torque"):
                 assert dash.node(f"{name}/{part}") is not None, f"{name}/{part} missing"
+        # Each trainee's name is written beside its grip; the panel states the arrows' scale and that the
+        # station spin does nothing in the default (inertial) model, whose slider is therefore disabled.
+        assert dash.node("trainee2/name").text == "trainee2"
+        wait_until(lambda: "force 1 m ≙ 200 N" in dash._session_md.content, "the arrow scale in the session panel")
+        wait_until(lambda: "station spin inactive" in dash._station_md.content, "the station spin said inactive")
+        wait_until(lambda: dash.controls.parameters["non_inertial.orbit_rate"].disabled
+                   and not dash.controls.parameters["sensor.dt1"].disabled, "the station spin slider disabled, dt1 enabled")
+        assert not dash.playback_controls.folder.visible and all(f.visible for f in dash._live_folders)
         # The proxies sit where the server says (trainee 2 grips the +x face at x = +1 m).
         wait_until(lambda: np.allclose(dash.node("trainee2/proxy").position, (1.0, 0.0, 0.0), atol=1e-6), "trainee 2's proxy at +x")
         wait_until(lambda: dash.latest_status() is not None, "a status poll")
@@ -413,8 +421,13 @@ def test_kick_reset_and_recording_commands_are_acknowledged(tmp_path: Path) -> N
     with running_server(record_dir=tmp_path) as endpoint, zenoh_client(endpoint) as z, Dashboard(connect=[endpoint], port=0) as dash:
         wait_until(lambda: dash.node("trainee2/force") is not None, "the dashboard to build the scene")
         wait_until(lambda: server_status(z).recording, "the server to record from tick 0")
+        # While recording, only "Stop recording" is offered; while not, only "Start recording".
+        wait_until(lambda: dash.controls.start_recording.disabled and not dash.controls.stop_recording.disabled,
+                   "Start recording disabled while recording")
         dash.controls.stop_recording.value = True
         wait_until(lambda: not server_status(z).recording, "recording to stop")
+        wait_until(lambda: not dash.controls.start_recording.disabled and dash.controls.stop_recording.disabled,
+                   "Stop recording disabled while not recording")
         dash.controls.start_recording.value = True
         wait_until(lambda: server_status(z).recording, "recording to start again")
         # The server may report recording before the dashboard has logged the reply: wait for the log.

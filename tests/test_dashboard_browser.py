@@ -236,6 +236,7 @@ def plot_values(page, title: str) -> list[float]:
     if chart.count() == 0 or not chart.is_visible():
         return []
     over = chart.locator(".u-over")
+    over.scroll_into_view_if_needed()  # the GUI panel scrolls: a chart below its fold is not under any pointer
     box = over.bounding_box()
     if box is None:
         return []

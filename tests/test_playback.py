@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import socket
 import subprocess
 import sys
@@ -138,3 +139,48 @@ def test_playback_cli_prints_one_json_object(recording):
     missing = subprocess.run([sys.executable, "-m", "cocarry.server.cli", "playback", "/nonexistent.mcap"],
                              capture_output=True, text=True, timeout=60)
     assert missing.returncode == 2 and "does not exist" in missing.stderr
+
+
+def test_dashboard_shows_a_playback_read_only_with_a_time_slider(recording):
+    """The dashboard recognises a player (its Status attachment), hides every live control and drives the
+    player through its own: time slider, play / pause, speed (the GUI handles a click or drag sets)."""
+    from cocarry.web.dashboard import Dashboard
+
+    from test_dashboard import wait_until
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with Player(PlaybackConfig(recording, listen=(endpoint,), speed=1.0, loop=True)) as player, \
+            Dashboard(connect=[endpoint], port=0) as dash:
+        wait_until(lambda: dash.playback_info(player.session) is not None, "the dashboard to read the player's description")
+        info = dash.playback_info(player.session)
+        assert info["file"] == recording.name and info["start"] == player.times[0] and info["end"] == player.times[-1]
+        pc = dash.playback_controls
+        wait_until(lambda: pc.folder.visible and not any(f.visible for f in dash._live_folders)
+                   and dash._view is not None and not dash._view.limits_folder.visible,
+                   "the playback panel shown instead of the session's controls")
+        wait_until(lambda: math.isclose(pc.time.max, math.ceil((player.duration - 1e-9) / 0.01) * 0.01), "the slider to span the recording")
+        pc.pause.value = True  # what a click does
+        wait_until(lambda: player.paused, "the player to pause")
+        pc.time.value = 1.0
+        wait_until(lambda: abs(player.position - (player.times[0] + 1.0)) < 1e-6, "the player to seek 1 s in")
+        wait_until(lambda: (s := dash.latest_state(player.session)) is not None and abs(s.sim_time - player.position) < 0.02,
+                   "the state at the seek point to reach the dashboard")
+        assert player.paused
+        pc.speed.value = "4×"
+        wait_until(lambda: player.describe()["speed"] == 4.0, "the player to run at 4×")
+        pc.play.value = True
+        wait_until(lambda: not player.paused and player.position > player.times[0] + 1.1, "the playback to run on")
+        wait_until(lambda: "playing" in pc.text.content and "4×" in pc.text.content, "the panel to say it plays at 4×")
+        # The recording cannot be steered: a live session's command is refused by the player.
+        refused = dash.kick((10.0, 0, 0, 0, 0, 0), 0.1)
+        assert not refused.ok and "recording" in refused.message
+
+
+def test_player_refuses_bad_seeks_and_speeds(recording):
+    with Player(PlaybackConfig(recording, listen=(f"tcp/127.0.0.1:{free_port()}",))) as player:
+        for key, value in (("playback.time", float("nan")), ("playback.speed", 0.0), ("playback.speed", 1e9)):
+            reply = player.command(pb.Command(set_parameter=pb.SetParameter(key=key, value=value)))
+            assert not reply.ok, (key, value)
+        player.seek(player.times[-1])
+        assert player.command(pb.Command(resume=True)).ok
+        assert player.position < player.times[-1], "resume at the end of a non-looping playback starts it again"

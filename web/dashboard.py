@@ -607,11 +607,11 @@ class _SessionView:
         t = h.time[idx]
         for tr in self.info.trainees:
             w = h.wrench[idx, tr.index]
-            self.trainee_plots[tr.name].data = (t, *(w[:, k].copy() for k in range(6)))
+            self.trainee_plots[tr.name].data = (t, *(_plotted(w[:, k], WRENCH_RESOLUTION) for k in range(6)))
             e = h.energy[idx, tr.index]
-            self.energy_plots[tr.name].data = (t, *(e[:, k].copy() for k in range(3)))
-        self.team_plot.data = (t, *(h.team[idx, k].copy() for k in range(4)))
-        self.payload_plot.data = (t, *(h.payload[idx, k].copy() for k in range(6)))
+            self.energy_plots[tr.name].data = (t, *(_plotted(e[:, k], ENERGY_RESOLUTION) for k in range(3)))
+        self.team_plot.data = (t, *(_plotted(h.team[idx, k], WRENCH_RESOLUTION) for k in range(4)))
+        self.payload_plot.data = (t, *(_plotted(h.payload[idx, k], POSE_RESOLUTION) for k in range(6)))
 
     def remove(self) -> None:
         names = {handle.name for handle in self.nodes.values()}
@@ -628,6 +628,22 @@ class _SessionView:
 
 
 AXIS_COLORS = ("#d62728", "#2ca02c", "#1f77b4")  # x y z, the usual axis colours
+WRENCH_RESOLUTION = 1e-3  # N, N·m
+ENERGY_RESOLUTION = 1e-4  # J, W
+POSE_RESOLUTION = 1e-6  # m, rad
+"""Plotted values are rounded to these: a signal that is zero up to float noise (a torque of 1e-16 N·m) is drawn
+as a flat zero line, not as full-height zigzags on an auto-scaled axis."""
+
+
+def _plotted(values: np.ndarray, resolution: float) -> np.ndarray:
+    """``values`` rounded to ``resolution`` (a copy: the history ring is written on).
+
+    >>> _plotted(np.array([1e-16, -2e-15, 0.12349]), 1e-3).tolist()
+    [0.0, 0.0, 0.123]
+    """
+    out = np.round(values / resolution) * resolution
+    out[out == 0.0] = 0.0  # no -0.0 ("-0" ticks)
+    return out
 
 
 def _uplot(
@@ -649,7 +665,7 @@ def _uplot(
         series=tuple(series),
         title=title,
         scales={"x": viser.uplot.Scale(time=False, auto=True), left[0]: viser.uplot.Scale(auto=True), right[0]: viser.uplot.Scale(auto=True)},
-        axes=(viser.uplot.Axis(), viser.uplot.Axis(scale=left[0], label=left[0], side=3), viser.uplot.Axis(scale=right[0], label=right[0], side=1)),
+        axes=(viser.uplot.Axis(label="t [s]"), viser.uplot.Axis(scale=left[0], label=left[0], side=3), viser.uplot.Axis(scale=right[0], label=right[0], side=1)),
         aspect=1.6,
     )
 
