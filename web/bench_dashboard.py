@@ -86,6 +86,8 @@ def run_dashboard_bench(args: argparse.Namespace) -> dict[str, Any]:
                 browsers = [p.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS)
                             for _ in range(args.browsers)]
                 for b in browsers:
+                    # The page without the token: a read-only viewer, which gets the same scene and plots
+                    # (the load measured) and whose inputs the dashboard refuses.
                     b.new_page().goto(f"http://127.0.0.1:{web_port}", timeout=60_000)
                 time.sleep(3.0)
                 watched = _sample(client, args.window)
