@@ -18,7 +18,7 @@ import sys
 import threading
 from pathlib import Path
 
-from cocarry.web.dashboard_cli import access_token, add_access_arguments, start_message
+from cocarry.web.access import access_token, add_access_arguments, start_message
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:

@@ -152,6 +152,8 @@ def test_without_the_token_a_page_is_a_read_only_viewer() -> None:
             wait_until(lambda: len(dash.server.get_clients()) == 2, "the instructor's page to connect")
             instructor.press(dash.controls.pause)
             wait_until(lambda: server_status(a.z).paused, "the server to pause on the instructor's press")
+            # The server may report paused before the dashboard has logged its reply: wait for the log.
+            wait_until(lambda: len(dash.command_log) > 0, "the pause to be logged")
             assert [r.label for r in dash.command_log] == ["pause"]
             assert dash.access.counters["controllers"] == 1 and dash.access.counters["viewers"] == 1
         finally:

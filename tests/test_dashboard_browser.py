@@ -21,7 +21,7 @@ from PIL import Image
 
 from cocarry.protocol import cocarry_pb2 as pb
 from cocarry.protocol import keys
-from cocarry.web.dashboard import AXIS_COLORS, Dashboard
+from cocarry.web.dashboard import PLOT_WINDOW_S, Dashboard
 
 from test_dashboard import (
     SESSION,
@@ -183,8 +183,15 @@ def test_instructor_session_in_headless_chromium(browser) -> None:
             wrench_values = wait_until(
                 lambda: (v := plot_values(page, title2)) and all(math.isfinite(x) for x in v) and abs(v[0]) > 0.2 * limit2 and v,
                 "trainee 2's wrench plot to show its pull", poll_s=SHOT_POLL_S, timeout_s=DEADLINE_S)
-            line_px = wait_until(lambda: (n := series_pixels(page, title2, AXIS_COLORS)) > 40 and n,
-                                 "trainee 2's wrench lines on the plot canvas", poll_s=SHOT_POLL_S, timeout_s=DEADLINE_S)
+            # The window is the current one: the time under the pointer (90 % across) is within the last
+            # PLOT_WINDOW_S of the session's clock, not a stale range.
+            def current_window() -> list[float]:
+                v = plot_values(page, title2, with_time=True)
+                latest = watch.latest.sim_time if watch.latest is not None else math.nan
+                return v if v and latest - PLOT_WINDOW_S - 5.0 <= v[0] <= latest else []
+
+            legend_t = wait_until(current_window, "trainee 2's plot to show the current window", poll_s=SHOT_POLL_S,
+                                  timeout_s=DEADLINE_S)[0]
             page.get_by_role("tab", name="Team").click(no_wait_after=True)
             team_values = wait_until(
                 lambda: (v := plot_values(page, "team: combined vs internal (squeeze) wrench")) and all(math.isfinite(x) for x in v) and v[1] > 1.0 and v,
@@ -223,15 +230,16 @@ def test_instructor_session_in_headless_chromium(browser) -> None:
     assert count_red(final) > base_red + 1500
     print(f"red px idle {base_red} -> saturated {count_red(final)}; new blue px {new_pixels(is_blue, arrows, idle)}, "
           f"new green px {new_pixels(is_green, arrows, idle)} with the arrows; screenshot {ARTIFACTS / 'dashboard.png'}; "
-          f"trainee 2's plot legend {wrench_values} ({line_px} line px), team {team_values}")
+          f"trainee 2's plot legend {wrench_values} at t = {legend_t}, team {team_values}")
 
 
 # ---- plots and playback ---------------------------------------------------------------
 
 
-def plot_values(page, title: str) -> list[float]:
+def plot_values(page, title: str, with_time: bool = False) -> list[float]:
     """The values a uPlot chart's legend shows with the pointer over its plot area (uPlot shows "--" where a
-    series has no data); [] while the chart is not there. The chart is found by its title."""
+    series has no data); [] while the chart is not there. The chart is found by its title. ``with_time``:
+    the time under the pointer first (the x scale follows the data: a current time means a current window)."""
     chart = page.locator(".uplot").filter(has=page.get_by_text(title, exact=True)).first
     if chart.count() == 0 or not chart.is_visible():
         return []
@@ -243,26 +251,13 @@ def plot_values(page, title: str) -> list[float]:
     # Towards the right end: the newest samples (the left end of a young window has none yet).
     page.mouse.move(box["x"] + 0.9 * box["width"], box["y"] + 0.5 * box["height"])
     values = []
-    for cell in chart.locator(".u-series .u-value").all()[1:]:  # [0] is the time column
+    for cell in chart.locator(".u-series .u-value").all()[0 if with_time else 1:]:  # [0] is the time column
         text = cell.inner_text().strip()
         try:
             values.append(float(text.replace("−", "-")))
         except ValueError:
             values.append(math.nan)
     return values
-
-
-def series_pixels(page, title: str, colors: tuple[str, ...]) -> int:
-    """Pixels of a chart's canvas drawn in one of the series' colours (a line, not the axes or the grid)."""
-    chart = page.locator(".uplot").filter(has=page.get_by_text(title, exact=True)).first
-    path = ARTIFACTS / "plot.png"
-    chart.locator("canvas").first.screenshot(path=str(path))
-    im = np.asarray(Image.open(path).convert("RGB")).astype(int)
-    total = 0
-    for color in colors:
-        rgb = np.array([int(color[i:i + 2], 16) for i in (1, 3, 5)])
-        total += int((np.abs(im - rgb).sum(axis=-1) < 60).sum())
-    return total
 
 
 @pytest.fixture(scope="module")

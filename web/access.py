@@ -25,8 +25,10 @@ The policy (:class:`AccessPolicy`):
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import hmac
+import os
 import http
 import secrets
 import socket
@@ -153,6 +155,47 @@ class AccessPolicy:
         return response
 
 
+# ---- command-line options (`cocarry dashboard`, `cocarry playback --dashboard`) ------------------
+
+TOKEN_ENV = "COCARRY_DASHBOARD_TOKEN"
+
+
+def add_access_arguments(parser: argparse.ArgumentParser) -> None:
+    """--allow-origin and --no-token (shared with `cocarry playback --dashboard`)."""
+    parser.add_argument(
+        "--allow-origin",
+        action="append",
+        default=[],
+        metavar="ORIGIN",
+        help="also accept the page's websocket from this origin, e.g. https://lab.example.org behind a reverse proxy "
+        "(repeatable; default: only the dashboard's own http://127.0.0.1:PORT, http://localhost:PORT)",
+    )
+    parser.add_argument(
+        "--no-token",
+        action="store_true",
+        help=f"no access token: every page the Origin check lets in controls the session (default: a random token per "
+        f"start, or ${TOKEN_ENV} if set)",
+    )
+
+
+def access_token(args: argparse.Namespace) -> str | bool:
+    if getattr(args, "no_token", False):
+        return False
+    return os.environ.get(TOKEN_ENV) or True
+
+
+def start_message(dash) -> str:
+    """What `cocarry dashboard` prints first: the instructor's URL, and the read-only one."""
+    if dash.token is None:
+        return f"cocarry dashboard: {dash.url}  (port {dash.port}; no access token: every page controls; Zenoh {', '.join(dash.connect)})"
+    return (
+        f"cocarry dashboard: {dash.url}  (port {dash.port}; Zenoh {', '.join(dash.connect)})\n"
+        f"cocarry dashboard: open that URL (it carries this start's access token) to control the session; "
+        f"{dash.viewer_url} without the token is a read-only view"
+    )
+
+
+
 _HOOK_LOCK = threading.Lock()
 _pending: Callable | None = None
 _applied = False
@@ -205,4 +248,5 @@ def hooked_viser_server(policy: AccessPolicy, **kwargs):
     return server
 
 
-__all__ = ["AccessPolicy", "cookie_name", "hooked_viser_server", "local_origins", "new_token"]
+__all__ = ["AccessPolicy", "TOKEN_ENV", "access_token", "add_access_arguments", "cookie_name", "hooked_viser_server",
+           "local_origins", "new_token", "start_message"]

@@ -1176,10 +1176,17 @@ class Dashboard:
         return handles
 
     def _send_to(self, client_id: int, uuid: str, updates: dict) -> None:
+        """Queue a GUI update for one page only. Pushed from viser's event loop: a push wakes the page's
+        sender through an asyncio.Event, which is not thread-safe (from another thread it can fail with
+        "deque mutated during iteration")."""
         assert self.server is not None
         client = self.server.get_clients().get(client_id)
-        if client is not None:
-            client._websock_connection.queue_message(GuiUpdateMessage(uuid, updates))
+        loop = self.server._websock_server._background_event_loop
+        if client is None or loop is None:
+            return
+        message = GuiUpdateMessage(uuid, updates)
+        with contextlib.suppress(RuntimeError):  # the loop closed: the dashboard is stopping
+            loop.call_soon_threadsafe(client._websock_connection.queue_message, message)
 
     def _disable_for(self, client_id: int) -> None:
         for handle in self._control_handles():

@@ -15,15 +15,13 @@ A fixed token can be given in the environment variable COCARRY_DASHBOARD_TOKEN
 from __future__ import annotations
 
 import argparse
-import os
 import signal
 import sys
 import threading
 from pathlib import Path
 
+from cocarry.web.access import access_token, add_access_arguments, start_message
 from cocarry.web.dashboard import DEFAULT_CONNECT, Dashboard
-
-TOKEN_ENV = "COCARRY_DASHBOARD_TOKEN"
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
@@ -47,41 +45,6 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--session", default=None, help="session to show first (default: the first one found)")
     parser.add_argument("--update-hz", type=float, default=30.0, help="scene refresh rate, at most 60 (default 30)")
     add_access_arguments(parser)
-
-
-def add_access_arguments(parser: argparse.ArgumentParser) -> None:
-    """--allow-origin and --no-token (shared with `cocarry playback --dashboard`)."""
-    parser.add_argument(
-        "--allow-origin",
-        action="append",
-        default=[],
-        metavar="ORIGIN",
-        help="also accept the page's websocket from this origin, e.g. https://lab.example.org behind a reverse proxy "
-        "(repeatable; default: only the dashboard's own http://127.0.0.1:PORT, http://localhost:PORT)",
-    )
-    parser.add_argument(
-        "--no-token",
-        action="store_true",
-        help=f"no access token: every page the Origin check lets in controls the session (default: a random token per "
-        f"start, or ${TOKEN_ENV} if set)",
-    )
-
-
-def access_token(args: argparse.Namespace) -> str | bool:
-    if getattr(args, "no_token", False):
-        return False
-    return os.environ.get(TOKEN_ENV) or True
-
-
-def start_message(dash: Dashboard) -> str:
-    """What `cocarry dashboard` prints first: the instructor's URL, and the read-only one."""
-    if dash.token is None:
-        return f"cocarry dashboard: {dash.url}  (port {dash.port}; no access token: every page controls; Zenoh {', '.join(dash.connect)})"
-    return (
-        f"cocarry dashboard: {dash.url}  (port {dash.port}; Zenoh {', '.join(dash.connect)})\n"
-        f"cocarry dashboard: open that URL (it carries this start's access token) to control the session; "
-        f"{dash.viewer_url} without the token is a read-only view"
-    )
 
 
 def run(args: argparse.Namespace) -> int:
