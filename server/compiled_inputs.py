@@ -204,41 +204,49 @@ def _status_of(age, stale_ticks, release_ticks):  # noqa: ANN001, ANN202
 
 @njit(cache=True)
 def run_handle_poses(
-    apply_tick, slot_of, receive_ns, payload, offsets, i0, tick0,
-    session, trainee_names, trainee_lens, fparams, iparams,
-    last_seq, has_seq, accepted, status, last_input_tick, has_input_tick, needs_anchor, has_raw,
-    last_client_ns, last_receive_ns, answer_pending, tokens, bucket_tick, bucket_time_ns, last_appended_ns,
-    raw_T, raw_quat, raw_time, velocity, omega, grip, kick, state_slot,
-    st_tick, st_k, st_packed, w_slot, w_tick, w_row, w_seq, w_client, w_status, s_tick, s_stretch, s_status, s_seq,
+    apply_tick, slot_of, receive_ns, payload, offsets, i0, tick0, session, trainee_names, trainee_lens,
+    params, slots, kick, state_slot, stretches, st_packed, wrench_rows, state_rows, s_status, s_seq,
 ):  # noqa: ANN001, ANN201
     """Take the inputs from ``i0`` at the core's tick ``tick0`` (see the module docstring).
 
-    ``fparams``: dt, max_jump_m, max_extrapolation_speed, max_extrapolation_rate, burst, refill per s,
-    max_extrapolation_s, state_rate_hz, quaternion tolerance, max position, max_rotation_jump_rad.
-    ``iparams``: stale ticks, release ticks, wrench_every_ticks, answer_promptly, kick_until, max
-    payload bytes, the most ticks to run in this call.
-    The per-trainee arrays are the slots' fields, updated in place (``grip`` only read: a grasp is
-    made only in Python, at a re-anchoring); ``state_slot`` (1 element) too.
+    ``params``: one :data:`cocarry.server.layout.INPUT_PARAMS`; ``slots``: each trainee's
+    :data:`~cocarry.server.layout.SLOT`, updated in place (``grip`` only read: a grasp is made only in
+    Python, at a re-anchoring); ``state_slot`` (1 element) too.
+    Out: ``stretches`` (:data:`~cocarry.server.layout.STRETCH`) with their commands ``st_packed``
+    (:data:`~cocarry.server.layout.COMMANDS` rows); ``wrench_rows`` (:data:`~cocarry.server.layout.WRENCH_ROW`);
+    ``state_rows`` (:data:`~cocarry.server.layout.STATE_ROW`) with each trainee's status and last
+    sequence number at it (``s_status``, ``s_seq``, (rows, N)).
     Returns (inputs taken up to, tick reached, stretches, WrenchOut rows, SessionState rows, why
-    stopped). A stretch's ticks are its rows in the traces, in order; a WrenchOut row's ``w_row``
-    is the trace row of its tick; a SessionState shows the end state of stretch ``s_stretch``.
+    stopped). A stretch's ticks are its rows in the traces, in order; a WrenchOut row's ``trace_row``
+    is the trace row of its tick; a SessionState shows the end state of its ``stretch``.
     """
-    n = status.shape[0]
+    n = slots.shape[0]
     m_inputs = apply_tick.shape[0]
-    dt, max_jump, max_speed, max_rate, burst, refill = fparams[0], fparams[1], fparams[2], fparams[3], fparams[4], fparams[5]
-    max_h, state_rate, q_tol, max_pos = fparams[6], fparams[7], fparams[8], fparams[9]
+    p = params[0]
+    dt, max_jump, max_speed, max_rate, burst, refill = p.dt, p.max_jump_m, p.max_extrapolation_speed, p.max_extrapolation_rate, p.burst, p.refill_per_s
+    max_h, state_rate, q_tol, max_pos = p.max_extrapolation_s, p.state_rate_hz, p.quaternion_tolerance, p.max_position_m
     # a turn within a hair of the limit is left to Python: whatever a libm's last bit, this path
     # never accepts a pose SessionCore._submit_handle refuses with ERROR_ROTATION_JUMP
-    max_turn = fparams[10] - _TURN_MARGIN
-    stale_ticks, release_ticks, every, promptly, kick_until, max_bytes = iparams[0], iparams[1], iparams[2], iparams[3], iparams[4], iparams[5]
-    max_ticks = iparams[6]
+    max_turn = p.max_rotation_jump_rad - _TURN_MARGIN
+    stale_ticks, release_ticks, every, promptly = p.stale_ticks, p.release_ticks, p.wrench_every_ticks, p.answer_promptly
+    kick_until, max_bytes, max_ticks = p.kick_until, p.max_message_bytes, p.max_ticks
+    grip = np.empty((n, 4, 4))
+    raw_T = np.empty((n, 4, 4))
+    velocity = np.empty((n, 3))
+    omega = np.empty((n, 3))
+    for s in range(n):  # (the commands' arrays, kept current for pack_commands_into)
+        sl = slots[s]
+        grip[s] = sl.grip
+        raw_T[s] = sl.raw_T
+        velocity[s] = sl.velocity
+        omega[s] = sl.omega
     ints = np.zeros(4, dtype=np.int64)
     pose = np.zeros(7)
     bits = np.zeros(1, dtype=np.uint64)
     as_float = bits.view(np.float64)
     active = np.zeros(n, dtype=np.bool_)
     since = np.zeros(n, dtype=np.int64)
-    cap_st, cap_w, cap_s = st_tick.shape[0], w_slot.shape[0], s_tick.shape[0]
+    cap_st, cap_w, cap_s = stretches.shape[0], wrench_rows.shape[0], state_rows.shape[0]
     n_st = 0
     n_w = 0
     n_s = 0
@@ -251,18 +259,22 @@ def run_handle_poses(
         # the inputs applied before tick t is stepped
         while i < m_inputs and apply_tick[i] == t:
             s = slot_of[i]
-            if s < 0 or not has_raw[s] or needs_anchor[s]:
+            if s < 0:
+                stop = STOP_INPUT
+                break
+            sl = slots[s]
+            if not sl.has_raw or sl.needs_anchor:
                 stop = STOP_INPUT
                 break
             r = receive_ns[i]
-            if r < last_appended_ns[s]:  # a clock stepped back: the one-second window is Python's to cut
+            if r < sl.last_appended_ns:  # a clock stepped back: the one-second window is Python's to cut
                 stop = STOP_INPUT
                 break
-            if r > 0 and bucket_time_ns[s] > 0:
-                elapsed = max(0, r - bucket_time_ns[s]) * 1e-9
+            if r > 0 and sl.bucket_time_ns > 0:
+                elapsed = max(0, r - sl.bucket_time_ns) * 1e-9
             else:
-                elapsed = (t - bucket_tick[s]) * dt
-            new_tokens = min(burst, tokens[s] + elapsed * refill)
+                elapsed = (t - sl.bucket_tick) * dt
+            new_tokens = min(burst, sl.tokens + elapsed * refill)
             if new_tokens < 1.0:
                 stop = STOP_INPUT
                 break
@@ -286,7 +298,7 @@ def run_handle_poses(
                 stop = STOP_INPUT
                 break
             seq = np.uint64(ints[F_SEQ])
-            if has_seq[s] and seq <= last_seq[s]:
+            if sl.has_seq and seq <= sl.last_seq:
                 stop = STOP_INPUT
                 break
             dx, dy, dz = px - raw_T[s, 0, 3], py - raw_T[s, 1, 3], pz - raw_T[s, 2, 3]
@@ -295,7 +307,7 @@ def run_handle_poses(
                 break
             w, x, y, z = qw / norm, qx / norm, qy / norm, qz / norm
             # spatial.RotationVectorBetween(raw_quat, (w, x, y, z)): the rotation checked, then the rate
-            wa, xa, ya, za = raw_quat[s, 0], raw_quat[s, 1], raw_quat[s, 2], raw_quat[s, 3]
+            wa, xa, ya, za = sl.raw_quat[0], sl.raw_quat[1], sl.raw_quat[2], sl.raw_quat[3]
             rw = wa * w + xa * x + ya * y + za * z
             rx = wa * x - xa * w - ya * z + za * y
             ry = wa * y + xa * z - ya * w - za * x
@@ -312,21 +324,21 @@ def run_handle_poses(
                 stop = STOP_INPUT
                 break
             # accepted: what _take_token, _mark_accepted, _submit_handle and _mark_fresh do
-            tokens[s] = new_tokens - 1.0
-            bucket_tick[s] = t
-            if r > bucket_time_ns[s]:
-                bucket_time_ns[s] = r
-            last_appended_ns[s] = r
+            sl.tokens = new_tokens - 1.0
+            sl.bucket_tick = t
+            if r > sl.bucket_time_ns:
+                sl.bucket_time_ns = r
+            sl.last_appended_ns = r
             client = ints[F_CLIENT]
-            last_seq[s] = seq
-            has_seq[s] = True
-            accepted[s] += 1
-            last_client_ns[s] = client
-            last_receive_ns[s] = r
+            sl.last_seq = seq
+            sl.has_seq = True
+            sl.accepted += 1
+            sl.last_client_time_ns = client
+            sl.last_receive_time_ns = r
             sample_time = client * 1e-9 if client > 0 else t * dt
-            dt_s = sample_time - raw_time[s]
+            dt_s = sample_time - sl.raw_time
             if client <= 0 or not (1e-4 <= dt_s <= 0.25):
-                dt_s = (t - (last_input_tick[s] if has_input_tick[s] else 0)) * dt
+                dt_s = (t - (sl.last_input_tick if sl.has_input_tick else 0)) * dt
             if 1e-4 <= dt_s <= 0.25:
                 v0, v1, v2 = dx / dt_s, dy / dt_s, dz / dt_s
                 w0, w1, w2 = wx / dt_s, wy / dt_s, wz / dt_s
@@ -350,12 +362,12 @@ def run_handle_poses(
             R[1, 0], R[1, 1], R[1, 2], R[1, 3] = 2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x), py
             R[2, 0], R[2, 1], R[2, 2], R[2, 3] = 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y), pz
             R[3, 0], R[3, 1], R[3, 2], R[3, 3] = 0.0, 0.0, 0.0, 1.0
-            raw_quat[s, 0], raw_quat[s, 1], raw_quat[s, 2], raw_quat[s, 3] = w, x, y, z
-            raw_time[s] = sample_time
-            last_input_tick[s] = t
-            has_input_tick[s] = True
-            status[s] = _ACTIVE
-            answer_pending[s] = True
+            sl.raw_quat[0], sl.raw_quat[1], sl.raw_quat[2], sl.raw_quat[3] = w, x, y, z
+            sl.raw_time = sample_time
+            sl.last_input_tick = t
+            sl.has_input_tick = True
+            sl.status = _ACTIVE
+            sl.answer_pending = True
             changed = True
             i += 1
         if stop != STOP_END:
@@ -367,48 +379,58 @@ def run_handle_poses(
             break
         # SessionCore._update_status before tick t is stepped
         for s in range(n):
-            if has_input_tick[s]:
-                now = _status_of(t - last_input_tick[s], stale_ticks, release_ticks)
-                if now != status[s]:
+            sl = slots[s]
+            if sl.has_input_tick:
+                now = _status_of(t - sl.last_input_tick, stale_ticks, release_ticks)
+                if now != sl.status:
                     if now == _RELEASED:  # let go: the next pose re-anchors; a restarted client may number from scratch
-                        needs_anchor[s] = True
-                        has_seq[s] = False
-                    status[s] = now
+                        sl.needs_anchor = True
+                        sl.has_seq = False
+                    sl.status = now
                     changed = True
         if changed:
             if t > start:  # close the open stretch
-                st_tick[n_st], st_k[n_st] = start, t - start
+                stretches[n_st].tick, stretches[n_st].ticks = start, t - start
                 n_st += 1
                 start = t
             for s in range(n):
-                active[s] = (status[s] == _ACTIVE or status[s] == _STALE) and has_raw[s]
-                since[s] = last_input_tick[s]
+                sl = slots[s]
+                active[s] = (sl.status == _ACTIVE or sl.status == _STALE) and sl.has_raw
+                since[s] = sl.last_input_tick
             pack_commands_into(st_packed[n_st], active, grip, raw_T, velocity, omega, since, max_h, kick, kick_until)
             changed = False
         t += 1  # tick t − 1 stepped: its outputs
         periodic = t % every == 0
         for s in range(n):
-            if periodic or (promptly != 0 and answer_pending[s]):
-                answer_pending[s] = False
-                w_slot[n_w], w_tick[n_w], w_row[n_w] = s, t, t - tick0 - 1
-                w_seq[n_w] = last_seq[s] if has_seq[s] else np.uint64(0)
-                w_client[n_w], w_status[n_w] = last_client_ns[s], status[s]
+            sl = slots[s]
+            if periodic or (promptly and sl.answer_pending):
+                sl.answer_pending = False
+                w = wrench_rows[n_w]
+                w.slot, w.tick, w.trace_row = s, t, t - tick0 - 1
+                w.seq = sl.last_seq if sl.has_seq else np.uint64(0)
+                w.client_time_ns, w.status = sl.last_client_time_ns, sl.status
                 n_w += 1
         slot_no = math.floor(t * dt * state_rate + 1e-9)  # SessionCore._state_slot_at
         if slot_no > state_slot[0]:
             state_slot[0] = slot_no
-            st_tick[n_st], st_k[n_st] = start, t - start  # a SessionState shows this piece's end
+            stretches[n_st].tick, stretches[n_st].ticks = start, t - start  # a SessionState shows this piece's end
             st_packed[n_st + 1, :] = st_packed[n_st, :]
-            s_tick[n_s], s_stretch[n_s] = t, n_st
+            state_rows[n_s].tick, state_rows[n_s].stretch = t, n_st
             for s in range(n):
-                s_status[n_s, s] = status[s]
-                s_seq[n_s, s] = last_seq[s] if has_seq[s] else np.uint64(0)
+                sl = slots[s]
+                s_status[n_s, s] = sl.status
+                s_seq[n_s, s] = sl.last_seq if sl.has_seq else np.uint64(0)
             n_s += 1
             n_st += 1
             start = t
     if t > start:
-        st_tick[n_st], st_k[n_st] = start, t - start
+        stretches[n_st].tick, stretches[n_st].ticks = start, t - start
         n_st += 1
+    for s in range(n):  # the poses taken
+        sl = slots[s]
+        sl.raw_T[:, :] = raw_T[s]
+        sl.velocity[:] = velocity[s]
+        sl.omega[:] = omega[s]
     return i, t, n_st, n_w, n_s, stop
 
 

@@ -21,6 +21,7 @@ import numpy as np
 from numba import njit
 
 from cocarry.server import chain
+from cocarry.server import layout_accessors as fl  # the flat records' views and indices (cocarry.server.layout)
 
 # ---- SE(3) ------------------------------------------------------------------------
 # The *_into kernels write into their caller's arrays (an allocation costs more than their work) and
@@ -748,9 +749,10 @@ def stage_outputs(
 ) -> None:
     """End effectors, sensor wrenches, the net wrench at the CoM, the payload step and the new proxies,
     into ee, V_E, wrench, over, T_new, V_new, proxy (T_new, V_new alias not T_blc, V); scratch S4 (5, 4, 4), S6 (15, 6).
-    ``scalars`` and ``payload`` as in :func:`unpack_constants` (fewer than 30 arguments: numba inlines
-    no call that Python passes as a tuple)."""
-    dt1, dt2, t4, alpha, mode, dt = scalars[1], scalars[2], scalars[3], scalars[4], int(scalars[5]), scalars[6]
+    ``scalars`` and ``payload`` are the constants' (:data:`cocarry.server.layout.CONSTANTS`; fewer than 30 arguments:
+    numba inlines no call that Python passes as a tuple)."""
+    dt1, dt2, t4, alpha = scalars[fl.CONSTANTS_DT1], scalars[fl.CONSTANTS_DT2], scalars[fl.CONSTANTS_T4], scalars[fl.CONSTANTS_ALPHA]
+    mode, dt = int(scalars[fl.CONSTANTS_SATURATION_MODE]), scalars[fl.CONSTANTS_DT]
     end_effectors_into(q, qd, J, T_bs, ee, V_E, S4[3])
     sensor_wrenches_into(ee, V_E, handle_T, G_p, W_p, limits, previous, active, dt1, dt2, t4, alpha, mode, wrench, over, gaps,
                          S4[:3], S6)  # fmt: skip
@@ -827,58 +829,6 @@ def handle_commands(
             matmul4_into(T, grip[k], out[k])  # (matmul4 reads no bottom row)
         else:
             matmul4_into(raw_T[k], grip[k], out[k])
-
-
-# numba's reshape costs ~20 ns and every view a reference count: the constants, the state and the
-# scratch are grouped by shape so that a call cuts them with a few reshapes.
-
-
-@njit(cache=True, inline="always")
-def unpack_constants(cf: np.ndarray, n: int, nj: int):  # noqa: ANN201
-    """Views of the flat constants of :func:`session_ticks`, in the order
-    ``SessionModel._pack_fused_constants`` writes them: ``rows`` (19, nj) = mass (2), armature (2),
-    motor (2 × 6), gains (3); ``vec3`` (4, nj, 3) = placement (2), com (2); ``inertia`` (2, nj, 3, 3);
-    ``ends`` (4, 3) = ee_offset (2), gravity (2); ``T4`` (3, n, 4, 4) = T_sb, T_bs, T_lcp; ``T6``
-    (3, n, 6, 6) = G_p, wrench_to_lc, G_p⁻¹; limits (n, 6); payload (4,) = (mass, Ix, Iy, Iz); scalars (7,) =
-    (min_cos, dt1, dt2, t4, alpha, saturation mode, dt, wrist step limit). Pairs are [0] estimated, [1] true; motor rows damping,
-    La, Ra, i·Cm, Ce·i, current decay; gains kp, kd, ka."""
-    rows = cf[: 19 * nj].reshape((19, nj))
-    o = 19 * nj
-    vec3 = cf[o : o + 12 * nj].reshape((4, nj, 3))
-    o += 12 * nj
-    inertia = cf[o : o + 18 * nj].reshape((2, nj, 3, 3))
-    o += 18 * nj
-    ends = cf[o : o + 12].reshape((4, 3))
-    o += 12
-    T4 = cf[o : o + 48 * n].reshape((3, n, 4, 4))
-    o += 48 * n
-    T6 = cf[o : o + 108 * n].reshape((3, n, 6, 6))
-    o += 108 * n
-    limits = cf[o : o + 6 * n].reshape((n, 6))
-    o += 6 * n
-    return rows, vec3, inertia, ends, T4, T6, limits, cf[o : o + 4], cf[o + 4 : o + 12]
-
-
-STATE_FIELDS = (
-    ("payload_T", (4, 4)), ("payload_V", (6,)), ("wrench", (-1, 6)), ("wrench_prev", (-1, 6)), ("saturated", (-1, 6)),
-    ("proxy_T", (-1, 4, 4)), ("ee_T", (-1, 4, 4)), ("handle_T", (-1, 4, 4)), ("q", (-1, 6)), ("qd", (-1, 6)),
-    ("qdd", (-1, 6)), ("current", (-1, 6)), ("q_ref_hist", (-1, 3, 6)), ("ik_singular", (-1,)), ("energy", (-1, 5)),
-)  # fmt: skip
-"""The flat state of :func:`session_ticks`: these PhysicsState fields in this order, -1 = trainees
-(booleans and counts stored as float64)."""
-
-
-@njit(cache=True, inline="always")
-def unpack_state(s: np.ndarray, n: int):  # noqa: ANN201
-    """Views of a flat state (:data:`STATE_FIELDS`), grouped: payload_T, payload_V, (wrench,
-    wrench_prev, saturated) (3, n, 6), (proxy_T, ee_T, handle_T) (3, n, 4, 4), (q, q̇, q̈, current)
-    (4, n, 6), q_ref_hist, ik_singular, energy (n, 5)."""
-    o = 22 + 18 * n
-    T3 = s[o : o + 48 * n].reshape((3, n, 4, 4))
-    o += 48 * n
-    return (s[:16].reshape((4, 4)), s[16:22], s[22 : 22 + 18 * n].reshape((3, n, 6)), T3,
-            s[o : o + 24 * n].reshape((4, n, 6)), s[o + 24 * n : o + 42 * n].reshape((n, 3, 6)), s[o + 42 * n : o + 43 * n],
-            s[o + 43 * n : o + 48 * n].reshape((n, 5)))  # fmt: skip
 
 
 ENERGY_TO_PAYLOAD, ENERGY_FROM_PAYLOAD, ENERGY_FROM_HAND, ENERGY_STORED, ENERGY_BALANCE_RATE = 0, 1, 2, 3, 4
@@ -1044,26 +994,26 @@ def _store_jacobian(row: np.ndarray, q: np.ndarray, qd: np.ndarray, J: np.ndarra
             row[o + 6 * nj + r * nj + c] = Jd[r, c]
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def pack_commands_into(row, active, grip, raw_T, velocity, omega, since_tick, max_h, kick, kick_until):  # noqa: ANN001, ANN201
-    """The handle commands (``physics.HandleCommands``' fields) as the one float64 row of 40 N + 8 values
-    :func:`session_ticks_batch` reads: active, grip, raw_T, velocity, omega, since_tick, then
-    max_extrapolation_s, kick, kick_until (ticks are exact in a float64 below 2**53)."""
+    """The handle commands (``physics.HandleCommands``' fields) as the one float64 row
+    :func:`session_ticks_batch` reads (:data:`cocarry.server.layout.COMMANDS`)."""
     n = active.shape[0]
+    c = fl.commands_views(row, n, 0)
     for i in range(n):
-        row[i] = 1.0 if active[i] else 0.0
-        row[39 * n + i] = since_tick[i]
+        c.active[i] = 1.0 if active[i] else 0.0
+        c.since_tick[i] = since_tick[i]
         for a in range(4):
             for b in range(4):
-                row[n + 16 * i + 4 * a + b] = grip[i, a, b]
-                row[17 * n + 16 * i + 4 * a + b] = raw_T[i, a, b]
+                c.grip[i, a, b] = grip[i, a, b]
+                c.raw_T[i, a, b] = raw_T[i, a, b]
         for a in range(3):
-            row[33 * n + 3 * i + a] = velocity[i, a]
-            row[36 * n + 3 * i + a] = omega[i, a]
-    row[40 * n] = max_h
+            c.velocity[i, a] = velocity[i, a]
+            c.omega[i, a] = omega[i, a]
+    c.max_extrapolation_s[0] = max_h
     for a in range(6):
-        row[40 * n + 1 + a] = kick[a]
-    row[40 * n + 7] = kick_until
+        c.kick[a] = kick[a]
+    c.kick_until[0] = kick_until
 
 
 @njit(cache=True, nogil=True)  # nogil: the server's Zenoh callbacks run while the physics computes
@@ -1081,7 +1031,7 @@ def session_ticks(
     (:func:`jacobian_cache`): the start's Jacobians if it holds them, the end's after.
     The handle commands are those of ``physics.HandleCommands``; one stretch of :func:`session_ticks_batch`.
     """
-    packed = np.empty((1, 40 * active.shape[0] + 8))
+    packed = np.empty((1, fl.commands_size(active.shape[0], 0)))
     pack_commands_into(packed[0], active, grip, raw_T, velocity, omega, since_tick, max_h, kick, kick_until)
     ks = np.full(1, n_ticks, dtype=np.int64)
     tick0s = np.full(1, tick0, dtype=np.int64)
@@ -1097,20 +1047,19 @@ def session_ticks_batch(ks, tick0s, packed, cf, ints, s_in, s_outs, trace_wrench
     this; one stretch is :func:`session_ticks` (the same results, bit for bit: ``tests/test_kernels.py``)."""
     n = trace_wrench.shape[1]
     active = np.empty(n, dtype=np.bool_)
-    grip = np.empty((n, 4, 4))
-    raw_T = np.empty((n, 4, 4))
-    velocity = np.empty((n, 3))
-    omega = np.empty((n, 3))
     since_tick = np.empty(n, dtype=np.int64)
-    kick = np.empty(6)
     kind, axis = ints[0], ints[1]
     nj = kind.shape[0]
-    rows, vec3, inertia, ends, T4, T6, limits, payload, scalars = unpack_constants(cf, n, nj)
-    T_sb, T_bs, T_lcp, G_p, wrench_to_lc, W_p = T4[0], T4[1], T4[2], T6[0], T6[1], T6[2]
-    min_cos, dt, max_step = scalars[0], scalars[6], scalars[7]
-    est_d, est_La, est_Ra, est_kt, est_emf = rows[4], rows[5], rows[6], rows[7], rows[8]
-    tr_d, tr_Ra, tr_kt, tr_emf, decay = rows[10], rows[12], rows[13], rows[14], rows[15]
-    kp, kd, ka = rows[16], rows[17], rows[18]
+    C = fl.constants_views(cf, n, nj)
+    rows, vec3, inertia, ends, limits, payload, scalars = C.rows, C.vec3, C.inertia, C.ends, C.limits, C.payload, C.scalars
+    T_sb, T_bs, T_lcp = C.T4[fl.CONSTANTS_T_SB], C.T4[fl.CONSTANTS_T_BS], C.T4[fl.CONSTANTS_T_LCP]
+    G_p, wrench_to_lc, W_p = C.T6[fl.CONSTANTS_G_P], C.T6[fl.CONSTANTS_WRENCH_TO_LC], C.T6[fl.CONSTANTS_W_P]
+    min_cos, dt, max_step = scalars[fl.CONSTANTS_MIN_COS], scalars[fl.CONSTANTS_DT], scalars[fl.CONSTANTS_WRIST_STEP]
+    est_d, est_La, est_Ra = rows[fl.CONSTANTS_EST_DAMPING], rows[fl.CONSTANTS_EST_LA], rows[fl.CONSTANTS_EST_RA]
+    est_kt, est_emf = rows[fl.CONSTANTS_EST_KT], rows[fl.CONSTANTS_EST_EMF]
+    tr_d, tr_Ra, tr_kt = rows[fl.CONSTANTS_TRUE_DAMPING], rows[fl.CONSTANTS_TRUE_RA], rows[fl.CONSTANTS_TRUE_KT]
+    tr_emf, decay = rows[fl.CONSTANTS_TRUE_EMF], rows[fl.CONSTANTS_TRUE_DECAY]
+    kp, kd, ka = rows[fl.CONSTANTS_KP], rows[fl.CONSTANTS_KD], rows[fl.CONSTANTS_KA]
     fws = chain.Workspace(nj, np.float64)
     cws = chain.Workspace(nj, np.complex128)
     Jc = np.empty((6, nj), np.complex128)
@@ -1138,32 +1087,25 @@ def session_ticks_batch(ks, tick0s, packed, cf, ints, s_in, s_outs, trace_wrench
     S4 = buf[o : o + 80].reshape((5, 4, 4))
     S6 = buf[o + 80 : o + 170].reshape((15, 6))
     kick_off = buf[o + 170 : o + 176]  # zeros: the kick once it has ended
-    T_c, V_c, W_c, P_c, Q_c, hist, ik, E_c = unpack_state(s_c, n)
-    T_n, V_n, W_n, P_n, Q_n, new_hist, ik_n, E_n = unpack_state(s_n, n)
+    T_c, V_c, W_c, P_c, Q_c, hist, ik, E_c = fl.state_views(s_c, n, nj)
+    T_n, V_n, W_n, P_n, Q_n, new_hist, ik_n, E_n = fl.state_views(s_n, n, nj)
     for k in range(n):
-        if not _cached_jacobian(jcache[k], Q_c[0, k], Q_c[1, k], J[k], Jd[k]):
-            chain.jacobian_rate_into(kind, axis, vec3[1], ends[1], Q_c[0, k], Q_c[1, k], cws, Jc, J[k], Jd[k])
+        if not _cached_jacobian(jcache[k], Q_c[fl.STATE_Q, k], Q_c[fl.STATE_QD, k], J[k], Jd[k]):
+            chain.jacobian_rate_into(kind, axis, vec3[fl.CONSTANTS_TRUE_PLACEMENT], ends[fl.CONSTANTS_TRUE_EE_OFFSET], Q_c[fl.STATE_Q, k],
+                                     Q_c[fl.STATE_QD, k], cws, Jc, J[k], Jd[k])
     t = 0  # the trace row of this tick
     for stretch in range(ks.shape[0]):
-        row = packed[stretch]
+        c = fl.commands_views(packed[stretch], n, 0)
         for i in range(n):
-            active[i] = row[i] != 0.0
-            since_tick[i] = np.int64(row[39 * n + i])
-            for a in range(4):
-                for b in range(4):
-                    grip[i, a, b] = row[n + 16 * i + 4 * a + b]
-                    raw_T[i, a, b] = row[17 * n + 16 * i + 4 * a + b]
-            for a in range(3):
-                velocity[i, a] = row[33 * n + 3 * i + a]
-                omega[i, a] = row[36 * n + 3 * i + a]
-        max_h, kick_until = row[40 * n], np.int64(row[40 * n + 7])
-        for a in range(6):
-            kick[a] = row[40 * n + 1 + a]
+            active[i] = c.active[i] != 0.0
+            since_tick[i] = np.int64(c.since_tick[i])
+        grip, raw_T, velocity, omega, kick = c.grip, c.raw_T, c.velocity, c.omega, c.kick
+        max_h, kick_until = c.max_extrapolation_s[0], np.int64(c.kick_until[0])
         for tick in range(tick0s[stretch], tick0s[stretch] + ks[stretch]):
-            w_c, w_prev, prox = W_c[0], W_c[1], P_c[0]
-            q_c, qd_c, qdd_c, cur_c = Q_c[0], Q_c[1], Q_c[2], Q_c[3]
-            q_n, qd_n, qdd_n, cur_n = Q_n[0], Q_n[1], Q_n[2], Q_n[3]
-            handle = P_n[2]
+            w_c, w_prev, prox = W_c[fl.STATE_WRENCH], W_c[fl.STATE_WRENCH_PREV], P_c[fl.STATE_PROXY_T]
+            q_c, qd_c, qdd_c, cur_c = Q_c[fl.STATE_Q], Q_c[fl.STATE_QD], Q_c[fl.STATE_QDD], Q_c[fl.STATE_CURRENT]
+            q_n, qd_n, qdd_n, cur_n = Q_n[fl.STATE_Q], Q_n[fl.STATE_QD], Q_n[fl.STATE_QDD], Q_n[fl.STATE_CURRENT]
+            handle = P_n[fl.STATE_HANDLE_T]
             handle_commands(tick, dt, prox, active, grip, raw_T, velocity, omega, since_tick, max_h, handle, S4)
             # 1. references from the proxies
             stage_references(T_sb, prox, hist, w_c, w_prev, min_cos, max_step, dt, refs, new_hist, singular, S4[0])
@@ -1173,7 +1115,8 @@ def session_ticks_batch(ks, tick0s, packed, cf, ints, s_in, s_outs, trace_wrench
                 for i in range(nj):
                     jerk[i] = refs[3, k, i] + ka[i] * (refs[2, k, i] - qdd_c[k, i]) + kd[i] * (refs[1, k, i] - qd_c[k, i]) + kp[i] * (refs[0, k, i] - q_c[k, i])
                 chain.rnea_rate_into(
-                    kind, axis, vec3[0], rows[0], vec3[2], inertia[0], rows[2], ends[2],
+                    kind, axis, vec3[fl.CONSTANTS_EST_PLACEMENT], rows[fl.CONSTANTS_EST_MASS], vec3[fl.CONSTANTS_EST_COM],
+                    inertia[fl.CONSTANTS_EST_INERTIA], rows[fl.CONSTANTS_EST_ARMATURE], ends[fl.CONSTANTS_EST_GRAVITY],
                     q_c[k], qd_c[k], qdd_c[k], jerk, cws, tau, rate,
                 )
                 F, Fd = w_c[k], refs[4, k]
@@ -1191,28 +1134,30 @@ def session_ticks_batch(ks, tick0s, packed, cf, ints, s_in, s_outs, trace_wrench
                     acc[i] = tr_kt[i] * cur_n[k, i] - tr_d[i] * qd_c[k, i] - JF  # joint torque for the plant
                 # 3. the true plant: q̈ = M⁻¹(τ − c), semi-implicit Euler
                 chain.forward_dynamics_into(
-                    kind, axis, vec3[1], rows[1], vec3[3], inertia[1], rows[3], ends[3],
+                    kind, axis, vec3[fl.CONSTANTS_TRUE_PLACEMENT], rows[fl.CONSTANTS_TRUE_MASS], vec3[fl.CONSTANTS_TRUE_COM],
+                    inertia[fl.CONSTANTS_TRUE_INERTIA], rows[fl.CONSTANTS_TRUE_ARMATURE], ends[fl.CONSTANTS_TRUE_GRAVITY],
                     q_c[k], qd_c[k], acc, fws, M, L, qdd_n[k],
                 )
                 for i in range(nj):
                     qd_n[k, i] = qd_c[k, i] + qdd_n[k, i] * dt
                     q_n[k, i] = q_c[k, i] + qd_n[k, i] * dt
-                chain.jacobian_rate_into(kind, axis, vec3[1], ends[1], q_n[k], qd_n[k], cws, Jc, J_new[k], Jd_new[k])
+                chain.jacobian_rate_into(kind, axis, vec3[fl.CONSTANTS_TRUE_PLACEMENT], ends[fl.CONSTANTS_TRUE_EE_OFFSET], q_n[k], qd_n[k], cws, Jc,
+                                         J_new[k], Jd_new[k])
             # 4. sensors, payload, proxies; the wrenches and flags also to this tick's trace rows
             F_kick = kick if tick < kick_until else kick_off
             over = trace_saturated[t]
             stage_outputs(
                 q_n, qd_n, J_new, T_bs, handle, G_p, W_p, limits, w_c, active, scalars, wrench_to_lc, F_kick, T_c, V_c, T_lcp,
-                payload, P_n[1], V_E, W_n[0], over, gaps, T_n, V_n, P_n[0], S4, S6,
+                payload, P_n[fl.STATE_EE_T], V_E, W_n[fl.STATE_WRENCH], over, gaps, T_n, V_n, P_n[fl.STATE_PROXY_T], S4, S6,
             )  # fmt: skip
             for k in range(n):
                 for i in range(6):
-                    trace_wrench[t, k, i] = W_n[0, k, i]
-                    W_n[1, k, i] = w_c[k, i]
-                    W_n[2, k, i] = over[k, i]
+                    trace_wrench[t, k, i] = W_n[fl.STATE_WRENCH, k, i]
+                    W_n[fl.STATE_WRENCH_PREV, k, i] = w_c[k, i]
+                    W_n[fl.STATE_SATURATED, k, i] = over[k, i]
             s_c, s_n = s_n, s_c
-            energy_flows_into(W_n[0], wrench_to_lc, V_c, V_n, gaps, V_E, P_c[2], P_n[2], active, G_p, W_p, limits,
-                              scalars[1], scalars[2], scalars[3], dt, E_c, E_n, S6)
+            energy_flows_into(W_n[fl.STATE_WRENCH], wrench_to_lc, V_c, V_n, gaps, V_E, P_c[fl.STATE_HANDLE_T], P_n[fl.STATE_HANDLE_T], active, G_p, W_p, limits,
+                              scalars[fl.CONSTANTS_DT1], scalars[fl.CONSTANTS_DT2], scalars[fl.CONSTANTS_T4], dt, E_c, E_n, S6)
             T_c, V_c, W_c, P_c, Q_c, hist, ik, E_c, T_n, V_n, W_n, P_n, Q_n, new_hist, ik_n, E_n = (
                 T_n, V_n, W_n, P_n, Q_n, new_hist, ik_n, E_n, T_c, V_c, W_c, P_c, Q_c, hist, ik, E_c)  # fmt: skip
             J, J_new = J_new, J
@@ -1221,7 +1166,7 @@ def session_ticks_batch(ks, tick0s, packed, cf, ints, s_in, s_outs, trace_wrench
         for i in range(size):  # this stretch's end state
             s_outs[stretch, i] = s_c[i]
     for k in range(n):
-        _store_jacobian(jcache[k], Q_c[0, k], Q_c[1, k], J[k], Jd[k])
+        _store_jacobian(jcache[k], Q_c[fl.STATE_Q, k], Q_c[fl.STATE_QD, k], J[k], Jd[k])
 
 
 def drop_stale_cache(cache_dir: Path, source: Path, pattern: str, stamp_name: str) -> bool:

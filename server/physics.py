@@ -34,6 +34,7 @@ the box, the gyroscopic term shared, the grasp fixed in the hand's frame, the wr
 flips. A recording of another version cannot be replayed exactly (recordings/replay.py says so)."""
 from cocarry.server.chain import ChainArrays
 from cocarry.server.config import SessionConfig
+from cocarry.server.layout import COMMANDS, CONSTANTS, STATE
 from cocarry.server.robot import Kinematics, RobotDynamics, controller_gains, inverse_system_voltages, plant_steps
 from cocarry.server.spatial import (
     Adjoint,
@@ -80,15 +81,15 @@ class HandleCommands:
 
 
 def pack_commands(c: HandleCommands) -> np.ndarray:
-    """``c`` as one float64 row for :meth:`SessionModel.advance_flat_batch` (``kernels.pack_commands_into``:
-    active, grip, raw_T, velocity, omega, since_tick, then max_extrapolation_s, kick, kick_until).
+    """``c`` as one float64 row for :meth:`SessionModel.advance_flat_batch` (:data:`layout.COMMANDS`).
 
     >>> c = HandleCommands(np.ones(1, bool), np.eye(4)[None], np.eye(4)[None], np.zeros((1, 3)), np.zeros((1, 3)),
     ...                    np.array([7]), 0.05, np.zeros(6), 0)
-    >>> pack_commands(c).shape, float(pack_commands(c)[39])
-    ((48,), 7.0)
+    >>> row = pack_commands(c)
+    >>> row.shape, float(COMMANDS.views(row, n=1).since_tick[0]), float(COMMANDS.views(row, n=1).max_extrapolation_s[0])
+    ((48,), 7.0, 0.05)
     """
-    row = np.empty(40 * c.active.shape[0] + 8)
+    row = np.empty(COMMANDS.size(n=c.active.shape[0]))
     kernels.pack_commands_into(row, c.active, c.grip, c.raw_T, c.velocity, c.omega, c.since_tick, float(c.max_extrapolation_s), c.kick, int(c.kick_until))
     return row
 
@@ -261,9 +262,6 @@ class VirtualForceSensors:
         )
 
 
-_fused_warm = False
-
-
 class SessionModel:
     """Constants of one session (built once from its config) and the pure step over :class:`PhysicsState`."""
 
@@ -305,26 +303,12 @@ class SessionModel:
         T_E_home = self.kin.forward(np.zeros(6))
         self.T_bs = np.array([T_blc0 @ T @ TransInv(T_E_home) for T in self.T_lcp])
         self.T_sb = np.array([TransInv(T) for T in self.T_bs])
-        self._flat_layout: list[tuple[str, int, int, tuple[int, ...]]] = []  # (field, start, stop, shape)
-        start = 0
-        for name, shape in kernels.STATE_FIELDS:
-            shape = tuple(self.n if d == -1 else d for d in shape)
-            stop = start + int(np.prod(shape))
-            self._flat_layout.append((name, start, stop, shape))
-            start = stop
-        self.flat_offsets = {name: start for name, start, _, _ in self._flat_layout}
-        """Where each field starts in a flat state (:meth:`flatten`)."""
-        self._last_flat: tuple[PhysicsState | None, np.ndarray | None] = (None, None)
+        self.state_slices = STATE.slices(n=self.n)
+        """Each field's (start, stop, shape) in a flat state (:meth:`flatten`, :data:`layout.STATE`)."""
+        self.flat_offsets = {name: start for name, (start, _, _) in self.state_slices.items()}
+        """Where each field starts in a flat state."""
         if self.fused:
-            self._fused_constants = self._pack_fused_constants()
-            self._handle_field = [f[0] for f in self._flat_layout].index("handle_T")
-        global _fused_warm
-        if self.fused and not _fused_warm:
-            # numba compiles per call signature: one throw-away step here, so a server's first
-            # real tick (or a benchmark's first timed step) never pays for compilation
-            _fused_warm = True
-            state = self.initial_state()
-            self.step(state, self.hold_inputs(state))
+            self.fused_constants, self.fused_ints = self._pack_fused_constants()
 
     # ---- state -----------------------------------------------------------------
     def initial_state(self) -> PhysicsState:
@@ -467,45 +451,44 @@ class SessionModel:
             energy=energy,
         )
 
-    def _pack_fused_constants(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(flat float constants in :func:`kernels.unpack_constants` order, joint kinds, joint axes)
-        of :func:`kernels.session_ticks`: both robots' chains (read from their Pinocchio models),
+    def _pack_fused_constants(self) -> tuple[np.ndarray, np.ndarray]:
+        """(the flat constants (:data:`layout.CONSTANTS`), the joints' kinds and axes (2, nj)) of
+        :func:`kernels.session_ticks`: both robots' chains (read from their Pinocchio models),
         motors, gains, bases, sensors and payload. One array, so a call unpacks one argument."""
         est, true = self.est_robot, self.true_robot
-        chains = [ChainArrays.from_pinocchio(r.model, "ee") for r in (est, true)]
-        motor = np.array([
-            [est.damping, est.motor.La, est.motor.Ra, est.motor.torque_per_amp, est.motor.back_emf, np.zeros(6)],
-            [true.damping, true.motor.La, true.motor.Ra, true.motor.torque_per_amp, true.motor.back_emf, self.current_decay],
-        ])  # fmt: skip
+        chains = {"est": ChainArrays.from_pinocchio(est.model, "ee"), "true": ChainArrays.from_pinocchio(true.model, "ee")}
+        values: dict[str, object] = {}
+        for who, robot in (("est", est), ("true", true)):
+            c = chains[who]
+            for f in ("mass", "armature", "placement", "com", "inertia", "ee_offset", "gravity"):
+                values[f"{who}_{f}"] = getattr(c, f)
+            values.update({f"{who}_damping": robot.damping, f"{who}_La": robot.motor.La, f"{who}_Ra": robot.motor.Ra,
+                           f"{who}_kt": robot.motor.torque_per_amp, f"{who}_emf": robot.motor.back_emf})  # fmt: skip
+        values["est_decay"], values["true_decay"] = np.zeros(6), self.current_decay
         g, s = self.gains, self.sensors
-        pairs = {f: [getattr(c, f) for c in chains] for f in ("mass", "armature", "placement", "com", "inertia", "ee_offset", "gravity")}
-        parts = [*pairs["mass"], *pairs["armature"], motor, np.array([g.kp, g.kd, g.ka]), *pairs["placement"], *pairs["com"],
-                 *pairs["inertia"], *pairs["ee_offset"], *pairs["gravity"], self.T_sb, self.T_bs, self.T_lcp, s.G_p,
-                 self.wrench_to_lc, s.W_p, s.limits, np.array([self.payload.mass, *self.payload.principal_inertia]),
-                 np.array([self.kin.min_cos, s.dt1, s.dt2, s.t4, s.alpha, float(s.mode), self.dt,
-                           self.cfg.robot.max_wrist_rate * self.dt])]  # fmt: skip
-        cf = np.concatenate([np.asarray(p, dtype=float).ravel() for p in parts])
-        import threading  # (only here: the lock of the Jacobian cache)
+        values.update(
+            kp=g.kp, kd=g.kd, ka=g.ka, T_sb=self.T_sb, T_bs=self.T_bs, T_lcp=self.T_lcp, G_p=s.G_p,
+            wrench_to_lc=self.wrench_to_lc, W_p=s.W_p, limits=s.limits,
+            payload=np.array([self.payload.mass, *self.payload.principal_inertia]), min_cos=self.kin.min_cos,
+            dt1=s.dt1, dt2=s.dt2, t4=s.t4, alpha=s.alpha, saturation_mode=float(s.mode), dt=self.dt,
+            wrist_step=self.cfg.robot.max_wrist_rate * self.dt,
+        )  # fmt: skip
+        nj = chains["est"].kind.shape[0]
+        return CONSTANTS.pack(n=self.n, nj=nj, **values), np.stack([chains["est"].kind, chains["est"].axis])
 
-        kind, axis = chains[0].kind, chains[0].axis
-        self._fused_ints = np.stack([kind, axis])
-        # The robots' Jacobians at the end of the last call: the next call starts where it ended
-        # (the kernel checks q, q̇ bit for bit) and skips recomputing them. One caller at a time.
-        self._jacobians = kernels.jacobian_cache(self.n, kind.shape[0])
-        self._jacobians_lock = threading.Lock()
-        return cf, kind, axis
+    def jacobian_cache(self) -> np.ndarray:
+        """An empty cache of the robots' Jacobians for :meth:`advance_flat` (:func:`kernels.jacobian_cache`):
+        the caller keeps it between calls of *this* model, so each call starts from the last one's end."""
+        return kernels.jacobian_cache(self.n, self.fused_ints.shape[1])
 
     # ---- the flat state of the compiled step -------------------------------------------
     def flatten(self, state: PhysicsState) -> np.ndarray:
-        """The state as one float64 vector in :data:`kernels.STATE_FIELDS` order (tick and time apart)."""
-        last_state, last_flat = self._last_flat
-        if state is last_state:  # the state :meth:`step` just made, and its vector
-            return last_flat
-        return np.concatenate([np.ravel(getattr(state, name)) for name, _, _, _ in self._flat_layout]).astype(float, copy=False)
+        """The state as one float64 vector (:data:`layout.STATE`; tick and time apart)."""
+        return STATE.pack(n=self.n, **{name: getattr(state, name) for name in self.state_slices})
 
     def unflatten(self, flat: np.ndarray, tick: int) -> PhysicsState:
         """The PhysicsState of a flat state at ``tick`` (views of ``flat``; flags and counts as bool/int)."""
-        values = {name: flat[start:stop].reshape(shape) for name, start, stop, shape in self._flat_layout}
+        values = {name: flat[start:stop].reshape(shape) for name, (start, stop, shape) in self.state_slices.items()}
         for view in values.values():
             view.flags.writeable = False  # the next compiled step reads ``flat``: states are read only
         values["saturated"] = values["saturated"] != 0.0
@@ -513,11 +496,14 @@ class SessionModel:
         return PhysicsState(tick=tick, time=tick * self.dt, **values)
 
     def advance_flat(
-        self, flat: np.ndarray, tick: int, commands: HandleCommands, n_ticks: int
+        self, flat: np.ndarray, tick: int, commands: HandleCommands, n_ticks: int, jacobians: np.ndarray | None = None
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """:meth:`advance` on a flat state (:meth:`flatten`) from ``tick``: (the flat state after
         ``n_ticks``, each tick's wrenches (n_ticks, N, 6), each tick's saturation flags). The
-        server's session core runs on this, materialising a PhysicsState only when it needs one."""
+        server's session core runs on this, materialising a PhysicsState only when it needs one.
+        ``jacobians`` (:meth:`jacobian_cache`, the caller's): the robots' Jacobians at the end of the
+        caller's last call, used if this one starts there (q, q̇ bit for bit); the end's after. The
+        results are the same with or without it."""
         if not self.fused:
             raise ValueError("advance() runs the common session only (all virtual, spherical wrists, inertial frame); use step()")
         if n_ticks < 1:
@@ -526,26 +512,20 @@ class SessionModel:
         out = np.empty_like(flat)
         wrenches = np.empty((n_ticks, self.n, 6))
         saturated = np.empty((n_ticks, self.n, 6), dtype=bool)
-        lock = self._jacobians_lock
-        mine = lock.acquire(False)  # another thread is stepping this model: it keeps the cache, this call goes without
-        try:
-            kernels.session_ticks(
-                int(n_ticks), int(tick), self._fused_constants[0], self._fused_ints,
-                c.active, c.grip, c.raw_T, c.velocity, c.omega, c.since_tick, float(c.max_extrapolation_s), c.kick, int(c.kick_until),
-                flat, out, wrenches, saturated, self._jacobians if mine else kernels.jacobian_cache(self.n, self._fused_ints.shape[1]),
-            )  # fmt: skip
-        finally:
-            if mine:
-                lock.release()
+        kernels.session_ticks(
+            int(n_ticks), int(tick), self.fused_constants, self.fused_ints,
+            c.active, c.grip, c.raw_T, c.velocity, c.omega, c.since_tick, float(c.max_extrapolation_s), c.kick, int(c.kick_until),
+            flat, out, wrenches, saturated, self.jacobian_cache() if jacobians is None else jacobians,
+        )  # fmt: skip
         return out, wrenches, saturated
 
     def advance_flat_batch(
-        self, flat: np.ndarray, ticks: np.ndarray, packed: np.ndarray, n_ticks: np.ndarray
+        self, flat: np.ndarray, ticks: np.ndarray, packed: np.ndarray, n_ticks: np.ndarray, jacobians: np.ndarray | None = None
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """:meth:`advance_flat` for stretches back to back in one call: stretch s starts at ``ticks[s]``
         (each where the one before ended), runs ``n_ticks[s]`` ticks with the commands ``packed[s]``
         (:func:`pack_commands`). Returns each stretch's end state (S, F) and every tick's wrenches
-        and saturation flags, all stretches' in a row."""
+        and saturation flags, all stretches' in a row. ``jacobians`` as in :meth:`advance_flat`."""
         if not self.fused:
             raise ValueError("advance() runs the common session only (all virtual, spherical wrists, inertial frame); use step()")
         ks = np.ascontiguousarray(n_ticks, dtype=np.int64)
@@ -553,22 +533,16 @@ class SessionModel:
         if ks.ndim != 1 or ks.shape != ticks.shape or ks.size == 0 or ks.min() < 1 or np.any(ticks[1:] != ticks[:-1] + ks[:-1]):
             raise ValueError("advance_flat_batch() needs stretches of >= 1 tick, each starting where the one before ended")
         packed = np.ascontiguousarray(packed, dtype=np.float64)
-        if packed.shape != (ks.size, 40 * self.n + 8):
-            raise ValueError(f"packed commands: expected shape {(ks.size, 40 * self.n + 8)}, got {packed.shape}")
+        if packed.shape != (ks.size, COMMANDS.size(n=self.n)):
+            raise ValueError(f"packed commands: expected shape {(ks.size, COMMANDS.size(n=self.n))}, got {packed.shape}")
         total = int(ks.sum())
         outs = np.empty((ks.size, flat.shape[0]))
         wrenches = np.empty((total, self.n, 6))
         saturated = np.empty((total, self.n, 6), dtype=bool)
-        lock = self._jacobians_lock
-        mine = lock.acquire(False)  # as in advance_flat
-        try:
-            kernels.session_ticks_batch(
-                ks, ticks, packed, self._fused_constants[0], self._fused_ints, flat, outs, wrenches, saturated,
-                self._jacobians if mine else kernels.jacobian_cache(self.n, self._fused_ints.shape[1]),
-            )  # fmt: skip
-        finally:
-            if mine:
-                lock.release()
+        kernels.session_ticks_batch(
+            ks, ticks, packed, self.fused_constants, self.fused_ints, flat, outs, wrenches, saturated,
+            self.jacobian_cache() if jacobians is None else jacobians,
+        )  # fmt: skip
         return outs, wrenches, saturated
 
     def advance(self, state: PhysicsState, commands: HandleCommands, n_ticks: int) -> PhysicsState:
@@ -591,11 +565,8 @@ class SessionModel:
             max_extrapolation_s=0.0, kick=np.asarray(inputs.kick_wrench, dtype=float), kick_until=state.tick + 1,
         )
         flat, _, _ = self.advance_flat(self.flatten(state), state.tick, commands, 1)
-        name, start, stop, shape = self._flat_layout[self._handle_field]
-        flat[start:stop] = handle_T.ravel()  # an inactive trainee's handle as given, as in the general step
-        new = self.unflatten(flat, state.tick + 1)
-        self._last_flat = (new, flat)
-        return new
+        STATE.views(flat, n=n).handle_T[:] = handle_T  # an inactive trainee's handle as given, as in the general step
+        return self.unflatten(flat, state.tick + 1)
 
     # ---- derived quantities ------------------------------------------------------
     def team_wrench(self, state: PhysicsState) -> np.ndarray:
@@ -625,7 +596,7 @@ class SessionModel:
         model = SessionModel(cfg)
         model.T_bs, model.T_sb = self.T_bs, self.T_sb
         if model.fused:
-            model._fused_constants = model._pack_fused_constants()  # with the kept bases
+            model.fused_constants, model.fused_ints = model._pack_fused_constants()  # with the kept bases
         return model
 
 

@@ -77,7 +77,9 @@ from google.protobuf.message import Message
 
 from cocarry.protocol import codec, frames, keys
 from cocarry.protocol import cocarry_pb2 as pb
+from cocarry.server import layout
 from cocarry.server.config import SessionConfig, check_runtime_values
+from cocarry.server.layout import COMMANDS, STATE
 from cocarry.server.spatial import RotationVectorBetween, TransInv
 
 ROLE_OF_CONFIG = {"vr": pb.ROLE_VR_HANDLE, "real": pb.ROLE_REAL_ROBOT}
@@ -454,6 +456,7 @@ class SessionCore:
         if model is not None and model.cfg != cfg:
             raise ValueError("SessionCore(model=...): the model was built for another config")
         self.model = model if model is not None else SessionModel(cfg)
+        self._jacobians: tuple[SessionModel | None, Any] = (None, None)  # (model, its Jacobian cache): _jacobian_cache
         # deferred physics (defer_physics): stretches not run yet, as (tick, k, packed commands, trace index,
         # the list a SessionState row holds its flat state in, or None)
         self._deferred: list[tuple[int, int, np.ndarray, int, list | None]] | None = None
@@ -1160,6 +1163,15 @@ class SessionCore:
         self._reject(None, "", pb.ERROR_UNSPECIFIED, f"{what}; session paused, send reset (then resume)")
         self._flush_errors(out, force_due=False)
 
+    def _jacobian_cache(self) -> np.ndarray:
+        """The robots' Jacobians at the end of the last compiled call (``SessionModel.jacobian_cache``),
+        kept with the model they belong to: a new model (a parameter change) starts a new cache."""
+        model, cache = self._jacobians
+        if model is not self.model:
+            cache = self.model.jacobian_cache()
+            self._jacobians = (self.model, cache)
+        return cache
+
     def _output_fault(self, flat: np.ndarray, wrenches: np.ndarray) -> str | None:
         """Why a stretch's physics must not be published (None: it may). The output guard: every
         number finite, each trainee's wrench inside its saturation box (a real robot's: inside
@@ -1176,10 +1188,9 @@ class SessionCore:
             value = float(wrenches[_k, i, c])
             return (f"trainee {self.slots[i].name!r}'s wrench component {c} is {value:.4g}, outside its box ±{bound[i, c]:.4g} "
                     f"(N or N m)")  # fmt: skip
-        at = self.model.flat_offsets
-        T = flat[at["payload_T"] : at["payload_T"] + 16]
-        V = flat[at["payload_V"] : at["payload_V"] + 6]
-        reach = math.sqrt(T[3] * T[3] + T[7] * T[7] + T[11] * T[11])
+        state = STATE.views(flat, n=self.model.n)
+        T, V = state.payload_T, state.payload_V
+        reach = math.sqrt(T[0, 3] * T[0, 3] + T[1, 3] * T[1, 3] + T[2, 3] * T[2, 3])
         speed, spin = math.sqrt(float(V[:3] @ V[:3])), math.sqrt(float(V[3:] @ V[3:]))
         if reach > env["position_m"]:
             return f"the payload is {reach:.4g} m from the station origin (envelope {env['position_m']:g} m)"
@@ -1195,7 +1206,7 @@ class SessionCore:
         if self._deferred is not None:
             return self._defer_compiled(k)
         try:
-            flat, wrenches, saturated = self.model.advance_flat(self._flat, self.tick, self._handle_commands(), k)
+            flat, wrenches, saturated = self.model.advance_flat(self._flat, self.tick, self._handle_commands(), k, self._jacobian_cache())
             fault = self._output_fault(flat, wrenches)
             if fault is not None:
                 raise ArithmeticError(f"output guard: {fault}; nothing of it was published")
@@ -1282,7 +1293,7 @@ class SessionCore:
         ticks = np.array([e[0] for e in queue], dtype=np.int64)
         ks = np.array([e[1] for e in queue], dtype=np.int64)
         try:
-            flats, wrenches, saturated = self.model.advance_flat_batch(self._flat, ticks, np.stack([e[2] for e in queue]), ks)
+            flats, wrenches, saturated = self.model.advance_flat_batch(self._flat, ticks, np.stack([e[2] for e in queue]), ks, self._jacobian_cache())
         except PHYSICS_ERRORS as exc:
             raise DeferredPhysicsError(f"physics steps {ticks[0]}..{ticks[-1] + ks[-1] - 1} failed ({exc}) while deferred") from exc
         row = 0
@@ -1348,28 +1359,25 @@ class SessionCore:
         states = min(span, int(span * self.cfg.dt * self.params.state_rate_hz)) + 2  # (at most one a tick)
         st_cap = inputs + states + 4
         w_cap = n * (inputs + span // max(1, self.params.wrench_every_ticks) + 2)
-        fast = self._compiled_slots()
-        st_tick, st_k = np.empty(st_cap, dtype=np.int64), np.empty(st_cap, dtype=np.int64)
-        st_packed = np.empty((st_cap, 40 * n + 8))
-        w_slot, w_tick, w_row = np.empty(w_cap, dtype=np.int64), np.empty(w_cap, dtype=np.int64), np.empty(w_cap, dtype=np.int64)
-        w_seq, w_client, w_status = np.empty(w_cap, dtype=np.uint64), np.empty(w_cap, dtype=np.int64), np.empty(w_cap, dtype=np.int64)
-        s_tick, s_stretch = np.empty(states, dtype=np.int64), np.empty(states, dtype=np.int64)
+        slots = self._compiled_slots()
+        stretches, st_packed = np.empty(st_cap, dtype=layout.STRETCH), np.empty((st_cap, COMMANDS.size(n=n)))
+        wrench_rows, state_rows = np.empty(w_cap, dtype=layout.WRENCH_ROW), np.empty(states, dtype=layout.STATE_ROW)
         s_status, s_seq = np.empty((states, n), dtype=np.int64), np.empty((states, n), dtype=np.uint64)
         state_slot = np.array([self._state_slot], dtype=np.int64)
         tick0 = self.tick
         i, tick, n_st, n_w, n_s, why = ci.run_handle_poses(
             batch.apply_tick, batch.slot_of, batch.receive_ns, batch.payload, batch.offsets, start, tick0,
-            self._session_bytes, self._trainee_bytes, self._trainee_lengths, self._compiled_fparams(),
-            self._compiled_iparams(max_ticks), *fast, self._kick, state_slot,
-            st_tick, st_k, st_packed, w_slot, w_tick, w_row, w_seq, w_client, w_status, s_tick, s_stretch, s_status, s_seq,
+            self._session_bytes, self._trainee_bytes, self._trainee_lengths, self._compiled_params(max_ticks), slots,
+            self._kick, state_slot, stretches, st_packed, wrench_rows, state_rows, s_status, s_seq,
         )  # fmt: skip
-        self._sync_compiled_slots(fast, batch, start, i)
+        self._sync_compiled_slots(slots, batch, start, i)
         self._state_slot = int(state_slot[0])
         if tick > tick0:
             if self._deferred:
                 self._settle()
             try:
-                flats, wrenches, saturated = self.model.advance_flat_batch(self._flat, st_tick[:n_st], st_packed[:n_st], st_k[:n_st])
+                flats, wrenches, saturated = self.model.advance_flat_batch(
+                    self._flat, stretches["tick"][:n_st], st_packed[:n_st], stretches["ticks"][:n_st], self._jacobian_cache())
             except PHYSICS_ERRORS as exc:
                 raise DeferredPhysicsError(f"physics steps {tick0}..{tick - 1} failed ({exc}) while deferred") from exc
             dt = self.cfg.dt
@@ -1378,17 +1386,18 @@ class SessionCore:
             base = self._wrench_trace_rows
             self._wrench_traces.append((wrenches, saturated))
             self._wrench_trace_rows += tick - tick0
-            w_ticks = w_tick[:n_w]
             if n_w:
+                w = wrench_rows[:n_w]
+                w_ticks = w["tick"]
                 self._wrench_blocks.append((
-                    w_slot[:n_w], w_ticks.astype(np.uint64), (w_ticks + offset) * dt, w_seq[:n_w], w_client[:n_w], w_status[:n_w],
-                    w_row[:n_w] + base,
+                    w["slot"].copy(), w_ticks.astype(np.uint64), (w_ticks + offset) * dt, w["seq"].copy(), w["client_time_ns"].copy(),
+                    w["status"].copy(), w["trace_row"] + base,
                 ))  # fmt: skip
             if n_s:
-                s_ticks, wrench_to_lc = s_tick[:n_s], self.model.wrench_to_lc
+                s_ticks, wrench_to_lc = state_rows["tick"][:n_s].copy(), self.model.wrench_to_lc
                 self._state_rows.append(StateRows(
                     tick=s_ticks.astype(np.uint64), sim_time=(s_ticks + offset) * dt, paused=np.zeros(n_s, dtype=bool),
-                    recording=np.full(n_s, self.recording), flat=flats[s_stretch[:n_s]],
+                    recording=np.full(n_s, self.recording), flat=flats[state_rows["stretch"][:n_s]],
                     wrench_to_lc=np.broadcast_to(wrench_to_lc, (n_s, *wrench_to_lc.shape)), status=s_status[:n_s],
                     last_seq=s_seq[:n_s],
                 ))  # fmt: skip
@@ -1398,73 +1407,57 @@ class SessionCore:
         self._commands_stale.update(range(n))
         return i, why
 
-    def _compiled_slots(self) -> tuple[np.ndarray, ...]:
-        """The slots' fields as :func:`compiled_inputs.run_handle_poses` takes them (copies)."""
-        slots = self.slots
-        n = len(slots)
-        eye = np.eye(4)
-        return (
-            np.array([s.last_seq or 0 for s in slots], dtype=np.uint64),
-            np.array([s.last_seq is not None for s in slots]),
-            np.array([s.accepted for s in slots], dtype=np.int64),
-            np.array([s.status for s in slots], dtype=np.int64),
-            np.array([s.last_input_tick or 0 for s in slots], dtype=np.int64),
-            np.array([s.last_input_tick is not None for s in slots]),
-            np.array([s.needs_anchor for s in slots]),
-            np.array([s.raw_T is not None for s in slots]),
-            np.array([s.last_client_time_ns for s in slots], dtype=np.int64),
-            np.array([s.last_receive_time_ns for s in slots], dtype=np.int64),
-            np.array([s.answer_pending for s in slots]),
-            np.array([s.tokens for s in slots], dtype=np.float64),
-            np.array([s.bucket_tick for s in slots], dtype=np.int64),
-            np.array([s.bucket_time_ns for s in slots], dtype=np.int64),
-            np.array([s.receive_times[-1] if s.receive_times else -(2**63) for s in slots], dtype=np.int64),
-            np.array([s.raw_T if s.raw_T is not None else eye for s in slots], dtype=np.float64).reshape(n, 4, 4),
-            np.array([s.raw_quat if s.raw_quat is not None else (1.0, 0.0, 0.0, 0.0) for s in slots], dtype=np.float64),
-            np.array([s.raw_time for s in slots], dtype=np.float64),
-            np.array([s.velocity for s in slots], dtype=np.float64).reshape(n, 3),
-            np.array([s.omega for s in slots], dtype=np.float64).reshape(n, 3),
-            np.array([s.grip for s in slots], dtype=np.float64).reshape(n, 4, 4),
-        )
+    def _compiled_slots(self) -> np.ndarray:
+        """The slots as :func:`compiled_inputs.run_handle_poses` takes them (:data:`layout.SLOT`, a copy)."""
+        slots = np.zeros(len(self.slots), dtype=layout.SLOT)
+        for s, row in zip(self.slots, slots, strict=True):
+            for name in ("accepted", "status", "needs_anchor", "last_client_time_ns", "last_receive_time_ns", "answer_pending",
+                         "tokens", "bucket_tick", "bucket_time_ns", "raw_time", "velocity", "omega", "grip"):  # fmt: skip
+                row[name] = getattr(s, name)
+            row["last_seq"], row["has_seq"] = s.last_seq or 0, s.last_seq is not None
+            row["last_input_tick"], row["has_input_tick"] = s.last_input_tick or 0, s.last_input_tick is not None
+            row["has_raw"] = s.raw_T is not None
+            row["raw_T"] = s.raw_T if s.raw_T is not None else np.eye(4)
+            row["raw_quat"] = s.raw_quat if s.raw_quat is not None else (1.0, 0.0, 0.0, 0.0)
+            row["last_appended_ns"] = s.receive_times[-1] if s.receive_times else -(2**63)
+        return slots
 
-    def _sync_compiled_slots(self, fast: tuple[np.ndarray, ...], batch: InputBatch, start: int, stop: int) -> None:
+    def _sync_compiled_slots(self, slots: np.ndarray, batch: InputBatch, start: int, stop: int) -> None:
         """Write back what :func:`compiled_inputs.run_handle_poses` changed of the slots (inputs ``start:stop`` taken)."""
-        (last_seq, has_seq, accepted, status, last_input_tick, has_input_tick, needs_anchor, has_raw, last_client,
-         last_receive, answer_pending, tokens, bucket_tick, bucket_time, _appended, raw_T, raw_quat, raw_time, velocity,
-         omega, _grip) = fast  # fmt: skip
         taken = batch.slot_of[start:stop]
-        for s in self.slots:
-            k = s.index
-            if status[k] == pb.TRAINEE_STATUS_RELEASED and s.status != status[k]:  # let go (_update_status)
+        for s, row in zip(self.slots, slots, strict=True):
+            if row["status"] == pb.TRAINEE_STATUS_RELEASED and s.status != row["status"]:  # let go (_update_status)
                 s.measured = np.zeros(6)
-            s.status, s.needs_anchor, s.answer_pending = int(status[k]), bool(needs_anchor[k]), bool(answer_pending[k])
-            s.last_seq = int(last_seq[k]) if has_seq[k] else None
-            mine = batch.receive_ns[start:stop][taken == k]
+            s.status, s.needs_anchor, s.answer_pending = int(row["status"]), bool(row["needs_anchor"]), bool(row["answer_pending"])
+            s.last_seq = int(row["last_seq"]) if row["has_seq"] else None
+            mine = batch.receive_ns[start:stop][taken == s.index]
             if not mine.size:
                 continue
-            s.accepted = int(accepted[k])
-            s.last_input_tick = int(last_input_tick[k]) if has_input_tick[k] else None
-            s.last_client_time_ns, s.last_receive_time_ns = int(last_client[k]), int(last_receive[k])
-            s.tokens, s.bucket_tick, s.bucket_time_ns = float(tokens[k]), int(bucket_tick[k]), int(bucket_time[k])
-            s.raw_T, s.raw_quat, s.raw_time = raw_T[k].copy(), raw_quat[k].tolist(), float(raw_time[k])
-            s.velocity, s.omega = velocity[k].copy(), omega[k].copy()
+            s.accepted = int(row["accepted"])
+            s.last_input_tick = int(row["last_input_tick"]) if row["has_input_tick"] else None
+            s.last_client_time_ns, s.last_receive_time_ns = int(row["last_client_time_ns"]), int(row["last_receive_time_ns"])
+            s.tokens, s.bucket_tick, s.bucket_time_ns = float(row["tokens"]), int(row["bucket_tick"]), int(row["bucket_time_ns"])
+            s.raw_T, s.raw_quat, s.raw_time = row["raw_T"].copy(), row["raw_quat"].tolist(), float(row["raw_time"])
+            s.velocity, s.omega = row["velocity"].copy(), row["omega"].copy()
             s.receive_times.extend(mine.tolist())  # (the compiled path took them in order: one cut at the end)
             _keep_last_second(s.receive_times)
 
-    def _compiled_fparams(self) -> np.ndarray:
+    def _compiled_params(self, max_ticks: int) -> np.ndarray:
+        """The limits and rates :func:`compiled_inputs.run_handle_poses` applies (:data:`layout.INPUT_PARAMS`)."""
         p = self.params
-        return np.array([
-            self.cfg.dt, p.max_jump_m, p.max_extrapolation_speed, p.max_extrapolation_rate, p.burst, self._refill_per_s["vr"],
-            p.max_extrapolation_s, p.state_rate_hz, codec.QUATERNION_NORM_TOLERANCE, codec.MAX_POSITION_M,
-            p.max_rotation_jump_rad,
-        ], dtype=np.float64)  # fmt: skip
-
-    def _compiled_iparams(self, max_ticks: int) -> np.ndarray:
-        p = self.params
-        return np.array([
-            self._stale_ticks, self._release_ticks, p.wrench_every_ticks, int(p.answer_promptly), self._kick_until,
-            codec.MAX_MESSAGE_BYTES, max_ticks,
-        ], dtype=np.int64)  # fmt: skip
+        params = np.zeros(1, dtype=layout.INPUT_PARAMS)
+        values = dict(
+            dt=self.cfg.dt, max_jump_m=p.max_jump_m, max_extrapolation_speed=p.max_extrapolation_speed,
+            max_extrapolation_rate=p.max_extrapolation_rate, burst=p.burst, refill_per_s=self._refill_per_s["vr"],
+            max_extrapolation_s=p.max_extrapolation_s, state_rate_hz=p.state_rate_hz,
+            quaternion_tolerance=codec.QUATERNION_NORM_TOLERANCE, max_position_m=codec.MAX_POSITION_M,
+            max_rotation_jump_rad=p.max_rotation_jump_rad, stale_ticks=self._stale_ticks, release_ticks=self._release_ticks,
+            wrench_every_ticks=p.wrench_every_ticks, answer_promptly=p.answer_promptly, kick_until=self._kick_until,
+            max_message_bytes=codec.MAX_MESSAGE_BYTES, max_ticks=max_ticks,
+        )  # fmt: skip
+        for name in layout.INPUT_PARAMS.names:  # (every field set: a KeyError if the table grows without this)
+            params[0][name] = values[name]
+        return params
 
     def _wrench_ticks(self, tick0: int, k: int) -> tuple[int, ...]:
         """The j of a stretch of ``k`` ticks from ``tick0`` whose tick ``tick0 + j + 1`` may have WrenchOuts
