@@ -494,6 +494,7 @@ def quaternion_of_matrix(m: np.ndarray) -> tuple[float, float, float, float] | N
 def warm_up() -> None:
     """Compile (or load from numba's cache) the bulk comparison, as replay calls it (set-up calls this,
     so no first replay pays for compilation): a few ticks of a default session, compared with themselves."""
+    drop_stale_caches()
     from cocarry.recordings import reader
     from cocarry.server.session import ROLE_OF_CONFIG, SessionCore, default_session_toml
 
@@ -511,7 +512,11 @@ def warm_up() -> None:
     reader.preload_compiled()
 
 
-try:  # before the first call: _encode_state compiles physics' team_and_internal_compiled into itself
-    drop_stale_cache(Path(_encode_state._cache._cache_path), Path(physics.__file__), "wire_match.*.nb[ic]", "wire_match.physics-sha256")
-except (AttributeError, OSError):  # another numba, or no writable cache folder
-    pass
+def drop_stale_caches() -> bool:
+    """Drop the encoders' cached machine code if :mod:`cocarry.server.physics` changed since (``_encode_state``
+    compiles ``physics.team_and_internal_compiled`` into itself; numba checks only this file). :func:`warm_up` calls it."""
+    try:
+        return drop_stale_cache(Path(_encode_state._cache._cache_path), Path(physics.__file__), "wire_match.*.nb[ic]",
+                                "wire_match.physics-sha256")  # fmt: skip
+    except (AttributeError, OSError):  # another numba, or no writable cache folder
+        return False

@@ -434,8 +434,11 @@ def run_handle_poses(
     return i, t, n_st, n_w, n_s, stop
 
 
-try:  # run_handle_poses compiles kernels.pack_commands_into into itself: a change to kernels.py must drop it
-    drop_stale_cache(Path(run_handle_poses._cache._cache_path), Path(kernels.__file__),
-                     "compiled_inputs.*.nb[ic]", "compiled_inputs.kernels-sha256")  # fmt: skip
-except (AttributeError, OSError):  # another numba, or no writable cache folder
-    pass
+def drop_stale_caches() -> bool:
+    """Drop :func:`run_handle_poses`' cached machine code if :mod:`cocarry.server.kernels` changed since
+    (it compiles ``kernels.pack_commands_into`` into itself; numba checks only this file). ``physics.warm_up`` calls it."""
+    try:
+        return drop_stale_cache(Path(run_handle_poses._cache._cache_path), Path(kernels.__file__),
+                                "compiled_inputs.*.nb[ic]", "compiled_inputs.kernels-sha256")  # fmt: skip
+    except (AttributeError, OSError):  # another numba, or no writable cache folder
+        return False

@@ -564,6 +564,39 @@ def ik_references(
     return q_ref, qd, qdd, qddd, singular
 
 
+@njit(cache=True, inline="always")
+def jerk_demand(q_ref, qd_ref, qdd_ref, qddd_ref, q, qd, qdd, kp, kd, ka):  # noqa: ANN001, ANN201
+    """Paper eq. 3, the controller's jerk: q⃛_r + k_a (q̈_r − q̈) + k_d (q̇_r − q̇) + k_p (q_r − q)
+    (scalars or arrays alike; the general step and :func:`session_ticks_batch` both call this).
+
+    >>> float(jerk_demand(1.0, 0.0, 0.0, 0.5, 0.75, 0.0, 0.0, 100.0, 10.0, 1.0))
+    25.5
+    """
+    return qddd_ref + ka * (qdd_ref - qdd) + kd * (qd_ref - qd) + kp * (q_ref - q)
+
+
+@njit(cache=True, inline="always")
+def motor_voltage(tau_req, tau_req_dot, qd, La, Ra, k_t, back_emf):  # noqa: ANN001, ANN201
+    """The inverse system's armature voltage (paper eq. 2 inverted): U = L_a τ̇/k_t + R_a τ/k_t + k_e q̇.
+
+    >>> float(motor_voltage(2.0, 0.0, 1.0, 0.001, 0.5, 0.1, 0.2))
+    10.2
+    """
+    return La * (tau_req_dot / k_t) + Ra * (tau_req / k_t) + back_emf * qd
+
+
+@njit(cache=True, inline="always")
+def armature_current(U, qd, current, decay, back_emf, Ra):  # noqa: ANN001, ANN201
+    """The armature current after a step at voltage U, exactly: i_ss + (i − i_ss)·decay,
+    i_ss = (U − k_e q̇)/R_a, decay = exp(−R_a dt / L_a).
+
+    >>> float(armature_current(1.0, 0.0, 0.0, 0.0, 0.1, 0.5))
+    2.0
+    """
+    ss = (U - back_emf * qd) / Ra
+    return ss + (current - ss) * decay
+
+
 @njit(cache=True)
 def inverse_system(
     tau_dyn: np.ndarray,
@@ -594,7 +627,7 @@ def inverse_system(
     m = q.shape[0]
     U = np.empty((m, 6))
     for k in range(m):
-        jerk = qddd_ref[k] + ka * (qdd_ref[k] - qdd[k]) + kd * (qd_ref[k] - qd[k]) + kp * (q_ref[k] - q[k])
+        jerk = jerk_demand(q_ref[k], qd_ref[k], qdd_ref[k], qddd_ref[k], q[k], qd[k], qdd[k], kp, kd, ka)
         tau_req = tau_dyn[k] + damping * qd[k] + _mtv6(J[k], F_tip[k])
         tau_req_dot = (
             _mv6(dtau_dq[k], qd[k])
@@ -604,7 +637,7 @@ def inverse_system(
             + _mtv6(Jdot[k], F_tip[k])
             + _mtv6(J[k], F_tip_dot[k])
         )
-        U[k] = La * (tau_req_dot / k_t) + Ra * (tau_req / k_t) + back_emf * qd[k]
+        U[k] = motor_voltage(tau_req, tau_req_dot, qd[k], La, Ra, k_t, back_emf)
     return U
 
 
@@ -626,8 +659,7 @@ def plant_torques(
     current_new = np.empty((m, 6))
     tau = np.empty((m, 6))
     for k in range(m):
-        ss = (U[k] - back_emf * qd[k]) / Ra
-        current_new[k] = ss + (current[k] - ss) * decay
+        current_new[k] = armature_current(U[k], qd[k], current[k], decay, back_emf, Ra)
         tau[k] = k_t * current_new[k] - damping * qd[k] - _mtv6(J[k], F_tip[k])
     return current_new, tau
 
@@ -675,16 +707,11 @@ def end_effectors(q: np.ndarray, qd: np.ndarray, J: np.ndarray, T_bs: np.ndarray
     return ee, V
 
 
-_warm = False
-
-
 def warm_up() -> None:
-    """Compile (or load from numba's on-disk cache) every kernel once per process, so that the
-    first real step of a running server is not the one that pays for compilation."""
-    global _warm
-    if _warm:
-        return
-    _warm = True
+    """Compile (or load from numba's on-disk cache) every kernel, so that the first real step of a
+    running server is not the one that pays for compilation; stale caches dropped first. Explicit:
+    a server's start, set-up and the test suite call it (importing this module does nothing)."""
+    drop_stale_caches()
     eye = np.eye(4)
     z6 = np.zeros(6)
     exp6(z6)
@@ -1113,7 +1140,8 @@ def session_ticks_batch(ks, tick0s, packed, cf, ints, s_in, s_outs, trace_wrench
                 ik_n[k] = ik[k] + 1 if singular[k] else ik[k]
                 # 2. inverse system with the estimated chain (paper eq. 3), then the true motors
                 for i in range(nj):
-                    jerk[i] = refs[3, k, i] + ka[i] * (refs[2, k, i] - qdd_c[k, i]) + kd[i] * (refs[1, k, i] - qd_c[k, i]) + kp[i] * (refs[0, k, i] - q_c[k, i])
+                    jerk[i] = jerk_demand(refs[0, k, i], refs[1, k, i], refs[2, k, i], refs[3, k, i], q_c[k, i], qd_c[k, i], qdd_c[k, i],
+                                          kp[i], kd[i], ka[i])  # fmt: skip
                 chain.rnea_rate_into(
                     kind, axis, vec3[fl.CONSTANTS_EST_PLACEMENT], rows[fl.CONSTANTS_EST_MASS], vec3[fl.CONSTANTS_EST_COM],
                     inertia[fl.CONSTANTS_EST_INERTIA], rows[fl.CONSTANTS_EST_ARMATURE], ends[fl.CONSTANTS_EST_GRAVITY],
@@ -1128,9 +1156,8 @@ def session_ticks_batch(ks, tick0s, packed, cf, ints, s_in, s_outs, trace_wrench
                         JFd += J[k, r, i] * Fd[r]
                     tau_req = tau[i] + est_d[i] * qd_c[k, i] + JF
                     tau_req_dot = rate[i] + est_d[i] * qdd_c[k, i] + JdF + JFd
-                    U = est_La[i] * (tau_req_dot / est_kt[i]) + est_Ra[i] * (tau_req / est_kt[i]) + est_emf[i] * qd_c[k, i]
-                    ss = (U - tr_emf[i] * qd_c[k, i]) / tr_Ra[i]
-                    cur_n[k, i] = ss + (cur_c[k, i] - ss) * decay[i]
+                    U = motor_voltage(tau_req, tau_req_dot, qd_c[k, i], est_La[i], est_Ra[i], est_kt[i], est_emf[i])
+                    cur_n[k, i] = armature_current(U, qd_c[k, i], cur_c[k, i], decay[i], tr_emf[i], tr_Ra[i])
                     acc[i] = tr_kt[i] * cur_n[k, i] - tr_d[i] * qd_c[k, i] - JF  # joint torque for the plant
                 # 3. the true plant: q̈ = M⁻¹(τ − c), semi-implicit Euler
                 chain.forward_dynamics_into(
@@ -1186,8 +1213,11 @@ def drop_stale_cache(cache_dir: Path, source: Path, pattern: str, stamp_name: st
     return dropped
 
 
-try:  # before the first call: so no process runs session_ticks with old robot dynamics
-    drop_stale_cache(Path(session_ticks._cache._cache_path), Path(chain.__file__),
-                     "kernels.session_ticks*-*.nb[ic]", "kernels.session_ticks.chain-sha256")  # fmt: skip (and the batch)
-except (AttributeError, OSError):  # another numba, or no writable cache folder (then numba caches nothing there)
-    pass
+def drop_stale_caches() -> bool:
+    """Drop :func:`session_ticks`' cached machine code if :mod:`cocarry.server.chain` changed since
+    (numba checks only this file): call before the first step of a process (:func:`warm_up` does)."""
+    try:
+        return drop_stale_cache(Path(session_ticks._cache._cache_path), Path(chain.__file__),
+                                "kernels.session_ticks*-*.nb[ic]", "kernels.session_ticks.chain-sha256")  # fmt: skip (and the batch)
+    except (AttributeError, OSError):  # another numba, or no writable cache folder (then numba caches nothing there)
+        return False

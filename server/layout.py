@@ -20,7 +20,7 @@ the member): numba's reshape costs ~20 ns and every view a reference count, so t
 few views and swap them whole.
 
 >>> STATE.size(n=2, nj=6)
-118
+250
 >>> v = STATE.views(np.zeros(STATE.size(n=2)), n=2)
 >>> v.proxy_T.shape, v.P.shape, STATE.member("P", "handle_T")
 ((2, 4, 4), (3, 2, 4, 4), 2)

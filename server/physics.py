@@ -266,7 +266,6 @@ class SessionModel:
     """Constants of one session (built once from its config) and the pure step over :class:`PhysicsState`."""
 
     def __init__(self, cfg: SessionConfig):
-        kernels.warm_up()
         self.cfg = cfg
         self.n = len(cfg.trainees)
         self.dt = cfg.dt
@@ -638,7 +637,11 @@ def warm_up() -> None:
     """Compile (or load from numba's cache) everything a session step runs, with the compiled
     step's exact call signature: build one default session model, which takes one step (set-up
     and the test suite call this, so no server start-up deadline pays for compilation)."""
+    from cocarry.server import compiled_inputs
     from cocarry.server.config import default_config
+
+    kernels.warm_up()
+    compiled_inputs.drop_stale_caches()
 
     model = SessionModel(default_config(2))
     model.team_and_internal_wrench(np.zeros((2, 6)))

@@ -410,6 +410,9 @@ class TrainingServer:
         """Open Zenoh, claim every session (refusing ones another server owns), start the physics thread."""
         if self._zenoh is not None:
             return
+        from cocarry.server import physics
+
+        physics.warm_up()  # compile (or load from numba's cache) before the first tick's deadline: explicit, not at import
         try:
             self._zenoh = zenoh.open(self._zenoh_config())
         except zenoh.ZError as exc:

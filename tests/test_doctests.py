@@ -8,8 +8,8 @@ import importlib
 import pytest
 
 MODULES = [
-    "cocarry.server.spatial", "cocarry.server.chain", "cocarry.server.robot", "cocarry.server.physics", "cocarry.server.config",
-    "cocarry.server.session", "cocarry.recordings.wire_match",
+    "cocarry.server.spatial", "cocarry.server.chain", "cocarry.server.robot", "cocarry.server.physics", "cocarry.server.kernels",
+    "cocarry.server.layout", "cocarry.server.session", "cocarry.recordings.wire_match",
 ]
 
 
@@ -17,5 +17,5 @@ MODULES = [
 def test_docstring_examples(name):
     module = importlib.import_module(name)
     result = doctest.testmod(module, optionflags=doctest.ELLIPSIS)
-    assert result.attempted > 0 or name.endswith("config")
+    assert result.attempted > 0, f"{name} is listed here but has no docstring example"
     assert result.failed == 0
