@@ -740,15 +740,16 @@ def stage_references(
     T_sb: np.ndarray, proxy_T: np.ndarray, hist: np.ndarray, wrench: np.ndarray, wrench_prev: np.ndarray,
     min_cos: float, max_step: float, dt: float, refs: np.ndarray, new_hist: np.ndarray, singular: np.ndarray, T: np.ndarray,
 ) -> int:
-    """IK references and their derivatives into ``refs`` (≥ 5, M, 6: q, q̇, q̈, q⃛; then Ḟ_tip as refs[4]),
+    """IK references and their derivatives into ``refs`` (the scratch's stack: q, q̇, q̈, q⃛, then Ḟ_tip),
     the new reference history (newest first) into ``new_hist``; returns how many targets were singular.
     T: a 4×4 scratch."""
-    ik_references_into(T_sb, proxy_T, hist, min_cos, max_step, dt, refs[0], refs[1], refs[2], refs[3], singular, T)
+    ik_references_into(T_sb, proxy_T, hist, min_cos, max_step, dt, refs[fl.SCRATCH_Q_REF], refs[fl.SCRATCH_QD_REF],
+                       refs[fl.SCRATCH_QDD_REF], refs[fl.SCRATCH_QDDD_REF], singular, T)  # fmt: skip
     count = 0
     for k in range(proxy_T.shape[0]):
         for i in range(6):
-            refs[4, k, i] = (wrench[k, i] - wrench_prev[k, i]) / dt
-            new_hist[k, 0, i] = refs[0, k, i]
+            refs[fl.SCRATCH_F_TIP_RATE, k, i] = (wrench[k, i] - wrench_prev[k, i]) / dt
+            new_hist[k, 0, i] = refs[fl.SCRATCH_Q_REF, k, i]
             new_hist[k, 1, i] = hist[k, 0, i]
             new_hist[k, 2, i] = hist[k, 1, i]
         if singular[k]:
@@ -982,7 +983,7 @@ def energy_flows(
 def jacobian_cache(n: int, nj: int) -> np.ndarray:
     """An empty cache of the last robot Jacobians of :func:`session_ticks`: per trainee a row
     (valid, q (nj), q̇ (nj), J_b (6, nj), dJ_b/dt (6, nj))."""
-    return np.zeros((n, 1 + 14 * nj))
+    return np.zeros((n, fl.jacobians_size(n, nj)))
 
 
 @njit(cache=True, inline="always")
@@ -995,30 +996,30 @@ def _same(a, b):  # noqa: ANN001, ANN202
 def _cached_jacobian(row: np.ndarray, q: np.ndarray, qd: np.ndarray, J: np.ndarray, Jd: np.ndarray) -> bool:
     """J, Jd from a :func:`jacobian_cache` row if it holds them for exactly (q, q̇)."""
     nj = q.shape[0]
-    if row[0] != 1.0:
+    c = fl.jacobians_views(row, 0, nj)
+    if c.valid[0] != 1.0:
         return False
     for i in range(nj):
-        if not (_same(row[1 + i], q[i]) and _same(row[1 + nj + i], qd[i])):
+        if not (_same(c.q[i], q[i]) and _same(c.qd[i], qd[i])):
             return False
-    o = 1 + 2 * nj
     for r in range(6):
-        for c in range(nj):
-            J[r, c] = row[o + r * nj + c]
-            Jd[r, c] = row[o + 6 * nj + r * nj + c]
+        for j in range(nj):
+            J[r, j] = c.J[r, j]
+            Jd[r, j] = c.Jd[r, j]
     return True
 
 
 @njit(cache=True, inline="always")
 def _store_jacobian(row: np.ndarray, q: np.ndarray, qd: np.ndarray, J: np.ndarray, Jd: np.ndarray) -> None:
     nj = q.shape[0]
-    row[0] = 1.0
-    o = 1 + 2 * nj
+    c = fl.jacobians_views(row, 0, nj)
+    c.valid[0] = 1.0
     for i in range(nj):
-        row[1 + i], row[1 + nj + i] = q[i], qd[i]
+        c.q[i], c.qd[i] = q[i], qd[i]
     for r in range(6):
-        for c in range(nj):
-            row[o + r * nj + c] = J[r, c]
-            row[o + 6 * nj + r * nj + c] = Jd[r, c]
+        for j in range(nj):
+            c.J[r, j] = J[r, j]
+            c.Jd[r, j] = Jd[r, j]
 
 
 @njit(cache=True, inline="always")
@@ -1091,29 +1092,18 @@ def session_ticks_batch(ks, tick0s, packed, cf, ints, s_in, s_outs, trace_wrench
     cws = chain.Workspace(nj, np.complex128)
     Jc = np.empty((6, nj), np.complex128)
     singular = np.zeros(n, dtype=np.bool_)
-    # One scratch buffer: two flat states (this tick's start and its end, swapped after each tick),
-    # then J, dJ/dt at both, M and its factor, the joint vectors, the references, V_E, 4×4 and 6-vector scratch.
-    size, m6, mJ = s_in.shape[0], 6 * n, 6 * n * nj
-    buf = np.zeros(2 * size + 4 * mJ + 2 * nj * nj + 4 * nj + 7 * m6 + 80 + 90 + 6)
+    # Two flat states (this tick's start and its end, swapped after each tick) and one scratch (layout.SCRATCH).
+    size = s_in.shape[0]
+    states = np.zeros((2, size))
     for i in range(size):
-        buf[i] = s_in[i]
-    s_c, s_n = buf[:size], buf[size : 2 * size]
-    o = 2 * size
-    Js = buf[o : o + 4 * mJ].reshape((4, n, 6, nj))
-    o += 4 * mJ
-    J, Jd, J_new, Jd_new = Js[0], Js[1], Js[2], Js[3]
-    ML = buf[o : o + 2 * nj * nj].reshape((2, nj, nj))
-    o += 2 * nj * nj
-    M, L = ML[0], ML[1]
-    vj = buf[o : o + 4 * nj].reshape((4, nj))
-    o += 4 * nj
-    tau, rate, jerk, acc = vj[0], vj[1], vj[2], vj[3]
-    refs = buf[o : o + 7 * m6].reshape((7, n, 6))  # q, q̇, q̈, q⃛, Ḟ_tip references; [5] V_E, [6] the sensors' gaps
-    o += 7 * m6
-    V_E, gaps = refs[5], refs[6]
-    S4 = buf[o : o + 80].reshape((5, 4, 4))
-    S6 = buf[o + 80 : o + 170].reshape((15, 6))
-    kick_off = buf[o + 170 : o + 176]  # zeros: the kick once it has ended
+        states[0, i] = s_in[i]
+    s_c, s_n = states[0], states[1]
+    X = fl.scratch_views(np.zeros(fl.scratch_size(n, nj)), n, nj)
+    Js, ML, vj, refs, S4, S6, kick_off = X.Js, X.ML, X.vj, X.refs, X.S4, X.S6, X.kick_off
+    J, Jd, J_new, Jd_new = Js[fl.SCRATCH_J], Js[fl.SCRATCH_JD], Js[fl.SCRATCH_J_NEW], Js[fl.SCRATCH_JD_NEW]
+    M, L = ML[fl.SCRATCH_M], ML[fl.SCRATCH_L]
+    tau, rate, jerk, acc = vj[fl.SCRATCH_TAU], vj[fl.SCRATCH_TAU_RATE], vj[fl.SCRATCH_JERK], vj[fl.SCRATCH_ACC]
+    V_E, gaps = refs[fl.SCRATCH_V_E], refs[fl.SCRATCH_GAPS]
     T_c, V_c, W_c, P_c, Q_c, hist, ik, E_c = fl.state_views(s_c, n, nj)
     T_n, V_n, W_n, P_n, Q_n, new_hist, ik_n, E_n = fl.state_views(s_n, n, nj)
     for k in range(n):
@@ -1140,14 +1130,15 @@ def session_ticks_batch(ks, tick0s, packed, cf, ints, s_in, s_outs, trace_wrench
                 ik_n[k] = ik[k] + 1 if singular[k] else ik[k]
                 # 2. inverse system with the estimated chain (paper eq. 3), then the true motors
                 for i in range(nj):
-                    jerk[i] = jerk_demand(refs[0, k, i], refs[1, k, i], refs[2, k, i], refs[3, k, i], q_c[k, i], qd_c[k, i], qdd_c[k, i],
+                    jerk[i] = jerk_demand(refs[fl.SCRATCH_Q_REF, k, i], refs[fl.SCRATCH_QD_REF, k, i], refs[fl.SCRATCH_QDD_REF, k, i],
+                                          refs[fl.SCRATCH_QDDD_REF, k, i], q_c[k, i], qd_c[k, i], qdd_c[k, i],
                                           kp[i], kd[i], ka[i])  # fmt: skip
                 chain.rnea_rate_into(
                     kind, axis, vec3[fl.CONSTANTS_EST_PLACEMENT], rows[fl.CONSTANTS_EST_MASS], vec3[fl.CONSTANTS_EST_COM],
                     inertia[fl.CONSTANTS_EST_INERTIA], rows[fl.CONSTANTS_EST_ARMATURE], ends[fl.CONSTANTS_EST_GRAVITY],
                     q_c[k], qd_c[k], qdd_c[k], jerk, cws, tau, rate,
                 )
-                F, Fd = w_c[k], refs[4, k]
+                F, Fd = w_c[k], refs[fl.SCRATCH_F_TIP_RATE, k]
                 for i in range(nj):
                     JF = JdF = JFd = 0.0
                     for r in range(6):

@@ -226,7 +226,34 @@ COMMANDS = FlatRecord(
     "One stretch's handle commands (physics.HandleCommands' fields), a row of SessionModel.advance_flat_batch.",
 )
 
-RECORDS = (STATE, CONSTANTS, COMMANDS)
+JACOBIANS = FlatRecord(
+    "jacobians",
+    (
+        Field("valid", (), "1.0 once the row holds a robot's Jacobians"),
+        Field("q", ("nj",), "the joints they are for"),
+        Field("qd", ("nj",), "and the rates"),
+        Field("J", (6, "nj"), "the body Jacobian there"),
+        Field("Jd", (6, "nj"), "its time derivative"),
+    ),
+    "One robot's row of the compiled step's Jacobian cache (SessionModel.jacobian_cache): the last call's end.",
+)
+
+SCRATCH = FlatRecord(
+    "scratch",
+    (
+        Stack("Js", ("J", "Jd", "J_new", "Jd_new"), ("n", 6, "nj"), "each robot's Jacobian and its rate, at this tick's start and end"),
+        Stack("ML", ("M", "L"), ("nj", "nj"), "a robot's joint-space inertia and its factor"),
+        Stack("vj", ("tau", "tau_rate", "jerk", "acc"), ("nj",), "a robot's joint torques, their rate, the jerk demand, the plant's torque"),
+        Stack("refs", ("q_ref", "qd_ref", "qdd_ref", "qddd_ref", "F_tip_rate", "V_E", "gaps"), ("n", 6),
+              "the IK references and their derivatives, the tip load's rate, the end effectors' twists, the sensors' gaps"),
+        Field("S4", (5, 4, 4), "4×4 scratch"),
+        Field("S6", (15, 6), "6-vector scratch"),
+        Field("kick_off", (6,), "zeros: the kick once it has ended"),
+    ),
+    "The scratch of one call of kernels.session_ticks_batch (one allocation).",
+)
+
+RECORDS = (STATE, CONSTANTS, COMMANDS, JACOBIANS, SCRATCH)
 
 # ---- records of mixed types: numpy structured dtypes, which numba reads by field name -------------------
 # (of fixed size, so one compilation serves every session; ``rec[i].field`` in numba and numpy alike)

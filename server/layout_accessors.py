@@ -164,3 +164,80 @@ def commands_views(buf, n, nj):  # noqa: ARG001
     kick_until = buf[o : o + 1]
     o += 1
     return CommandsViews(active, grip, raw_T, velocity, omega, since_tick, max_extrapolation_s, kick, kick_until)
+
+
+JacobiansViews = namedtuple('JacobiansViews', ['valid', 'q', 'qd', 'J', 'Jd'])
+"""One robot's row of the compiled step's Jacobian cache (SessionModel.jacobian_cache): the last call's end."""
+
+
+
+@njit(cache=True, inline="always")
+def jacobians_size(n, nj):  # noqa: ARG001
+    """Float64 values in a jacobians record."""
+    return 1 + nj + nj + 6 * nj + 6 * nj
+
+
+@njit(cache=True, inline="always")
+def jacobians_views(buf, n, nj):  # noqa: ARG001
+    """Named views of a flat jacobians record (:data:`cocarry.server.layout.JACOBIANS`)."""
+    o = 0
+    valid = buf[o : o + 1]
+    o += 1
+    q = buf[o : o + nj].reshape((nj,))
+    o += nj
+    qd = buf[o : o + nj].reshape((nj,))
+    o += nj
+    J = buf[o : o + 6 * nj].reshape((6, nj))
+    o += 6 * nj
+    Jd = buf[o : o + 6 * nj].reshape((6, nj))
+    o += 6 * nj
+    return JacobiansViews(valid, q, qd, J, Jd)
+
+
+ScratchViews = namedtuple('ScratchViews', ['Js', 'ML', 'vj', 'refs', 'S4', 'S6', 'kick_off'])
+"""The scratch of one call of kernels.session_ticks_batch (one allocation)."""
+
+SCRATCH_J = 0  # scratch.Js[0]
+SCRATCH_JD = 1  # scratch.Js[1]
+SCRATCH_J_NEW = 2  # scratch.Js[2]
+SCRATCH_JD_NEW = 3  # scratch.Js[3]
+SCRATCH_M = 0  # scratch.ML[0]
+SCRATCH_L = 1  # scratch.ML[1]
+SCRATCH_TAU = 0  # scratch.vj[0]
+SCRATCH_TAU_RATE = 1  # scratch.vj[1]
+SCRATCH_JERK = 2  # scratch.vj[2]
+SCRATCH_ACC = 3  # scratch.vj[3]
+SCRATCH_Q_REF = 0  # scratch.refs[0]
+SCRATCH_QD_REF = 1  # scratch.refs[1]
+SCRATCH_QDD_REF = 2  # scratch.refs[2]
+SCRATCH_QDDD_REF = 3  # scratch.refs[3]
+SCRATCH_F_TIP_RATE = 4  # scratch.refs[4]
+SCRATCH_V_E = 5  # scratch.refs[5]
+SCRATCH_GAPS = 6  # scratch.refs[6]
+
+
+@njit(cache=True, inline="always")
+def scratch_size(n, nj):  # noqa: ARG001
+    """Float64 values in a scratch record."""
+    return 4 * n * 6 * nj + 2 * nj * nj + 4 * nj + 7 * n * 6 + 5 * 4 * 4 + 15 * 6 + 6
+
+
+@njit(cache=True, inline="always")
+def scratch_views(buf, n, nj):  # noqa: ARG001
+    """Named views of a flat scratch record (:data:`cocarry.server.layout.SCRATCH`)."""
+    o = 0
+    Js = buf[o : o + 4 * n * 6 * nj].reshape((4, n, 6, nj))
+    o += 4 * n * 6 * nj
+    ML = buf[o : o + 2 * nj * nj].reshape((2, nj, nj))
+    o += 2 * nj * nj
+    vj = buf[o : o + 4 * nj].reshape((4, nj))
+    o += 4 * nj
+    refs = buf[o : o + 7 * n * 6].reshape((7, n, 6))
+    o += 7 * n * 6
+    S4 = buf[o : o + 5 * 4 * 4].reshape((5, 4, 4))
+    o += 5 * 4 * 4
+    S6 = buf[o : o + 15 * 6].reshape((15, 6))
+    o += 15 * 6
+    kick_off = buf[o : o + 6].reshape((6,))
+    o += 6
+    return ScratchViews(Js, ML, vj, refs, S4, S6, kick_off)

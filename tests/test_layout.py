@@ -32,12 +32,13 @@ def test_no_offset_is_counted_by_hand_in_the_compiled_path() -> None:
 @pytest.mark.parametrize("n", [1, 2, 5])
 def test_python_views_and_numba_views_see_the_same_values_by_name(n: int) -> None:
     nj = 6
-    for record, numba_views in ((STATE, layout_accessors.state_views), (CONSTANTS, layout_accessors.constants_views),
-                                (COMMANDS, layout_accessors.commands_views)):  # fmt: skip
+    for record in layout.RECORDS:
+        numba_views = getattr(layout_accessors, f"{record.name}_views")
         buf = np.arange(record.size(n, nj), dtype=float)
         py = record.views(buf, n=n, nj=nj)
         nb = numba_views(buf, n, nj)
         assert sum(np.asarray(getattr(py, p.name)).size for p in record.parts) == buf.size  # the parts tile the record
+        assert getattr(layout_accessors, f"{record.name}_size")(n, nj) == record.size(n, nj)
         for part in record.parts:
             assert np.array_equal(np.asarray(getattr(nb, part.name)).ravel(), np.asarray(getattr(py, part.name)).ravel()), part.name
         # a stack's member index (the generated constant) picks the member Python names
