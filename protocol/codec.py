@@ -124,8 +124,7 @@ def decode(
     if len(data) > max_bytes:
         return Rejection(
             pb.ERROR_OVERSIZED,
-            f"{type_name}: payload of {len(data)} bytes exceeds the {max_bytes}-byte limit; "
-            f"send one message per sample and keep names short",
+            f"{type_name}: payload larger than the {max_bytes}-byte limit; send one message per sample and keep names short",
         )
     try:
         msg = message_type.FromString(data)
