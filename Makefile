@@ -6,10 +6,10 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-# The native client (clients/native, Rust). Its build stays in clients/native/target (gitignored);
-# set CARGO_TARGET_DIR to keep one build for several clones of this machine.
+# The native client (clients/native, Rust). Its build is kept outside the clone, in one folder per
+# machine, so a new clone (CI's) rebuilds only the crate, not zenoh; set CARGO_TARGET_DIR to move it.
 CARGO  ?= $(shell command -v cargo 2>/dev/null || echo $(HOME)/.cargo/bin/cargo)
-CARGO_TARGET_DIR ?= $(CURDIR)/clients/native/target
+CARGO_TARGET_DIR ?= $(HOME)/.cache/cocarry/native-target
 export CARGO_TARGET_DIR
 NATIVE := clients/native
 

@@ -27,7 +27,7 @@ from test_sdk import cocarry_serve
 
 ROOT = Path(__file__).resolve().parents[1]
 NATIVE = ROOT / "clients" / "native"
-TARGET = Path(os.environ.get("CARGO_TARGET_DIR", NATIVE / "target"))
+TARGET = Path(os.environ.get("CARGO_TARGET_DIR", Path.home() / ".cache/cocarry/native-target"))  # the Makefile's
 RELEASE = TARGET / "release"
 LIB = RELEASE / "libcocarry.so"
 HEADER = NATIVE / "include" / "cocarry.h"
