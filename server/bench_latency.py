@@ -14,6 +14,12 @@ I/O floor (``cocarry serve --echo`` echoes from its Zenoh callback, so the
 echo waits for the GIL like the server's inputs do). From the server's Status it reports tick overruns (ticks the
 session clock dropped because the physics could not keep up), the tick rate
 and the server residence time (receive -> publish of the answer).
+
+``--client native`` (or ``both``) plays the trainees through the native client library instead
+(``clients/native``, its ``latency`` example: one process, each trainee joined, 90 Hz), against a
+server started the same way, so what the Python client costs is not counted as the server's. Each
+trainee measures its own round trips; the native run reports the median of the trainees' p50 and
+the worst trainee's p99. ``both`` measures the two clients one after the other in the same run.
 """
 
 from __future__ import annotations
@@ -60,6 +66,8 @@ def configure_latency_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--warmup", type=float, default=1.0, help="seconds before measuring (default 1)")
     p.add_argument("--rate", type=float, default=90.0, help="pose rate per trainee (default 90 Hz)")
     p.add_argument("--trainees-per-session", type=int, default=0, metavar="K", help="split trainees into sessions of K (default: one session)")
+    p.add_argument("--client", choices=("python", "native", "both"), default="python",
+                   help="who plays the trainees: this process in Python, the native client library, or both in turn (default python)")
     if not any(a.dest == "json" for a in p._actions):
         p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
 
@@ -185,7 +193,26 @@ class _Driver:
             pub.undeclare()
 
 
-def _bench_one(n: int, args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
+def native_latency_binary() -> Path:
+    """The native client's ``latency`` example, where ``make native`` builds it (``CARGO_TARGET_DIR``)."""
+    target = Path(os.environ.get("CARGO_TARGET_DIR", Path.home() / ".cache/cocarry/native-target"))
+    return target / "release" / "examples" / "latency"
+
+
+def _native_run(ep: str, session: str, trainees: list[str], args: argparse.Namespace) -> dict[str, Any]:
+    """Run the native ``latency`` example against the server at ``ep``; its JSON, checked."""
+    binary = native_latency_binary()
+    if not binary.is_file():
+        raise RuntimeError(f"the native client is not built ({binary} missing): run `make native`, or set CARGO_TARGET_DIR to its build")
+    cmd = [str(binary), "--connect", ep, "--session", session, "--trainees", ",".join(trainees), "--seconds", str(args.seconds),
+           "--rate", str(args.rate), "--warmup", str(args.warmup), "--json"]  # fmt: skip
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=args.seconds + args.warmup + 60)
+    if done.returncode != 0:
+        raise RuntimeError(f"the native latency client failed (exit {done.returncode}): {done.stderr.strip()[-400:]}")
+    return json.loads(done.stdout)
+
+
+def _bench_one(n: int, args: argparse.Namespace, tmp: Path, client: str = "python") -> dict[str, Any]:
     import zenoh
 
     from cocarry.protocol import cocarry_pb2 as pb
@@ -249,31 +276,48 @@ def _bench_one(n: int, args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
             if time.monotonic() > deadline:
                 raise RuntimeError("bench server never answered its status query")
             time.sleep(0.1)
-        driver = _Driver(z, sessions, proxies, args.rate, server_id)
-        thread = threading.Thread(target=driver.run, name="bench-driver", daemon=True)
-        thread.start()
-        time.sleep(args.warmup)
-        before = {s: status(s) for s in sessions}
-        driver.measuring = True
-        t0 = time.monotonic()
-        time.sleep(args.seconds)
-        driver.measuring = False
-        wall = time.monotonic() - t0
-        after = {s: status(s) for s in sessions}
-        driver.stop.set()
-        thread.join()
-        driver.close()
+        if client == "native":
+            before = {s: status(s) for s in sessions}
+            t0 = time.monotonic()
+            native = _native_run(ep, "bench0", sessions["bench0"], args)
+            wall = time.monotonic() - t0  # (the ticks and overruns: the whole run, its joins and warm-up too)
+            after = {s: status(s) for s in sessions}
+            per = native["per_trainee"]
+            answered = sum(int(t["answered"]) for t in per)
+            latency = {"n": answered, "p50": float(np.median([t["p50_ms"] for t in per])),
+                       "p99": max(float(t["p99_ms"]) for t in per), "max": max(float(t["max_ms"]) for t in per),
+                       "mean": sum(float(t["mean_ms"]) * int(t["answered"]) for t in per) / max(1, answered)}  # fmt: skip
+            sent_per_s = sum(int(t["sent"]) for t in per) / wall
+            echo_ms: dict[str, list[float]] = {"zenoh_floor_ms": [], "server_echo_ms": []}
+        else:
+            driver = _Driver(z, sessions, proxies, args.rate, server_id)
+            thread = threading.Thread(target=driver.run, name="bench-driver", daemon=True)
+            thread.start()
+            time.sleep(args.warmup)
+            before = {s: status(s) for s in sessions}
+            driver.measuring = True
+            t0 = time.monotonic()
+            time.sleep(args.seconds)
+            driver.measuring = False
+            wall = time.monotonic() - t0
+            after = {s: status(s) for s in sessions}
+            driver.stop.set()
+            thread.join()
+            driver.close()
+            latency, echo_ms = _percentiles(driver.latencies_ms), driver.echo_ms
+            sent_per_s = driver.sent_count / (wall + args.warmup)
         overruns = sum(after[s].tick_overruns - before[s].tick_overruns for s in sessions)
         ticks = sum(after[s].tick - before[s].tick for s in sessions)
         residence = [t.latency_ms for s in sessions for t in after[s].trainees if t.latency_ms > 0]
         return {
+            "client": client,
             "trainees": n,
             "sessions": len(sessions),
             "seconds": wall,
-            "poses_sent_per_s": driver.sent_count / (wall + args.warmup),
-            "latency_ms": _percentiles(driver.latencies_ms),
-            "zenoh_floor_ms": _percentiles(driver.echo_ms["zenoh_floor_ms"]),
-            "server_echo_ms": _percentiles(driver.echo_ms["server_echo_ms"]),
+            "poses_sent_per_s": sent_per_s,
+            "latency_ms": latency,
+            "zenoh_floor_ms": _percentiles(echo_ms["zenoh_floor_ms"]),
+            "server_echo_ms": _percentiles(echo_ms["server_echo_ms"]),
             "tick_overruns": int(overruns),
             "ticks_per_s_per_session": ticks / wall / len(sessions),
             "real_time_fraction": ticks / (wall * 1000.0 * len(sessions)),
@@ -298,13 +342,13 @@ def _bench_one(n: int, args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
 def format_latency(result: dict[str, Any]) -> str:
     lines = [
         f"pose -> wrench latency over Zenoh loopback ({result['machine']['cpus']} CPUs, load {result['machine']['load_before']})",
-        f"{'trainees':>8} {'p50 ms':>8} {'p99 ms':>8} {'max ms':>8} {'floor p50':>9} {'floor p99':>9} {'srv echo p99':>12} {'overruns':>9} {'real time':>9}",
+        f"{'client':>7} {'trainees':>8} {'p50 ms':>8} {'p99 ms':>8} {'max ms':>8} {'floor p50':>9} {'floor p99':>9} {'srv echo p99':>12} {'overruns':>9} {'real time':>9}",
     ]
     for r in result["runs"]:
         lat, floor, srv = r["latency_ms"], r["zenoh_floor_ms"], r["server_echo_ms"]
         fmt = lambda v: f"{v:8.2f}" if v is not None else "       -"  # noqa: E731
         lines.append(
-            f"{r['trainees']:>8} {fmt(lat['p50'])} {fmt(lat['p99'])} {fmt(lat['max'])} {fmt(floor['p50']):>9} {fmt(floor['p99']):>9} {fmt(srv['p99']):>12} "
+            f"{r['client']:>7} {r['trainees']:>8} {fmt(lat['p50'])} {fmt(lat['p99'])} {fmt(lat['max'])} {fmt(floor['p50']):>9} {fmt(floor['p99']):>9} {fmt(srv['p99']):>12} "
             f"{r['tick_overruns']:>9} {r['real_time_fraction']:>8.0%}"
         )
     t = result["target"]
@@ -319,10 +363,14 @@ def run_latency_bench(args: argparse.Namespace) -> dict[str, Any]:
     machine = {"cpus": os.cpu_count(), "load_before": [round(v, 2) for v in os.getloadavg()]}
     runs = []
     with tempfile.TemporaryDirectory(prefix="cocarry-bench-") as tmp:
-        for n in tqdm(args.trainees, desc="bench latency", unit="run", file=sys.stderr):
-            runs.append(_bench_one(n, args, Path(tmp)))
+        clients = ("python", "native") if args.client == "both" else (args.client,)
+        if "native" in clients and args.trainees_per_session:
+            raise SystemExit("cocarry bench latency: --client native plays one session; leave out --trainees-per-session")
+        cases = [(n, c) for n in args.trainees for c in clients]
+        for n, c in tqdm(cases, desc="bench latency", unit="run", file=sys.stderr):
+            runs.append(_bench_one(n, args, Path(tmp), c))
     machine["load_after"] = [round(v, 2) for v in os.getloadavg()]
-    target_run = next((r for r in runs if r["trainees"] == TARGET_TRAINEES), None)
+    target_run = next((r for r in runs if r["trainees"] == TARGET_TRAINEES and r["client"] == clients[0]), None)
     measured = None if target_run is None else target_run["latency_ms"]["p99"]
     result: dict[str, Any] = {
         "bench": "latency",
