@@ -31,7 +31,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "experiment": ("cocarry.server.experiments", "reproduce the paper's experiments (figures + metrics JSON)"),
     "tune": ("cocarry.server.tune", "choose the sensor gains dt1, dt2, t3, t4 for a payload (targets + stability)"),
     "status": ("cocarry.server.status_cli", "ask running servers how their sessions and trainees are doing"),
-    "bench": ("cocarry.server.bench_cli", "benchmarks: physics, latency, replay, dashboard"),
+    "bench": ("cocarry.server.bench_cli", "benchmarks: physics, latency, replay, attack, dashboard"),
     "replay": ("cocarry.recordings.replay_cli", "re-simulate an MCAP recording and compare bit for bit"),
     "grade": ("cocarry.recordings.grade_cli", "grade a recording: metrics per trainee and team"),
     "playback": ("cocarry.recordings.playback_cli", "play a recording into the dashboard (1× or faster, pause, seek)"),
@@ -123,7 +123,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="cocarry",
         description="cocarry: networked cooperative-carrying training server (Lin et al., Machines 2023).",
-        epilog="`cocarry COMMAND --help` tells more; bench has physics, latency, replay and dashboard "
+        epilog="`cocarry COMMAND --help` tells more; bench has physics, latency, replay, attack and dashboard "
         "(`cocarry bench dashboard --help`).",
     )
     parser.add_argument("--version", action="version", version=version())
