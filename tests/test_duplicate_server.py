@@ -12,6 +12,7 @@ loopback ports (never 7447).
 
 from __future__ import annotations
 
+import json
 import subprocess
 import time
 from collections.abc import Iterator
@@ -29,6 +30,15 @@ from test_router import START_TIMEOUT_S, Proc, endpoint, free_port, start_router
 
 REFUSED_AT_START = "is already served by another server"
 STEPPED_DOWN = "stopped serving session"
+
+
+def claim_held(z: zenoh.Session, server_id: str, session: str) -> bool:
+    """Whether ``server_id`` says it holds ``session`` (past its settling window): the claim queryable's reply
+    attachment. A query without an attachment of its own claims nothing."""
+    for reply in z.get(keys.server_token_key(server_id, session), timeout=2.0):
+        if reply.ok is not None and reply.ok.attachment is not None:
+            return json.loads(reply.ok.attachment.to_bytes()).get("held") is True
+    return False
 
 
 def status_server_ids(z: zenoh.Session, session: str, timeout: float = 1.0) -> list[str]:
@@ -132,6 +142,9 @@ def test_when_two_sites_link_up_the_earlier_claim_keeps_the_session(tmp_path: Pa
             wait_until(lambda: status_server_ids(zb, "shared") == ["aa-new"], START_TIMEOUT_S, "aa-new serving at site B")
             errors: list[pb.Error] = []
             zb.declare_subscriber(keys.error_key("shared"), lambda s: errors.append(pb.Error.FromString(s.payload.to_bytes())))
+            # both sites serve the session settled (held) before they link: this is the late duplicate, not a start-up race
+            wait_until(lambda: claim_held(za, "zz-old", "shared") and claim_held(zb, "aa-new", "shared"), START_TIMEOUT_S,
+                       "both servers past their settling window")  # fmt: skip
             # the link comes up: both servers now see each other's claim
             rbridge, _ = start_router(tmp_path, bridge, "--connect", endpoint(site_a), "--connect", endpoint(site_b), name="bridge")
             rc = new.popen.wait(timeout=START_TIMEOUT_S)
@@ -166,8 +179,10 @@ def test_a_server_that_loses_one_session_keeps_serving_the_others(tmp_path: Path
         owner.start()
         late.start()
         assert late.config.resolved_mode == "client"
-        with TraineeClient("shared", "trainee1", [endpoint(site_b)]) as trainee:
+        with TraineeClient("shared", "trainee1", [endpoint(site_b)]) as trainee, zenoh_client(site_a) as za, zenoh_client(site_b) as zb:
             assert trainee.query_status(timeout=5.0).server_id == "late"
+            wait_until(lambda: claim_held(za, "owner", "shared") and claim_held(zb, "late", "shared"), START_TIMEOUT_S,
+                       "both servers past their settling window")  # fmt: skip (a late duplicate, not a start-up race)
             rbridge, _ = start_router(tmp_path, bridge, "--connect", endpoint(site_a), "--connect", endpoint(site_b), name="bridge")
             wait_until(lambda: late.session_names == ("own",), 15.0, "late to give up session shared")
             assert "shared" in late.lost_sessions and "'owner' serves it too" in late.lost_sessions["shared"]

@@ -367,14 +367,15 @@ def test_serve_rotates_and_every_part_replays_identical_on_its_own(tmp_path: Pat
     files = parts()
     assert len(files) >= 3
     for i, part in enumerate(files):
-        first = next(Recording(part, all_parts=False).messages())
-        assert first.topic == "/checkpoint", (part.name, first.topic)  # each part begins with a checkpoint
+        topics = [m.topic for m in Recording(part, all_parts=False).messages()]
+        assert topics[0] == "/checkpoint", (part.name, topics[0])  # each part begins with a checkpoint
+        later_checkpoints = topics.count("/checkpoint") - 1  # (the last part, cut by the stop, may have none)
         alone = tmp_path / f"alone{i}"
         alone.mkdir()
         copy = Path(shutil.copy(part, alone / part.name))
         for jobs in (1, 2):  # one pass, and cut at its checkpoints (counted in this part alone)
             result = replay(copy, jobs=jobs)
             assert result.ok and result.verdict == "IDENTICAL", (part.name, jobs, result.to_dict())
-            assert result.outputs_compared > 0 and result.checkpoints_verified >= 1
+            assert result.outputs_compared > 0 and result.checkpoints_verified >= later_checkpoints, (part.name, later_checkpoints)
     whole = replay(files[0], jobs=2)  # all parts, as one recording
     assert whole.ok and whole.verdict == "IDENTICAL", whole.to_dict()
