@@ -45,8 +45,8 @@ import numpy as np
 import pinocchio as pin
 import zenoh
 
-from cocarry.protocol import cocarry_pb2 as pb
-from cocarry.protocol import codec, frames, keys
+from ..protocol import cocarry_pb2 as pb
+from ..protocol import codec, frames, keys
 
 MOTIONS = ("sine", "step", "hold", "antagonist", "csv")
 CSV_COLUMNS = ("x", "y", "z", "rx", "ry", "rz")
@@ -179,7 +179,7 @@ class ScriptedTraineeConfig:
         if self.duration is not None and not self.duration > 0:
             raise ValueError("duration must be > 0")
         if self.zenoh_config is not None:
-            from cocarry.clients.sdk import client_config
+            from .sdk import client_config
 
             client_config(self.connect or None, None, None, self.zenoh_config)  # unreadable file or bad mode: ValueError now
 
@@ -239,7 +239,7 @@ class ScriptedTrainee:
 
     def run(self, stop: threading.Event | None = None) -> ScriptedStats:
         """Connect, join, send until ``duration`` or ``stop``; returns the stats. Raises ServerUnavailable."""
-        from cocarry.clients.sdk import TraineeClient
+        from .sdk import TraineeClient
 
         cfg = self.config
         role = pb.ROLE_REAL_ROBOT if cfg.real_robot else pb.ROLE_VR_HANDLE
@@ -272,7 +272,7 @@ class ScriptedTrainee:
                 time.sleep(cfg.linger_s)  # collect the answers to the last samples before closing
                 last = client.latest_wrench()  # (before the count below, which may outlast the release timeout)
                 if base is not None:
-                    from cocarry.clients.sdk import delivery_count
+                    from .sdk import delivery_count
 
                     try:
                         count = delivery_count(self.stats.sent, lambda: client.server_received(timeout=2.0) - base)
@@ -347,7 +347,7 @@ def make_measured_wrench(session: str, trainee: str, seq: int, w6: np.ndarray) -
 def _limits_from_config(config_toml: str, trainee: str) -> tuple[np.ndarray | None, tuple[float, float] | None]:
     """(wrench limits [f, τ] of ``trainee``, (payload mass, smallest principal inertia)) from a JoinReply's TOML."""
     try:
-        from cocarry.server.session import parse_session_toml
+        from ..server.session import parse_session_toml
 
         cfg, _params = parse_session_toml(config_toml)
     except Exception:  # noqa: BLE001 - a client must not depend on the server's exact config layout

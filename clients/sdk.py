@@ -47,8 +47,8 @@ import zenoh
 from google.protobuf.message import Message
 from numpy.typing import ArrayLike
 
-from cocarry.protocol import cocarry_pb2 as pb
-from cocarry.protocol import codec, frames, keys
+from ..protocol import cocarry_pb2 as pb
+from ..protocol import codec, frames, keys
 
 DEFAULT_CONNECT: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
 """The embedded server's default endpoint."""

@@ -26,8 +26,8 @@ from typing import TypeVar
 
 from google.protobuf.message import DecodeError, Message
 
-from cocarry.protocol import cocarry_pb2 as pb
-from cocarry.protocol.keys import SCHEMA_VERSION
+from . import cocarry_pb2 as pb
+from .keys import SCHEMA_VERSION
 
 MAX_MESSAGE_BYTES = 4096
 """Largest accepted payload. A HandlePose is ~100 bytes; 4 KiB leaves room for

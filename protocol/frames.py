@@ -38,7 +38,7 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from cocarry.protocol import cocarry_pb2 as pb
+from . import cocarry_pb2 as pb
 
 FloatArray = NDArray[np.float64]
 

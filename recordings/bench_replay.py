@@ -42,8 +42,8 @@ from typing import Any
 
 import numpy as np
 
-from cocarry.protocol import cocarry_pb2 as pb
-from cocarry.recordings.recorder import RecorderThread, SessionRecorder
+from ..protocol import cocarry_pb2 as pb
+from .recorder import RecorderThread, SessionRecorder
 
 WALL_BASE_NS = 1_700_000_000_000_000_000  # a fixed "wall clock" so synthetic files are reproducible
 
@@ -79,7 +79,7 @@ def synthesize_recording(
     ``server_time_ns`` = their log time + ``server_time_offset_ns`` (the
     runtime stamps both from one clock reading: offset 0).
     """
-    from cocarry.server.session import SessionCore, default_session_toml
+    from ..server.session import SessionCore, default_session_toml
 
     toml = config_toml if config_toml is not None else default_session_toml(n_trainees)
     core = SessionCore.from_toml(toml, session)
@@ -157,7 +157,7 @@ def measure_recorder_cost(path: str | Path, out_path: str | Path) -> dict[str, A
     """Recorder CPU cost without thread/GIL contention: re-record ``path``'s
     messages from one thread (Foxglove /tf and /scene regenerated from the
     states), flushing once per recorded second of log time."""
-    from cocarry.recordings.reader import Recording
+    from .reader import Recording
 
     class LogClock:
         now = 0.0
@@ -210,9 +210,9 @@ def measure_replay_costs(path: str | Path, repeats: int = 3) -> dict[str, float]
     counted); ``session_state``: building one SessionState (its team and
     internal wrench come from the physics model).
     """
-    from cocarry.recordings.reader import Recording
-    from cocarry.recordings.recorder import INPUT_PREFIX, OUTPUT_PREFIX, output_key
-    from cocarry.recordings.replay import ReplayResult, _canonical, _Comparator, make_core
+    from .reader import Recording
+    from .recorder import INPUT_PREFIX, OUTPUT_PREFIX, output_key
+    from .replay import ReplayResult, _canonical, _Comparator, make_core
 
     recording = Recording(path)
     messages = list(recording.messages(prefixes=[INPUT_PREFIX, OUTPUT_PREFIX]))
@@ -265,7 +265,7 @@ def configure_replay_parser(p: argparse.ArgumentParser) -> None:
 
 def run_replay_bench(args: argparse.Namespace) -> dict[str, Any]:
     """Record (unless ``--file``) and replay; returns the figures (see module doc)."""
-    from cocarry.recordings.replay import replay
+    from .replay import replay
 
     out: dict[str, Any] = {"benchmark": "replay"}
     with tempfile.TemporaryDirectory(prefix="cocarry-bench-replay-") as tmp:
@@ -292,7 +292,7 @@ def run_replay_bench(args: argparse.Namespace) -> dict[str, Any]:
             # this is the recorder's own cost
             out["record_single_thread"] = measure_recorder_cost(path, Path(tmp) / "rerecord.mcap")
         if args.file is not None:
-            from cocarry.server.physics import warm_up
+            from ..server.physics import warm_up
 
             warm_up()  # compile the physics first, as set-up does (synthesizing did it above): replay is timed, not numba
         repeats = max(1, getattr(args, "repeats", 3))
@@ -342,7 +342,7 @@ def run_replay_bench(args: argparse.Namespace) -> dict[str, Any]:
             "goal_x_real_time": 100.0,
         }
         out["replay_costs_us"] = measure_replay_costs(path)
-        from cocarry.recordings.grade import grade
+        from .grade import grade
 
         reports: list[dict[str, Any]] = []
         wall = _best_of(repeats, lambda: reports.append(grade(path)))  # the fastest, as for the replays

@@ -32,7 +32,7 @@ from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from foxglove_schemas_protobuf.SpherePrimitive_pb2 import SpherePrimitive
 from google.protobuf.timestamp_pb2 import Timestamp
 
-from cocarry.protocol import cocarry_pb2 as pb
+from ..protocol import cocarry_pb2 as pb
 
 STATION_FRAME = "station"
 PAYLOAD_FRAME = "payload"
@@ -224,7 +224,7 @@ def arrow_direction(arrow: ArrowPrimitive) -> np.ndarray:
 def payload_size_from_toml(config_toml: str, default: Sequence[float] = (1.0, 1.0, 1.0)) -> tuple[float, float, float]:
     """Payload box size from a session config, tolerant of configs without one."""
     try:
-        from cocarry.server.config import SessionConfig  # the lead's config (preferred: validated)
+        from ..server.config import SessionConfig  # the lead's config (preferred: validated)
 
         size = SessionConfig.from_toml(config_toml).payload.size
         return (float(size[0]), float(size[1]), float(size[2]))

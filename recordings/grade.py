@@ -45,10 +45,10 @@ from typing import Any
 
 import numpy as np
 
-from cocarry.protocol import cocarry_pb2 as pb
-from cocarry.recordings import metrics as m
-from cocarry.recordings.reader import Recording, condition
-from cocarry.recordings.recorder import OUTPUT_PREFIX
+from ..protocol import cocarry_pb2 as pb
+from . import metrics as m
+from .reader import Recording, condition
+from .recorder import OUTPUT_PREFIX
 
 FORCE_BITS = pb.SATURATION_FORCE_X | pb.SATURATION_FORCE_Y | pb.SATURATION_FORCE_Z
 TORQUE_BITS = pb.SATURATION_TORQUE_X | pb.SATURATION_TORQUE_Y | pb.SATURATION_TORQUE_Z
@@ -658,7 +658,7 @@ def plot_report(s: Series, report: dict[str, Any], out_dir: str | Path, stem: st
         written.append(_save(fig, axes, f"{stem}: wrenches", out_dir / f"{stem}.wrench.png"))
     observed = {name: ts for name, ts in s.trainees.items() if len(ts.energy_t) and np.any(ts.energy != 0.0)}
     if observed:
-        from cocarry.server.kernels import GENERATION_FLAG_W
+        from ..server.kernels import GENERATION_FLAG_W
 
         fig, axes = plt.subplots(2, 1, figsize=(9, 6.5), sharex=True)
         t0 = float(s.t[0]) if len(s.t) else min(float(ts.energy_t[0]) for ts in observed.values())

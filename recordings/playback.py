@@ -31,10 +31,10 @@ from pathlib import Path
 
 import zenoh
 
-from cocarry.protocol import cocarry_pb2 as pb
-from cocarry.protocol import keys
-from cocarry.recordings.reader import Recording
-from cocarry.recordings.replay import OUTPUT_PREFIX
+from ..protocol import cocarry_pb2 as pb
+from ..protocol import keys
+from .reader import Recording
+from .replay import OUTPUT_PREFIX
 
 log = logging.getLogger("cocarry.playback")
 PUBLISH_HZ = 60.0  # the rate a live server publishes SessionState at

@@ -18,7 +18,7 @@ import sys
 import threading
 from pathlib import Path
 
-from cocarry.web.access import access_token, add_access_arguments, start_message
+from ..web.access import access_token, add_access_arguments, start_message
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
@@ -38,7 +38,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from cocarry.recordings.playback import PlaybackConfig, Player
+    from .playback import PlaybackConfig, Player
 
     if not args.file.exists():
         print(f"cocarry playback: {args.file} does not exist", file=sys.stderr)
@@ -61,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         if args.dashboard:
-            from cocarry.web.dashboard import Dashboard
+            from ..web.dashboard import Dashboard
 
             endpoints = [e for e in (listen or config.connect)]
             try:

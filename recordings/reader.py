@@ -43,9 +43,9 @@ from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from google.protobuf.message import Message
 from numba import njit
 
-import cocarry.recordings.foxglove  # noqa: F401 - registers the foxglove types in the default pool
-from cocarry.protocol import cocarry_pb2  # noqa: F401 - registers cocarry.v1 in the default pool
-from cocarry.recordings.recorder import PART_RE, part_path
+from . import foxglove  # noqa: F401 - registers the foxglove types in the default pool
+from ..protocol import cocarry_pb2  # noqa: F401 - registers cocarry.v1 in the default pool
+from .recorder import PART_RE, part_path
 
 try:
     import zstandard

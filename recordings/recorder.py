@@ -73,9 +73,9 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 
-from cocarry.protocol import cocarry_pb2 as pb
-from cocarry.protocol.keys import SCHEMA_VERSION
-from cocarry.recordings import foxglove as fg
+from ..protocol import cocarry_pb2 as pb
+from ..protocol.keys import SCHEMA_VERSION
+from . import foxglove as fg
 
 log = logging.getLogger("cocarry.recorder")
 
@@ -176,7 +176,7 @@ def simulation_source_digest() -> str:
 def build_fingerprint() -> dict[str, str]:
     """Versions of the packages that determine the simulation, a digest of the
     simulation's own source, plus platform."""
-    from cocarry.server.physics import PHYSICS_VERSION
+    from ..server.physics import PHYSICS_VERSION
 
     out: dict[str, str] = {"simulation_source_sha256": simulation_source_digest(), "physics_version": str(PHYSICS_VERSION)}
     for name in FINGERPRINT_PACKAGES:

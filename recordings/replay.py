@@ -49,9 +49,9 @@ from typing import Any
 import numpy as np
 from google.protobuf.message import Message
 
-from cocarry.protocol import cocarry_pb2 as pb
-from cocarry.recordings.reader import ReadIssue, Recording, RecordedMessage, condition
-from cocarry.recordings.recorder import CHECKPOINT_TOPIC, INPUT_PREFIX, OUTPUT_PREFIX, SessionRecorder, output_topic
+from ..protocol import cocarry_pb2 as pb
+from .reader import ReadIssue, Recording, RecordedMessage, condition
+from .recorder import CHECKPOINT_TOPIC, INPUT_PREFIX, OUTPUT_PREFIX, SessionRecorder, output_topic
 
 CLEARED_FIELDS = ("server_time_ns",)
 """Fields set from the wall clock at publication; ignored by the comparison."""
@@ -211,13 +211,13 @@ def parse_overrides(items: list[str] | None) -> dict[str, Any]:
 def make_core(config_toml: str, session: str, overrides: dict[str, Any] | None = None) -> Any:
     """A SessionCore for a recording's config, optionally with overrides
     (``runtime.*`` keys go to the core parameters, the rest to the physics config)."""
-    from cocarry.server import session as session_mod
+    from ..server import session as session_mod
 
     parse = getattr(session_mod, "parse_session_toml", None)
     if parse is not None:
         cfg, params = parse(config_toml)
     else:  # a core without runtime parameters
-        from cocarry.server.config import SessionConfig
+        from ..server.config import SessionConfig
 
         cfg, params = SessionConfig.from_toml(config_toml), None
     overrides = dict(overrides or {})
@@ -412,7 +412,7 @@ class _Comparator:
     def feed_wrench_rows(self, rows: Any, topics: list[str], fields: Any) -> None:
         """Compare a run of replayed WrenchOuts (``session.WrenchRows``; ``topics`` per trainee index)
         with their recorded counterparts in one compiled pass; anything but equal bytes: :class:`_Bail`."""
-        from cocarry.recordings.wire_match import first_unequal
+        from .wire_match import first_unequal
 
         slots = rows.slot
         rows_of_topic = {topics[t]: np.flatnonzero(slots == t).tolist() for t in range(len(topics))}
@@ -425,7 +425,7 @@ class _Comparator:
 
     def feed_state_rows(self, rows: Any, key: str, fields: Any) -> None:
         """:meth:`feed_wrench_rows` for SessionStates (``session.StateRows``, or messages: fed one by one)."""
-        from cocarry.recordings.wire_match import states_first_unequal
+        from .wire_match import states_first_unequal
 
         if isinstance(rows, list):
             for msg in rows:
@@ -625,7 +625,7 @@ def _replay_segment(
     replays the segment again message by message, whose result is the one returned: the same
     verdict, counts and first mismatch either way.
     """
-    from cocarry.server.session import DeferredPhysicsError
+    from ..server.session import DeferredPhysicsError
 
     if progress is not None:  # a second pass must not take the progress bar back
         report, furthest = progress, [0]
@@ -650,7 +650,7 @@ def _replay_segment_once(
     fresh_core: Any,
     bulk: bool,
 ) -> ReplayResult:
-    from cocarry.server.session import SCHEMA_VERSION, SessionCore
+    from ..server.session import SCHEMA_VERSION, SessionCore
 
     recording = Recording(path)
     result = ReplayResult(ok=False, file=str(path))
@@ -684,8 +684,8 @@ def _replay_segment_once(
     bulk = bulk and all(s.role == "vr" for s in core.slots)
     comparator = _Comparator(streams.next_output, result, keep_going, out_before, bulk=bulk)
     if bulk:
-        from cocarry.recordings.wire_match import state_fields, trainee_fields
-        from cocarry.server.session import ROLE_OF_CONFIG
+        from .wire_match import state_fields, trainee_fields
+        from ..server.session import ROLE_OF_CONFIG
 
         core.collect_wrench_rows()
         names = [s.name for s in core.slots]
@@ -1106,7 +1106,7 @@ def _run_parallel(
         meanwhile()
         return [_replay_segment(path, seg, keep_going, None, max_extra_ticks) for seg in plan]
     done = ctx.Array("q", len(plan), lock=False)  # ticks replayed per segment, for the progress bar
-    from cocarry.recordings.reader import preload_compiled
+    from .reader import preload_compiled
 
     preload_compiled()  # what only the workers call, loaded once here rather than in each
     children = []
@@ -1142,7 +1142,7 @@ def _run_parallel(
 def physics_version_refusal(recording: Recording) -> str | None:
     """Why this build cannot replay ``recording`` exactly, if its physics version is not this one's
     (recordings made before versions were recorded are version 1)."""
-    from cocarry.server.physics import PHYSICS_VERSION
+    from ..server.physics import PHYSICS_VERSION
 
     try:
         then = recording.build.get("physics_version", "1")
@@ -1157,7 +1157,7 @@ def physics_version_refusal(recording: Recording) -> str | None:
 
 def _compare_builds(recording: Recording, notes: list[str]) -> None:
     """Note what differs between the recording's build and this one (a likely cause of divergence)."""
-    from cocarry.recordings.recorder import build_fingerprint
+    from .recorder import build_fingerprint
 
     try:
         then = recording.build
@@ -1271,7 +1271,7 @@ def counterfactual(
 
     import numpy as np
 
-    from cocarry.recordings.metrics import json_safe
+    from .metrics import json_safe
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

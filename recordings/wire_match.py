@@ -26,11 +26,11 @@ from typing import Any
 import numpy as np
 from numba import njit
 
-from cocarry.protocol import cocarry_pb2 as pb
-from cocarry.server import physics
-from cocarry.server.kernels import GENERATION_FLAG_W, drop_stale_cache
-from cocarry.server.physics import team_and_internal_compiled
-from cocarry.server.session import SCHEMA_VERSION, WrenchRows
+from ..protocol import cocarry_pb2 as pb
+from ..server import physics
+from ..server.kernels import GENERATION_FLAG_W, drop_stale_cache
+from ..server.physics import team_and_internal_compiled
+from ..server.session import SCHEMA_VERSION, WrenchRows
 
 _SERVER_TIME_TAG = (8 << 3) | 0  # WrenchOut.server_time_ns, a varint
 _U64 = np.uint64
@@ -495,8 +495,8 @@ def warm_up() -> None:
     """Compile (or load from numba's cache) the bulk comparison, as replay calls it (set-up calls this,
     so no first replay pays for compilation): a few ticks of a default session, compared with themselves."""
     drop_stale_caches()
-    from cocarry.recordings import reader
-    from cocarry.server.session import ROLE_OF_CONFIG, SessionCore, default_session_toml
+    from . import reader
+    from ..server.session import ROLE_OF_CONFIG, SessionCore, default_session_toml
 
     core = SessionCore.from_toml(default_session_toml(2), "warmup")
     core.collect_wrench_rows()

@@ -148,12 +148,12 @@ def run_attack_bench(args: argparse.Namespace) -> dict[str, Any]:
     """Run the three phases; returns one JSON-able dict."""
     import zenoh
 
-    from cocarry.protocol import cocarry_pb2 as pb
-    from cocarry.protocol import codec, keys
-    from cocarry.server.bench_latency import _Driver, _free_port, _percentiles
-    from cocarry.server.config import default_config
-    from cocarry.server.physics import SessionModel
-    from cocarry.server.session import CoreParams, session_toml
+    from ..protocol import cocarry_pb2 as pb
+    from ..protocol import codec, keys
+    from .bench_latency import _Driver, _free_port, _percentiles
+    from .config import default_config
+    from .physics import SessionModel
+    from .session import CoreParams, session_toml
 
     if args.fuzz < 0 or not args.seconds > 0 or not args.flood_factor >= 0:
         raise ValueError("--fuzz must be >= 0, --seconds > 0, --flood-factor >= 0")

@@ -9,30 +9,30 @@ import json
 def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.description = __doc__
     sub = parser.add_subparsers(dest="bench", required=True, metavar="BENCH")
-    from cocarry.server.bench_physics import configure_physics_parser
+    from .bench_physics import configure_physics_parser
 
     p = sub.add_parser("physics", help="solution time per simulated second (paper: 0.1852 s)")
     configure_physics_parser(p)
     p = sub.add_parser("latency", help="pose→wrench latency over Zenoh loopback for 2, 8, 32 trainees")
     try:
-        from cocarry.server.bench_latency import configure_latency_parser
+        from .bench_latency import configure_latency_parser
 
         configure_latency_parser(p)
     except ImportError:
         pass
     p = sub.add_parser("replay", help="replay and grading speed (× real time) of a two-trainee recording")
     try:
-        from cocarry.recordings.bench_replay import configure_replay_parser
+        from ..recordings.bench_replay import configure_replay_parser
 
         configure_replay_parser(p)
     except ImportError:
         pass
     p = sub.add_parser("attack", help="an honest trainee's latency with and without a fuzz + flood attack (issue 15)")
-    from cocarry.server.bench_attack import configure_attack_parser
+    from .bench_attack import configure_attack_parser
 
     configure_attack_parser(p)
     p = sub.add_parser("dashboard", help="server tick figures with 0 and with N browsers on the dashboard")
-    from cocarry.web.bench_dashboard import configure_dashboard_parser
+    from ..web.bench_dashboard import configure_dashboard_parser
 
     configure_dashboard_parser(p)
     for p in sub.choices.values():
@@ -42,27 +42,27 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     if args.bench == "physics":
-        from cocarry.server.bench_physics import format_physics, run_physics_bench
+        from .bench_physics import format_physics, run_physics_bench
 
         result = run_physics_bench(args)
         print(json.dumps(result) if args.json else format_physics(result))
         return 0
     if args.bench == "attack":
-        from cocarry.server.bench_attack import format_attack, run_attack_bench
+        from .bench_attack import format_attack, run_attack_bench
 
         result = run_attack_bench(args)
         print(json.dumps(result) if args.json else format_attack(result))
         return 0
     if args.bench == "latency":
-        from cocarry.server.bench_latency import run_latency_bench
+        from .bench_latency import run_latency_bench
 
         result = run_latency_bench(args)
     elif args.bench == "dashboard":
-        from cocarry.web.bench_dashboard import run_dashboard_bench
+        from ..web.bench_dashboard import run_dashboard_bench
 
         result = run_dashboard_bench(args)
     else:
-        from cocarry.recordings.bench_replay import run_replay_bench
+        from ..recordings.bench_replay import run_replay_bench
 
         result = run_replay_bench(args)
     if args.json:

@@ -99,7 +99,7 @@ class _Driver:
     def __init__(self, z: Any, sessions: dict[str, list[str]], proxies: dict[tuple[str, str], np.ndarray], rate: float, server_id: str) -> None:
         import zenoh
 
-        from cocarry.protocol import keys
+        from ..protocol import keys
 
         self.z = z
         self.rate = rate
@@ -124,7 +124,7 @@ class _Driver:
 
     def _on_wrench(self, sample: Any) -> None:
         now = time.perf_counter_ns()
-        from cocarry.protocol import cocarry_pb2 as pb
+        from ..protocol import cocarry_pb2 as pb
 
         msg = pb.WrenchOut.FromString(sample.payload.to_bytes())
         k = (msg.session, msg.trainee)
@@ -145,8 +145,8 @@ class _Driver:
                 self.echo_ms[name].append((now - sent) * 1e-6)
 
     def run(self) -> None:
-        from cocarry.protocol import cocarry_pb2 as pb
-        from cocarry.protocol import frames, keys
+        from ..protocol import cocarry_pb2 as pb
+        from ..protocol import frames, keys
 
         period_ns = int(1e9 / self.rate)
         n = len(self.trainees)
@@ -215,11 +215,11 @@ def _native_run(ep: str, session: str, trainees: list[str], args: argparse.Names
 def _bench_one(n: int, args: argparse.Namespace, tmp: Path, client: str = "python") -> dict[str, Any]:
     import zenoh
 
-    from cocarry.protocol import cocarry_pb2 as pb
-    from cocarry.protocol import codec, keys
-    from cocarry.server.config import default_config
-    from cocarry.server.physics import SessionModel
-    from cocarry.server.session import CoreParams, session_toml
+    from ..protocol import cocarry_pb2 as pb
+    from ..protocol import codec, keys
+    from .config import default_config
+    from .physics import SessionModel
+    from .session import CoreParams, session_toml
 
     per = args.trainees_per_session or n
     counts = [min(per, n - i) for i in range(0, n, per)]

@@ -49,8 +49,8 @@ def version() -> str:
     except metadata.PackageNotFoundError:
         package = "unknown (not installed)"
     try:
-        from cocarry.protocol.keys import SCHEMA_VERSION
-        from cocarry.server.physics import PHYSICS_VERSION
+        from ..protocol.keys import SCHEMA_VERSION
+        from .physics import PHYSICS_VERSION
 
         return f"cocarry {package} (wire schema v{SCHEMA_VERSION}, physics version {PHYSICS_VERSION})"
     except ImportError:

@@ -29,9 +29,9 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
-from cocarry.protocol import cocarry_pb2 as pb
-from cocarry.server import kernels
-from cocarry.server.kernels import drop_stale_cache, pack_commands_into
+from ..protocol import cocarry_pb2 as pb
+from . import kernels
+from .kernels import drop_stale_cache, pack_commands_into
 
 # why run_handle_poses stopped
 STOP_END = 0  # every input taken

@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from cocarry.server.spatial import RotZYX, RpToTrans
+from .spatial import RotZYX, RpToTrans
 
 Vec3 = tuple[float, float, float]
 Vec6 = tuple[float, float, float, float, float, float]

@@ -32,9 +32,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from cocarry.protocol import cocarry_pb2 as pb
-from cocarry.protocol import frames
-from cocarry.server.runtime import DEFAULT_LISTEN, DEFAULT_RECORD_DIR, ServerConfig, SessionConflictError, SessionSpec, TrainingServer
+from ..protocol import cocarry_pb2 as pb
+from ..protocol import frames
+from .runtime import DEFAULT_LISTEN, DEFAULT_RECORD_DIR, ServerConfig, SessionConflictError, SessionSpec, TrainingServer
 
 SESSION = "demo"
 
@@ -76,9 +76,9 @@ def simulate_team(
     session core stepped in simulated time, each trainee's hand pose sent at ``rate_hz`` as
     ``cocarry trainee`` sends it. The recording is what ``cocarry demo`` records, minus network jitter
     and loss: ``cocarry grade`` grades it the same (the tests grade the shipped scenarios so)."""
-    from cocarry.clients.scripted import MotionSpec, make_motion, offset_pose
-    from cocarry.recordings.recorder import RecorderThread, SessionRecorder
-    from cocarry.server.session import SessionCore, session_task
+    from ..clients.scripted import MotionSpec, make_motion, offset_pose
+    from ..recordings.recorder import RecorderThread, SessionRecorder
+    from .session import SessionCore, session_task
 
     text = (Path(scenario) if scenario is not None and Path(scenario).exists() else scenario_path(str(scenario or DEFAULT_SCENARIO))).read_text()
     core = SessionCore.from_toml(text, session)
@@ -175,7 +175,7 @@ def _start_dashboard(args: argparse.Namespace) -> Any:
     if args.no_dashboard:
         return None
     try:
-        from cocarry.web.dashboard import Dashboard
+        from ..web.dashboard import Dashboard
     except ImportError as exc:
         print(f"cocarry demo: dashboard not available ({exc}); running without it", file=sys.stderr)
         return None

@@ -30,9 +30,9 @@ from pathlib import Path
 
 import numpy as np
 
-from cocarry.server import paper_scenarios as sc
-from cocarry.server import stability as st
-from cocarry.server.config import SessionConfig
+from . import paper_scenarios as sc
+from . import stability as st
+from .config import SessionConfig
 
 NAMES = ("single", "dual", "antagonism", "dt1-sweep", "dt2-sweep", "table2", "heavy", "stability")
 PAPER_TABLE2 = {  # the paper gives no overshoot or settling time: None (null in JSON)
@@ -140,7 +140,7 @@ def _with_start(t: np.ndarray, y: np.ndarray, y0: float) -> tuple[np.ndarray, np
 def step_figures(t: np.ndarray, y: np.ndarray, target: float, start: float = 0.0, band: float = SETTLING_BAND) -> dict:
     """Rise time (10-90 %), overshoot (fraction of the step) and settling time (into ±band of the
     step, from t = 0) of a step response sampled at ``t`` (the step at t = 0, from ``start``)."""
-    from cocarry.recordings.metrics import overshoot, rise_time, settling_time
+    from ..recordings.metrics import overshoot, rise_time, settling_time
 
     tt, yy = _with_start(np.asarray(t, float), np.asarray(y, float), start)
     return {
@@ -363,7 +363,7 @@ def format_table2(rows: list[dict]) -> str:
 
 def experiment_table2(out: Path, quiet: bool, duration: float = 10.0, noise: float = 0.001, seed: int = 7,
                       rate_hz: float | None = sc.VR_RATE_HZ) -> dict:  # fmt: skip
-    from cocarry.recordings.metrics import noise_value
+    from ..recordings.metrics import noise_value
 
     step = 0.4
     cfg = sc.single_config()
@@ -480,7 +480,7 @@ def run_experiment(name: str, out: Path, quiet: bool = False, **options) -> dict
         result = experiment_stability(out, quiet, **{k: v for k, v in options.items() if v is not None})
     else:
         raise ValueError(f"unknown experiment {name!r}; choose one of {', '.join(NAMES)}, all")
-    from cocarry.recordings.metrics import json_safe
+    from ..recordings.metrics import json_safe
 
     result = json_safe(result)
     (out / f"{name}.json").write_text(json.dumps(result, indent=2))

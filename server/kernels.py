@@ -20,8 +20,8 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
-from cocarry.server import chain
-from cocarry.server import layout_accessors as fl  # the flat records' views and indices (cocarry.server.layout)
+from . import chain
+from . import layout_accessors as fl  # the flat records' views and indices (cocarry.server.layout)
 
 # ---- SE(3) ------------------------------------------------------------------------
 # The *_into kernels write into their caller's arrays (an allocation costs more than their work) and

@@ -12,9 +12,9 @@ from typing import Callable
 
 import numpy as np
 
-from cocarry.server.config import PoseConfig, SessionConfig, default_config
-from cocarry.server.physics import HandleCommands, PhysicsState, SessionModel
-from cocarry.server.spatial import RotZYX, RpToTrans, TransInv
+from .config import PoseConfig, SessionConfig, default_config
+from .physics import HandleCommands, PhysicsState, SessionModel
+from .spatial import RotZYX, RpToTrans, TransInv
 
 HandleFn = Callable[[float, SessionModel, PhysicsState], np.ndarray]  # → (N, 4, 4) handle poses
 

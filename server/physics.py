@@ -26,17 +26,17 @@ from dataclasses import dataclass, fields
 import numpy as np
 from numba import njit
 
-from cocarry.server import kernels
+from . import kernels
 
 PHYSICS_VERSION = 2
 """Bumped whenever the same inputs give other outputs. 2: wrenches limited by the projection onto
 the box, the gyroscopic term shared, the grasp fixed in the hand's frame, the wrist IK without branch
 flips. A recording of another version cannot be replayed exactly (recordings/replay.py says so)."""
-from cocarry.server.chain import ChainArrays
-from cocarry.server.config import SessionConfig
-from cocarry.server.layout import COMMANDS, CONSTANTS, STATE
-from cocarry.server.robot import Kinematics, RobotDynamics, controller_gains, inverse_system_voltages, plant_steps
-from cocarry.server.spatial import (
+from .chain import ChainArrays
+from .config import SessionConfig
+from .layout import COMMANDS, CONSTANTS, STATE
+from .robot import Kinematics, RobotDynamics, controller_gains, inverse_system_voltages, plant_steps
+from .spatial import (
     Adjoint,
     InertiaAtFrame,
     MatrixExp6,
@@ -637,8 +637,8 @@ def warm_up() -> None:
     """Compile (or load from numba's cache) everything a session step runs, with the compiled
     step's exact call signature: build one default session model, which takes one step (set-up
     and the test suite call this, so no server start-up deadline pays for compilation)."""
-    from cocarry.server import compiled_inputs
-    from cocarry.server.config import default_config
+    from . import compiled_inputs
+    from .config import default_config
 
     kernels.warm_up()
     compiled_inputs.drop_stale_caches()

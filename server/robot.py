@@ -38,9 +38,9 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
-from cocarry.server import kernels
-from cocarry.server.config import MotorConfig, RobotConfig
-from cocarry.server.spatial import EulerZYXFromRot, RotZYX, RpToTrans
+from . import kernels
+from .config import MotorConfig, RobotConfig
+from .spatial import EulerZYXFromRot, RotZYX, RpToTrans
 
 N_JOINTS = 6
 

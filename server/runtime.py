@@ -95,10 +95,10 @@ from typing import Any
 import zenoh
 from google.protobuf.message import Message
 
-from cocarry.protocol import codec, keys
-from cocarry.protocol import cocarry_pb2 as pb
-from cocarry.server.config import default_config
-from cocarry.server.session import CoreParams, SessionCore, parse_session_toml
+from ..protocol import codec, keys
+from ..protocol import cocarry_pb2 as pb
+from .config import default_config
+from .session import CoreParams, SessionCore, parse_session_toml
 
 log = logging.getLogger("cocarry.runtime")
 
@@ -134,7 +134,7 @@ class SessionSpec:
 
     def task(self) -> dict[str, Any]:
         """The config's ``[task]`` table (grading: target ...), recorded with the session; {} if none."""
-        from cocarry.server.session import session_task
+        from .session import session_task
 
         try:
             text = self.config_toml if self.config_toml is not None else Path(self.config_path).read_text() if self.config_path else ""
@@ -410,13 +410,13 @@ class TrainingServer:
         """Open Zenoh, claim every session (refusing ones another server owns), start the physics thread."""
         if self._zenoh is not None:
             return
-        from cocarry.server import physics
+        from . import physics
 
         physics.warm_up()  # compile (or load from numba's cache) before the first tick's deadline: explicit, not at import
         try:
             self._zenoh = zenoh.open(self._zenoh_config())
         except zenoh.ZError as exc:
-            from cocarry.server.cli import zenoh_error
+            from .cli import zenoh_error
 
             text = zenoh_error(exc)
             if "already in use" in text:
@@ -456,7 +456,7 @@ class TrainingServer:
         """The server's Zenoh config; with ``downsample_inputs`` plus ingress downsampling of every served trainee's
         input key (Zenoh drops a flood's excess before any Python runs: security.input_interceptors), appended to
         the file's own."""
-        from cocarry.server import security
+        from . import security
 
         conf = self.config.zenoh()
         if not self.config.downsample_inputs:
@@ -1120,7 +1120,7 @@ class TrainingServer:
         core = srt.core
         if cfg is not core.cfg or params is not core.params:  # (frozen: a change replaces them)
             cfg, params = core.cfg, core.params
-            from cocarry.server.session import session_toml
+            from .session import session_toml
 
             text = session_toml(cfg, params)
             data = pb.JoinReply(schema_version=keys.SCHEMA_VERSION, accepted=True, config_toml=text).SerializeToString()
@@ -1275,7 +1275,7 @@ class TrainingServer:
     # ---- recording ------------------------------------------------------------------
     def _start_recording(self, srt: _SessionRuntime) -> None:
         try:
-            from cocarry.recordings.recorder import RecorderThread, SessionRecorder
+            from ..recordings.recorder import RecorderThread, SessionRecorder
         except ImportError as exc:
             log.warning("session %s: recording unavailable (%s)", srt.name, exc)
             return

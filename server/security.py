@@ -54,7 +54,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from cocarry.protocol import keys
+from ..protocol import keys
 
 ROLE_TRAINEE = "trainee"
 ROLE_INSTRUCTOR = "instructor"
@@ -136,7 +136,7 @@ def input_rate_limits(session: str, cfg: Any, params: Any = None) -> dict[str, f
     """Each input key of ``session`` (handle of a VR trainee, measured_wrench of a real robot) -> the most
     messages a second Zenoh lets through (:data:`INPUT_DOWNSAMPLE_FACTOR` × the session's limit)."""
     if params is None:
-        from cocarry.server.session import CoreParams
+        from .session import CoreParams
 
         params = CoreParams()
     out: dict[str, float] = {}
@@ -585,7 +585,7 @@ def write_site(
     router_path = directory / "router.json5"
     if input_rates is None:
         input_rates = {k: v for name, cfg in sessions.items() for k, v in input_rate_limits(name, cfg).items()}
-    from cocarry.protocol import codec
+    from ..protocol import codec
 
     router = merge(router_config(listen, dictionary_file=dictionary_file.resolve(), acl=acl, tls=listen_tls),
                    input_interceptors(input_rates, size_limit=2 * codec.MAX_MESSAGE_BYTES))

@@ -21,7 +21,7 @@ import logging
 import sys
 from pathlib import Path
 
-from cocarry.server.runtime import (
+from .runtime import (
     DEFAULT_LISTEN,
     DEFAULT_RECORD_DIR,
     ServerConfig,

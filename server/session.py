@@ -75,12 +75,12 @@ import numpy as np
 import pinocchio as pin
 from google.protobuf.message import Message
 
-from cocarry.protocol import codec, frames, keys
-from cocarry.protocol import cocarry_pb2 as pb
-from cocarry.server import layout
-from cocarry.server.config import SessionConfig, check_runtime_values
-from cocarry.server.layout import COMMANDS, STATE
-from cocarry.server.spatial import RotationVectorBetween, TransInv
+from ..protocol import codec, frames, keys
+from ..protocol import cocarry_pb2 as pb
+from . import layout
+from .config import SessionConfig, check_runtime_values
+from .layout import COMMANDS, STATE
+from .spatial import RotationVectorBetween, TransInv
 
 ROLE_OF_CONFIG = {"vr": pb.ROLE_VR_HANDLE, "real": pb.ROLE_REAL_ROBOT}
 SATURATION_BITS = (1, 2, 4, 8, 16, 32)  # SaturationBit values in wrench order [fx fy fz tx ty tz]
@@ -233,7 +233,7 @@ def session_toml(cfg: SessionConfig, params: CoreParams) -> str:
 
 def default_session_toml(n_trainees: int = 2) -> str:
     """TOML of ``default_config(n_trainees)`` with default runtime parameters."""
-    from cocarry.server.config import default_config
+    from .config import default_config
 
     return session_toml(default_config(n_trainees=n_trainees), CoreParams())
 
@@ -443,7 +443,7 @@ class SessionCore:
 
     def __init__(self, cfg: SessionConfig, session: str, params: CoreParams | None = None, model: Any = None) -> None:
         """``model``: a SessionModel of ``cfg`` to take instead of building one (this core owns it then)."""
-        from cocarry.server.physics import SessionModel, StepInputs
+        from .physics import SessionModel, StepInputs
 
         keys.check_name(session, "session")
         for t in cfg.trainees:
@@ -560,7 +560,7 @@ class SessionCore:
         self._roles = np.array([ROLE_OF_CONFIG[t.role] for t in self.cfg.trainees])
         # The output guard's bound on each trainee's wrench: its box, or the largest it had in this session (the t3
         # filter after the box lets a wrench decay into a box narrowed live, so it stays within the widest one).
-        from cocarry.server.config import OUTPUT_ENVELOPE
+        from .config import OUTPUT_ENVELOPE
 
         boxes = np.array([t.limits * (1 + 1e-6) + 1e-6 if t.role == "vr" else np.full(6, OUTPUT_ENVELOPE["wrench"]) for t in self.cfg.trainees])
         old = getattr(self, "_wrench_bound", None)
@@ -1030,7 +1030,7 @@ class SessionCore:
     def from_checkpoint(cls, config_toml: str, session: str, core_json: str, model: Any = None) -> "SessionCore":
         """The core :meth:`checkpoint_json` described, under the session TOML in force then. ``model``: a
         SessionModel of that config to take over (its robot bases are set as the checkpoint says), or None."""
-        from cocarry.server.physics import PhysicsState
+        from .physics import PhysicsState
 
         if model is not None and model.cfg != parse_session_toml(config_toml)[0]:
             model = None  # a live parameter change since: built afresh
@@ -1177,7 +1177,7 @@ class SessionCore:
         number finite, each trainee's wrench inside its saturation box (a real robot's: inside
         config.OUTPUT_ENVELOPE), the payload inside the envelope's reach and speeds. Checked on every
         stretch before any of it becomes a WrenchOut or a SessionState (a few µs)."""
-        from cocarry.server.config import OUTPUT_ENVELOPE as env
+        from .config import OUTPUT_ENVELOPE as env
 
         if not (np.isfinite(flat).all() and np.isfinite(wrenches).all()):
             return "the physics state or a wrench is not finite (NaN or infinite)"
@@ -1252,7 +1252,7 @@ class SessionCore:
         c = self._handle_commands()
         version, packed = self._packed
         if version != self._commands_version or packed is None:
-            from cocarry.server.physics import pack_commands
+            from .physics import pack_commands
 
             packed = pack_commands(c)
             self._packed = (self._commands_version, packed)
@@ -1338,7 +1338,7 @@ class SessionCore:
         Stopped short of its tick (``tick < batch.apply_tick[i]``) only by ``max_ticks`` (call again);
         at its tick, the input is the Python path's (:meth:`apply_recorded` it). The same state and
         outputs as :meth:`advance` and :meth:`apply_recorded` input by input (``tests/test_compiled_inputs.py``)."""
-        from cocarry.server import compiled_inputs as ci
+        from . import compiled_inputs as ci
 
         n_inputs = len(batch.recs)
         i = start
@@ -1670,7 +1670,7 @@ class SessionCore:
         self._commands_version += 1
         n = len(self.slots)
         if c is None or c.active.shape[0] != n:
-            from cocarry.server.physics import HandleCommands
+            from .physics import HandleCommands
 
             c = self._commands = HandleCommands(  # (active, grip, raw_T: positional, whatever the grip field is named)
                 np.zeros(n, dtype=bool), np.tile(np.eye(4), (n, 1, 1)), np.tile(np.eye(4), (n, 1, 1)),
@@ -1744,8 +1744,8 @@ class SessionCore:
         slots: tuple[tuple[int, int], ...],
     ) -> pb.SessionState:  # fmt: skip
         """A SessionState from a flat physics state's values and each trainee's (status, last_seq)."""
-        from cocarry.server.kernels import GENERATION_FLAG_W
-        from cocarry.server.physics import team_and_internal_wrench
+        from .kernels import GENERATION_FLAG_W
+        from .physics import team_and_internal_wrench
 
         at = self.model.flat_offsets
         msg = pb.SessionState(

@@ -49,9 +49,9 @@ from typing import Any, Iterable
 
 import numpy as np
 
-from cocarry.server import paper_scenarios as sc
-from cocarry.server.config import SessionConfig, default_config
-from cocarry.server.spatial import SpatialInertia
+from . import paper_scenarios as sc
+from .config import SessionConfig, default_config
+from .spatial import SpatialInertia
 
 CLASSES = ("settled", "limit_cycle", "growing")
 """The classes, from best to worst."""

@@ -29,7 +29,7 @@ from typing import Any
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``cocarry status``."""
-    from cocarry.clients.sdk import DEFAULT_CONNECT
+    from ..clients.sdk import DEFAULT_CONNECT
 
     parser.description = " ".join(__doc__.split("\n\n")[1].split()).replace("``", "")
     parser.add_argument("sessions", nargs="*", metavar="SESSION", help="sessions to ask about (default: every session found)")
@@ -43,7 +43,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
 def status_dict(st: Any) -> dict[str, Any]:
     """A pb.Status as plain JSON-able data (enum values by name)."""
-    from cocarry.protocol import cocarry_pb2 as pb
+    from ..protocol import cocarry_pb2 as pb
 
     return {
         "session": st.session,
@@ -91,10 +91,10 @@ def format_status(d: dict[str, Any]) -> str:
 def run(args: argparse.Namespace) -> int:
     import zenoh
 
-    from cocarry.clients.sdk import client_config, config_endpoints
-    from cocarry.server.cli import zenoh_error
-    from cocarry.protocol import codec, keys
-    from cocarry.protocol import cocarry_pb2 as pb
+    from ..clients.sdk import client_config, config_endpoints
+    from .cli import zenoh_error
+    from ..protocol import codec, keys
+    from ..protocol import cocarry_pb2 as pb
 
     try:
         conf = client_config(args.connect, None, None, args.zenoh_config)

@@ -51,9 +51,9 @@ from typing import Any
 
 import numpy as np
 
-from cocarry.server import paper_scenarios as sc
-from cocarry.server import stability as st
-from cocarry.server.config import SessionConfig, default_config
+from . import paper_scenarios as sc
+from . import stability as st
+from .config import SessionConfig, default_config
 
 GAINS = ("dt1", "dt2", "t3", "t4")
 RANGES = {"dt1": (0.005, 0.2), "dt2": (0.05, 2.0), "t3": (0.002, 0.2), "t4": (0.0, 0.5)}
@@ -122,8 +122,8 @@ def step_config(cfg: SessionConfig) -> SessionConfig:
 def measure_step(cfg: SessionConfig, handle_noise: float, seed: int = 7, duration: float = STEP_S) -> dict[str, Any]:
     """The Table-2-style noisy step on :func:`step_config` of ``cfg``: rise time, overshoot,
     2 % settling time (from t = 0) and noise value of Fx over t ≥ duration − 3 s."""
-    from cocarry.recordings.metrics import noise_value
-    from cocarry.server.experiments import step_figures
+    from ..recordings.metrics import noise_value
+    from .experiments import step_figures
 
     one = step_config(cfg)
     tr = sc.simulate(one, sc.noisy_step_x(STEP_M, handle_noise, seed, one.dt), duration, stride=10)
@@ -251,7 +251,7 @@ def search(cfg: SessionConfig, targets: Targets = Targets(), budget: int = 100, 
 
 def config_toml(cfg: SessionConfig, gains: dict[str, float], params=None) -> str:
     """The session TOML (physics config + [runtime] table) of ``cfg`` with the sensor gains set."""
-    from cocarry.server.session import CoreParams, session_toml
+    from .session import CoreParams, session_toml
 
     return session_toml(with_gains(cfg, gains), params if params is not None else CoreParams())
 
@@ -392,12 +392,12 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from cocarry.recordings.metrics import json_safe
+    from ..recordings.metrics import json_safe
 
     params = None
     base = None
     if args.config is not None:
-        from cocarry.server.session import parse_session_toml
+        from .session import parse_session_toml
 
         try:
             base, params = parse_session_toml(args.config.read_text())

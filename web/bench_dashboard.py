@@ -46,8 +46,8 @@ def _sample(client: Any, seconds: float) -> dict[str, float]:
 
 def _connect_when_ticking(endpoint: str, demo: subprocess.Popen) -> Any:
     """An instructor client of the demo session, once its server answers Status (≤ 60 s)."""
-    from cocarry.clients.sdk import TraineeClient
-    from cocarry.protocol import cocarry_pb2 as pb
+    from ..clients.sdk import TraineeClient
+    from ..protocol import cocarry_pb2 as pb
 
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline and demo.poll() is None:

@@ -53,11 +53,11 @@ import viser.uplot
 import zenoh
 from viser._messages import GuiUpdateMessage
 
-from cocarry.clients.sdk import config_endpoints, load_zenoh_config
-from cocarry.protocol import cocarry_pb2 as pb
-from cocarry.protocol import keys
-from cocarry.server.session import default_session_toml, parse_session_toml
-from cocarry.web.access import TOKEN_QUERY, AccessPolicy, hooked_viser_server, new_token
+from ..clients.sdk import config_endpoints, load_zenoh_config
+from ..protocol import cocarry_pb2 as pb
+from ..protocol import keys
+from ..server.session import default_session_toml, parse_session_toml
+from .access import TOKEN_QUERY, AccessPolicy, hooked_viser_server, new_token
 
 DEFAULT_CONNECT = ("tcp/127.0.0.1:7447",)
 """The embedded default: the server's own peer listens here (DESIGN.md §3)."""
