@@ -17,6 +17,7 @@ import json
 import os
 import re
 import shutil
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -146,6 +147,11 @@ def test_latency_example_prints_round_trips(n: int) -> None:
         assert 0 < t["p50_ms"] <= t["p99_ms"] <= t["max_ms"]
 
 
+def upstream_tls_abort(proc: subprocess.CompletedProcess) -> bool:
+    """Whether ``proc`` died of the known upstream TLS unsoundness: SIGABRT with rustls on the stack."""
+    return proc.returncode == -signal.SIGABRT and "rustls" in proc.stderr
+
+
 def test_native_client_through_an_mtls_router_with_its_client_config(tmp_path: Path) -> None:
     """The JSON5 client config of `cocarry security init` (mTLS + user/password, default-deny ACL)
     opens the native client as it opens the Python SDK: poses go through and are answered."""
@@ -154,12 +160,21 @@ def test_native_client_through_an_mtls_router_with_its_client_config(tmp_path: P
     build_native()
     site = start_site(tmp_path, "--tls", "mtls", "--identify-by", "both", scheme="tls")
     try:
-        before = accepted(site.status(), "trainee1")
-        proc = subprocess.run(
-            [str(RELEASE / "examples" / "latency"), "--zenoh-config", str(site.configs["lab.trainee1"]),
-             "--session", "lab", "--trainees", "trainee1", "--seconds", "1", "--warmup", "0.2", "--json"],
-            capture_output=True, text=True, timeout=120,
-        )
+        for attempt in (1, 2):
+            before = accepted(site.status(), "trainee1")
+            proc = subprocess.run(
+                [str(RELEASE / "examples" / "latency"), "--zenoh-config", str(site.configs["lab.trainee1"]),
+                 "--session", "lab", "--trainees", "trainee1", "--seconds", "1", "--warmup", "0.2", "--json"],
+                capture_output=True, text=True, timeout=120,
+            )
+            if attempt == 1 and upstream_tls_abort(proc):
+                # zenoh 1.x's TLS link reads and writes one rustls stream from two threads at once, which is
+                # unsound (eclipse-zenoh/zenoh#2557, open): now and then the process aborts inside rustls. Seen
+                # once in this test on a loaded machine. Not our bug and not a refusal: run it once more; a
+                # second abort, or any other failure, fails the test.
+                print(f"native client aborted inside rustls (zenoh#2557); trying once more:\n{proc.stderr[-600:]}")
+                continue
+            break
         assert proc.returncode == 0, proc.stderr
         t = json.loads(proc.stdout)["per_trainee"][0]
         assert t["sent"] >= 20 and t["answered"] > 0 and t["errors"] == 0, t
