@@ -108,13 +108,6 @@ class FlatRecord:
             o += k
         return out
 
-    def index(self, field: str) -> int:
-        """Where a scalar field sits (records whose scalars come before any sized field)."""
-        start, stop, shape = self.slices()[field]
-        if shape != () or any(isinstance(d, str) for f in self.fields[: self.field_names.index(field)] for d in f.shape):
-            raise ValueError(f"{self.name}.{field} is not a scalar at a fixed place")
-        return start
-
     def member(self, stack: str, field: str) -> int:
         """The index of ``field`` in ``stack``."""
         for p in self.parts:
