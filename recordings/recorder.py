@@ -750,3 +750,19 @@ class RecorderThread:
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
+
+
+def open_recorder(request: Any) -> RecorderThread:
+    """A recording started for the server (``TrainingServer(open_recorder=open_recorder)``): the MCAP file of
+    ``request`` (a ``server.runtime.RecordingRequest``) written on its own thread. Raises OSError or ValueError
+    when the file cannot be made."""
+    recorder = SessionRecorder(
+        request.path,
+        request.session,
+        request.config_toml,
+        metadata=request.metadata,
+        payload_size=request.payload_size,
+        rotate_bytes=request.rotate_bytes,
+        rotate_duration_s=request.rotate_duration_s,
+    )
+    return RecorderThread(recorder, max_queue=request.max_queue).start()

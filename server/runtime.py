@@ -90,7 +90,8 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from collections.abc import Callable
+from typing import Any, Protocol
 
 import zenoh
 from google.protobuf.message import Message
@@ -295,6 +296,34 @@ def _querier(query: zenoh.Query) -> str:
     return "anonymous"
 
 
+@dataclass(frozen=True)
+class RecordingRequest:
+    """What the server asks of a recorder when a session starts recording (``TrainingServer(open_recorder=...)``)."""
+
+    path: Path
+    session: str
+    config_toml: str
+    metadata: dict[str, str]
+    payload_size: tuple[float, ...]
+    rotate_bytes: int | None
+    rotate_duration_s: float | None
+    max_queue: int
+
+
+class Recorder(Protocol):
+    """A running recording, fed from the physics thread (``recordings.recorder.RecorderThread`` is one)."""
+
+    def put_input(self, recorded: Any) -> bool: ...
+    def put_output(self, key: str, message: Any, log_time_ns: int) -> bool: ...
+    def put_checkpoint(self, make: Callable[[], Any], log_time_ns: int) -> bool: ...
+    def stop(self) -> Any: ...
+
+
+OpenRecorder = Callable[[RecordingRequest], Recorder]
+"""Starts a recording (``cocarry serve`` passes ``recordings.recorder.open_recorder``): the server itself
+writes no file format, so it imports nothing above it (tests/test_layers.py)."""
+
+
 class _SessionRuntime:
     """Runtime bookkeeping of one session (used only from the physics thread, except counters read by status)."""
 
@@ -313,7 +342,7 @@ class _SessionRuntime:
         self.claimed_ns = 0  # wall clock when this server claimed the session (0: not yet)
         self.claimed_mono = 0.0  # monotonic clock then (the settling period runs on it)
         self.claim_queryable: Any = None  # answers other servers' questions about the claim
-        self.recorder: Any = None  # recordings.recorder.RecorderThread
+        self.recorder: Recorder | None = None
         self.next_checkpoint_tick = 0  # the recording's next SessionCore checkpoint is due at this tick
         self.recording_path = ""
         self.latency_ms: dict[str, float] = {}
@@ -339,8 +368,9 @@ class TrainingServer:
     ``stop()`` (thread-safe, also from a signal handler) ends ``serve_forever``.
     """
 
-    def __init__(self, config: ServerConfig | None = None) -> None:
+    def __init__(self, config: ServerConfig | None = None, open_recorder: OpenRecorder | None = None) -> None:
         self.config = config or ServerConfig()
+        self._open_recorder = open_recorder
         self._sessions: dict[str, _SessionRuntime] = {}
         for spec in self.config.sessions:
             cfg, params = spec.load()
@@ -416,7 +446,7 @@ class TrainingServer:
         try:
             self._zenoh = zenoh.open(self._zenoh_config())
         except zenoh.ZError as exc:
-            from .cli import zenoh_error
+            from ..protocol.zenoh_text import zenoh_error
 
             text = zenoh_error(exc)
             if "already in use" in text:
@@ -1274,33 +1304,33 @@ class TrainingServer:
 
     # ---- recording ------------------------------------------------------------------
     def _start_recording(self, srt: _SessionRuntime) -> None:
-        try:
-            from ..recordings.recorder import RecorderThread, SessionRecorder
-        except ImportError as exc:
-            log.warning("session %s: recording unavailable (%s)", srt.name, exc)
+        if self._open_recorder is None:
+            log.warning("session %s: recording asked for, but this server was started without a recorder "
+                        "(cocarry serve and cocarry demo have one; TrainingServer(open_recorder=...) in code)", srt.name)
             return
         directory = Path(self.config.record_dir or DEFAULT_RECORD_DIR)
         stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
         path = directory / f"{srt.name}-{stamp}-t{srt.core.tick}.mcap"
+        request = RecordingRequest(
+            path=path,
+            session=srt.name,
+            config_toml=srt.core.config_toml(),
+            metadata={
+                "server_id": self.config.server_id,
+                "start_tick": str(srt.core.tick),
+                "from_initial_state": "true" if srt.core.tick == 0 else "false",
+                **({"task": json.dumps(srt.task)} if getattr(srt, "task", None) else {}),
+            },
+            payload_size=tuple(srt.core.cfg.payload.size),
+            rotate_bytes=self.config.rotate_bytes,
+            rotate_duration_s=self.config.rotate_duration_s,
+            max_queue=self.config.recorder_queue,
+        )
         try:
-            recorder = SessionRecorder(
-                path,
-                srt.name,
-                srt.core.config_toml(),
-                metadata={
-                    "server_id": self.config.server_id,
-                    "start_tick": str(srt.core.tick),
-                    "from_initial_state": "true" if srt.core.tick == 0 else "false",
-                    **({"task": json.dumps(srt.task)} if getattr(srt, "task", None) else {}),
-                },
-                payload_size=tuple(srt.core.cfg.payload.size),
-                rotate_bytes=self.config.rotate_bytes,
-                rotate_duration_s=self.config.rotate_duration_s,
-            )
+            srt.recorder = self._open_recorder(request)
         except (OSError, ValueError) as exc:
             log.error("session %s: cannot record to %s: %s", srt.name, path, exc)
             return
-        srt.recorder = RecorderThread(recorder, max_queue=self.config.recorder_queue).start()
         srt.recording_path = str(path)
         self._checkpoint(srt)  # first thing in the file: a recording started late replays from here
         log.info("session %s: recording to %s", srt.name, path)

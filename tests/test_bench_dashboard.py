@@ -12,7 +12,7 @@ import pytest
 @pytest.mark.browser
 def test_bench_dashboard_prints_tick_figures_with_and_without_browsers():
     out = subprocess.run(
-        [sys.executable, "-m", "cocarry.server.cli", "bench", "dashboard", "--browsers", "1", "--window", "2", "--json"],
+        [sys.executable, "-m", "cocarry.commands.cli", "bench", "dashboard", "--browsers", "1", "--window", "2", "--json"],
         capture_output=True, text=True, timeout=240,
     )
     assert out.returncode == 0, out.stderr[-2000:]

@@ -10,7 +10,7 @@ import sys
 
 def test_bench_latency_measures_both_clients_in_one_run() -> None:
     done = subprocess.run(
-        [sys.executable, "-m", "cocarry.server.cli", "bench", "latency", "--trainees", "2", "--seconds", "1", "--warmup", "0.5",
+        [sys.executable, "-m", "cocarry.commands.cli", "bench", "latency", "--trainees", "2", "--seconds", "1", "--warmup", "0.5",
          "--client", "both", "--json"],
         capture_output=True, text=True, timeout=300,
     )  # fmt: skip

@@ -27,6 +27,7 @@ import zenoh
 from cocarry.protocol import cocarry_pb2 as pb
 from cocarry.protocol import keys
 from cocarry.server.config import SessionConfig, default_config
+from cocarry.recordings.recorder import open_recorder
 from cocarry.server.runtime import ServerConfig, SessionSpec, TrainingServer
 from cocarry.server.session import default_session_toml, parse_session_toml
 from cocarry.web.dashboard import (
@@ -98,7 +99,7 @@ def running_server(session: str = SESSION, n_trainees: int = 2, record_dir: Path
         server_id=SERVER_ID,
         record_dir=record_dir,
     )
-    with TrainingServer(config):
+    with TrainingServer(config, open_recorder=open_recorder):
         yield endpoint
 
 
@@ -268,7 +269,7 @@ def test_session_picker_lists_and_switches_sessions() -> None:
         listen=(endpoint,),
         server_id=SERVER_ID,
     )
-    with TrainingServer(config), Dashboard(connect=[endpoint], port=0, session="beta") as dash:
+    with TrainingServer(config, open_recorder=open_recorder), Dashboard(connect=[endpoint], port=0, session="beta") as dash:
         wait_until(lambda: dash.node("trainee3/force") is not None, "the dashboard to show session beta (3 trainees)")
         assert dash.selected_session == "beta"
         wait_until(lambda: dash.sessions == ("alpha", "beta"), "both sessions in the picker")
@@ -465,7 +466,7 @@ def test_no_server_is_reported_not_raised() -> None:
 def test_cli_serves_the_page_and_exits_cleanly() -> None:
     with running_server() as endpoint:
         proc = subprocess.Popen(
-            [sys.executable, "-m", "cocarry.server.cli", "dashboard", "--connect", endpoint, "--port", "0"],
+            [sys.executable, "-m", "cocarry.commands.cli", "dashboard", "--connect", endpoint, "--port", "0"],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         )
         try:

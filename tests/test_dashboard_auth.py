@@ -199,7 +199,7 @@ def test_cli_prints_the_token_url_and_the_read_only_url() -> None:
 
     with running_server() as endpoint:
         proc = subprocess.Popen(
-            [sys.executable, "-m", "cocarry.server.cli", "dashboard", "--connect", endpoint, "--port", "0"],
+            [sys.executable, "-m", "cocarry.commands.cli", "dashboard", "--connect", endpoint, "--port", "0"],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         )
         try:

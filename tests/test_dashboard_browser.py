@@ -262,7 +262,7 @@ def plot_values(page, title: str, with_time: bool = False) -> list[float]:
 
 @pytest.fixture(scope="module")
 def played(tmp_path_factory):
-    from cocarry.recordings.bench_replay import synthesize_recording
+    from cocarry.commands.bench_replay import synthesize_recording
 
     path = tmp_path_factory.mktemp("playback") / "lesson.mcap"
     synthesize_recording(path, seconds=6.0, session="lesson", events=False)

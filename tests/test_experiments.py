@@ -20,7 +20,7 @@ from cocarry.server.config import PoseConfig, default_config
 from cocarry.server.spatial import RotZYX, RpToTrans
 
 
-@pytest.mark.parametrize("name", ["cocarry.server.paper_scenarios", "cocarry.server.stability", "cocarry.server.experiments"])
+@pytest.mark.parametrize("name", ["cocarry.server.paper_scenarios", "cocarry.server.stability", "cocarry.commands.experiments"])
 def test_docstring_examples(name):
     result = doctest.testmod(importlib.import_module(name), optionflags=doctest.ELLIPSIS)
     assert result.failed == 0

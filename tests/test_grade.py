@@ -12,7 +12,7 @@ import pytest
 from cocarry.protocol import cocarry_pb2 as pb
 from cocarry.recordings.grade import apply_rubric, grade, load_rubric, target_from_config
 from cocarry.recordings.recorder import SessionRecorder
-from cocarry.server.cli import main as cocarry_main
+from cocarry.commands.cli import main as cocarry_main
 
 TAU, D = 0.4, 0.5  # first-order move of 0.5 m in +x with time constant 0.4 s
 P0 = np.array([1.0, -2.0, 0.5])
@@ -268,21 +268,21 @@ def test_a_file_that_is_not_a_recording_is_refused_by_name(tmp_path: Path, capsy
 # ------------------------------------------- the shipped scenarios, graded out of the box
 @pytest.fixture(scope="module")
 def demo_team(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from cocarry.server.demo import simulate_team
+    from cocarry.commands.demo import simulate_team
 
     return simulate_team(tmp_path_factory.mktemp("team") / "carry.mcap", seconds=8.0)  # the demo's scenario and team
 
 
 @pytest.fixture(scope="module")
 def poor_team(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from cocarry.server.demo import TEAM, TeamMember, simulate_team
+    from cocarry.commands.demo import TEAM, TeamMember, simulate_team
 
     refuses = TeamMember("trainee2", (0.0,) * 6, 4.0, "holds still instead of carrying")
     return simulate_team(tmp_path_factory.mktemp("poor") / "poor.mcap", team=(TEAM[0], refuses), seconds=8.0)
 
 
 def test_every_shipped_scenario_carries_a_task_with_a_target() -> None:
-    from cocarry.server.demo import scenario_path
+    from cocarry.commands.demo import scenario_path
     from cocarry.server.session import parse_session_toml, session_task
 
     names = sorted(p.stem for p in scenario_path().parent.glob("*.toml"))
@@ -327,7 +327,7 @@ def test_a_poor_team_fails_with_the_reasons(poor_team: Path) -> None:
 
 
 def test_the_server_records_the_scenarios_task_and_grade_uses_it(tmp_path: Path) -> None:
-    from cocarry.server.demo import scenario_path
+    from cocarry.commands.demo import scenario_path
     from cocarry.server.runtime import SessionSpec
     from tests.test_runtime import make_server, free_port, wait_until
 

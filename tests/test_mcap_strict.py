@@ -22,7 +22,7 @@ from mcap.reader import make_reader
 from cocarry.clients.sdk import TraineeClient
 from cocarry.protocol import cocarry_pb2 as pb
 from cocarry.protocol import frames
-from cocarry.recordings.bench_replay import synthesize_recording
+from cocarry.commands.bench_replay import synthesize_recording
 from cocarry.recordings.reader import Recording
 from cocarry.recordings.recorder import RecorderThread, SessionRecorder
 from tests.test_runtime import endpoint, free_port, make_server

@@ -263,7 +263,7 @@ def test_antagonism_weaker_sensor_saturates_and_opposes_the_stronger(antagonism)
 
 def test_traditional_method_gives_zero_for_the_still_handle_ours_does_not(antagonism):
     cfg, tr = antagonism
-    from cocarry.server.experiments import traditional_wrench
+    from cocarry.commands.experiments import traditional_wrench
 
     trad = traditional_wrench(tr, cfg, trainee=1)
     late = tr.window(27.0)

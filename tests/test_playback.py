@@ -16,7 +16,7 @@ import zenoh
 
 from cocarry.protocol import cocarry_pb2 as pb
 from cocarry.protocol import keys
-from cocarry.recordings.bench_replay import synthesize_recording
+from cocarry.commands.bench_replay import synthesize_recording
 from cocarry.recordings.playback import PlaybackConfig, Player
 
 
@@ -129,14 +129,14 @@ def test_dashboard_shows_a_played_back_recording(recording):
 def test_playback_cli_prints_one_json_object(recording):
     port = free_port()
     out = subprocess.run(
-        [sys.executable, "-m", "cocarry.server.cli", "playback", str(recording), "--listen", f"tcp/127.0.0.1:{port}",
+        [sys.executable, "-m", "cocarry.commands.cli", "playback", str(recording), "--listen", f"tcp/127.0.0.1:{port}",
          "--speed", "8", "--duration", "1", "--json"],
         capture_output=True, text=True, timeout=60,
     )
     assert out.returncode == 0, out.stderr
     summary = json.loads(out.stdout)
     assert summary["session"] == "lesson-playback" and summary["states_published"] > 10
-    missing = subprocess.run([sys.executable, "-m", "cocarry.server.cli", "playback", "/nonexistent.mcap"],
+    missing = subprocess.run([sys.executable, "-m", "cocarry.commands.cli", "playback", "/nonexistent.mcap"],
                              capture_output=True, text=True, timeout=60)
     assert missing.returncode == 2 and "does not exist" in missing.stderr
 

@@ -10,11 +10,11 @@ from typing import Any
 import pytest
 
 from cocarry.protocol import cocarry_pb2 as pb
-from cocarry.recordings.bench_replay import configure_replay_parser, run_replay_bench, synthesize_recording
+from cocarry.commands.bench_replay import configure_replay_parser, run_replay_bench, synthesize_recording
 from cocarry.recordings.reader import Recording, RecordedMessage
 from cocarry.recordings.recorder import SessionRecorder
 from cocarry.recordings.replay import first_difference, iter_states, parse_overrides, replay
-from cocarry.server.cli import main as cocarry_main
+from cocarry.commands.cli import main as cocarry_main
 
 SECONDS = 0.6
 
@@ -337,7 +337,7 @@ def test_serve_rotates_and_every_part_replays_identical_on_its_own(tmp_path: Pat
         return sorted(rec_dir.glob("rot-*-part*.mcap"))
 
     proc = subprocess.Popen(
-        [sys.executable, "-m", "cocarry.server.cli", "serve", "--listen", endpoint(port), "--session", f"rot={config}",
+        [sys.executable, "-m", "cocarry.commands.cli", "serve", "--listen", endpoint(port), "--session", f"rot={config}",
          "--record", str(rec_dir), "--rotate-s", "0.5", "--checkpoint-interval", "0.2"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path,
     )  # fmt: skip

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from cocarry.protocol import cocarry_pb2 as pb
-from cocarry.recordings.bench_replay import synthesize_recording
+from cocarry.commands.bench_replay import synthesize_recording
 from cocarry.recordings.reader import Recording, RecordedMessage
 from cocarry.recordings.recorder import CHECKPOINT_TOPIC, SessionRecorder
 from cocarry.recordings.replay import checkpoints, replay
@@ -124,7 +124,7 @@ def test_reading_from_a_checkpoint_passes_over_what_comes_before(recording: Path
 
 
 def test_bench_replay_prints_the_parallel_figure(capsys: pytest.CaptureFixture[str]) -> None:
-    from cocarry.server.cli import main as cocarry_main
+    from cocarry.commands.cli import main as cocarry_main
 
     assert cocarry_main(["bench", "replay", "--seconds", "2.5", "--jobs", "2", "--repeats", "1", "--json"]) == 0
     doc = json.loads(capsys.readouterr().out)  # one JSON object on stdout

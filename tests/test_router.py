@@ -40,7 +40,7 @@ from cocarry.protocol import cocarry_pb2 as pb
 from cocarry.protocol import frames, keys
 
 REPO = Path(__file__).resolve().parents[1]
-COCARRY = [sys.executable, "-m", "cocarry.server.cli"]
+COCARRY = [sys.executable, "-m", "cocarry.commands.cli"]
 START_TIMEOUT_S = 30.0  # a loaded 2-core box takes seconds to import pinocchio
 
 

@@ -23,11 +23,12 @@ from cocarry.clients.sdk import TraineeClient
 from cocarry.protocol import cocarry_pb2 as pb
 from cocarry.protocol import codec, frames, keys
 from cocarry.server.config import default_config
+from cocarry.recordings.recorder import open_recorder
 from cocarry.server.runtime import ServerConfig, SessionConflictError, SessionSpec, TrainingServer
 from cocarry.server.session import CoreParams, parse_session_toml, session_toml
 
 REPO = Path(__file__).resolve().parents[1]
-COCARRY = [sys.executable, "-m", "cocarry.server.cli"]
+COCARRY = [sys.executable, "-m", "cocarry.commands.cli"]
 
 
 # ---- helpers (imported by the other runtime test modules) ------------------------------
@@ -148,7 +149,7 @@ def port() -> int:
 
 def make_server(port: int, *specs: SessionSpec, **kwargs: object) -> TrainingServer:
     specs = specs or (SessionSpec("rt", config_toml=fast_session_toml()),)
-    return TrainingServer(ServerConfig(sessions=specs, listen=(endpoint(port),), server_id=f"test-{port}", **kwargs))
+    return TrainingServer(ServerConfig(sessions=specs, listen=(endpoint(port),), server_id=f"test-{port}", **kwargs), open_recorder=open_recorder)
 
 
 # ---- tests --------------------------------------------------------------------------

@@ -43,7 +43,7 @@ def cocarry_serve(session: str, *extra: str) -> Iterator[str]:
     """A real `cocarry serve` subprocess on a free loopback port; yields its endpoint once it answers."""
     ep = f"tcp/127.0.0.1:{free_port()}"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "cocarry.server.cli", "serve", "--listen", ep, "--session", session, "--no-record", *extra],
+        [sys.executable, "-m", "cocarry.commands.cli", "serve", "--listen", ep, "--session", session, "--no-record", *extra],
         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
     )
     try:

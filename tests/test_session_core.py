@@ -530,7 +530,7 @@ def test_invalid_names_refused_at_construction():
 
 @pytest.mark.parametrize("name", ["antagonism", "single", "real_robot", "team4"])
 def test_shipped_scenarios_load_and_run(name):
-    from cocarry.server.demo import scenario_path
+    from cocarry.commands.demo import scenario_path
 
     core = SessionCore.from_toml(scenario_path(name).read_text(), S)
     out = core.advance(8)

@@ -19,7 +19,7 @@ BUDGET = 7
 
 
 def _tune(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "cocarry.server.cli", "tune", *args], capture_output=True, text=True, timeout=300)
+    return subprocess.run([sys.executable, "-m", "cocarry.commands.cli", "tune", *args], capture_output=True, text=True, timeout=300)
 
 
 @pytest.fixture(scope="module")

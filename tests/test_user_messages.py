@@ -16,11 +16,12 @@ from pathlib import Path
 
 import pytest
 
-from cocarry.recordings.bench_replay import synthesize_recording
-from cocarry.server.cli import COMMANDS, main, plain, zenoh_error
+from cocarry.commands.bench_replay import synthesize_recording
+from cocarry.commands.cli import COMMANDS, main, plain
+from cocarry.protocol.zenoh_text import zenoh_error
 from tests.test_runtime import endpoint, free_port, make_server, wait_until
 
-COCARRY = [sys.executable, "-m", "cocarry.server.cli"]
+COCARRY = [sys.executable, "-m", "cocarry.commands.cli"]
 RST = re.compile(r"``|:(?:mod|func|class|meth|attr|data):`|`[^`]+`_")
 
 
@@ -90,7 +91,7 @@ def test_every_option_with_a_default_says_it(helps: dict[str, str]) -> None:
     # argparse's own view: an option whose default is a value, whose help does not mention it, is a miss
     import argparse
 
-    from cocarry.server.cli import plain_help
+    from cocarry.commands.cli import plain_help
 
     missing = []
     for name, (module_name, _help) in COMMANDS.items():

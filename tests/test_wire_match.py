@@ -167,7 +167,7 @@ def test_rows_need_every_trainee_virtual():
 
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from cocarry.recordings.bench_replay import synthesize_recording
+    from cocarry.commands.bench_replay import synthesize_recording
 
     path = tmp_path_factory.mktemp("wire") / "session.mcap"
     synthesize_recording(path, seconds=1.2, n_trainees=2, seed=5, checkpoint_interval_s=0.25)
@@ -436,7 +436,7 @@ def test_replay_replays_without_deferring_when_the_physics_refuses(recording: Pa
 def test_the_longest_names_fit_the_encoders_buffers(tmp_path: Path):
     """Session and trainee names of 64 characters (the longest keys.check_name allows), eight trainees:
     every output fits the bound its encoder sizes its buffer by, and the replay is decided in bulk."""
-    from cocarry.recordings.bench_replay import synthesize_recording
+    from cocarry.commands.bench_replay import synthesize_recording
     from cocarry.recordings.reader import Recording
     from cocarry.recordings.wire_match import state_fields
     from cocarry.server.session import ROLE_OF_CONFIG, default_session_toml

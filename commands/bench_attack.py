@@ -151,9 +151,9 @@ def run_attack_bench(args: argparse.Namespace) -> dict[str, Any]:
     from ..protocol import cocarry_pb2 as pb
     from ..protocol import codec, keys
     from .bench_latency import _Driver, _free_port, _percentiles
-    from .config import default_config
-    from .physics import SessionModel
-    from .session import CoreParams, session_toml
+    from ..server.config import default_config
+    from ..server.physics import SessionModel
+    from ..server.session import CoreParams, session_toml
 
     if args.fuzz < 0 or not args.seconds > 0 or not args.flood_factor >= 0:
         raise ValueError("--fuzz must be >= 0, --seconds > 0, --flood-factor >= 0")
@@ -167,7 +167,7 @@ def run_attack_bench(args: argparse.Namespace) -> dict[str, Any]:
         path.write_text(session_toml(cfg, params))
         log_path = Path(tmp) / "serve.log"
         log = open(log_path, "w")
-        proc = subprocess.Popen([sys.executable, "-m", "cocarry.server.cli", "serve", "--listen", ep, "--session", f"{SESSION}={path}",
+        proc = subprocess.Popen([sys.executable, "-m", "cocarry.commands.cli", "serve", "--listen", ep, "--session", f"{SESSION}={path}",
                                  "--no-record", "--server-id", f"attack-{port}", *(["--downsample-inputs"] if args.downsample_inputs else [])],
                                 stdout=subprocess.DEVNULL, stderr=log, text=True)
         conf = zenoh.Config()

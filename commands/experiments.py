@@ -30,9 +30,9 @@ from pathlib import Path
 
 import numpy as np
 
-from . import paper_scenarios as sc
-from . import stability as st
-from .config import SessionConfig
+from ..server import paper_scenarios as sc
+from ..server import stability as st
+from ..server.config import SessionConfig
 
 NAMES = ("single", "dual", "antagonism", "dt1-sweep", "dt2-sweep", "table2", "heavy", "stability")
 PAPER_TABLE2 = {  # the paper gives no overshoot or settling time: None (null in JSON)

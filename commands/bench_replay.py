@@ -43,7 +43,7 @@ from typing import Any
 import numpy as np
 
 from ..protocol import cocarry_pb2 as pb
-from .recorder import RecorderThread, SessionRecorder
+from ..recordings.recorder import RecorderThread, SessionRecorder
 
 WALL_BASE_NS = 1_700_000_000_000_000_000  # a fixed "wall clock" so synthetic files are reproducible
 
@@ -157,7 +157,7 @@ def measure_recorder_cost(path: str | Path, out_path: str | Path) -> dict[str, A
     """Recorder CPU cost without thread/GIL contention: re-record ``path``'s
     messages from one thread (Foxglove /tf and /scene regenerated from the
     states), flushing once per recorded second of log time."""
-    from .reader import Recording
+    from ..recordings.reader import Recording
 
     class LogClock:
         now = 0.0
@@ -210,9 +210,9 @@ def measure_replay_costs(path: str | Path, repeats: int = 3) -> dict[str, float]
     counted); ``session_state``: building one SessionState (its team and
     internal wrench come from the physics model).
     """
-    from .reader import Recording
-    from .recorder import INPUT_PREFIX, OUTPUT_PREFIX, output_key
-    from .replay import ReplayResult, _canonical, _Comparator, make_core
+    from ..recordings.reader import Recording
+    from ..recordings.recorder import INPUT_PREFIX, OUTPUT_PREFIX, output_key
+    from ..recordings.replay import ReplayResult, _canonical, _Comparator, make_core
 
     recording = Recording(path)
     messages = list(recording.messages(prefixes=[INPUT_PREFIX, OUTPUT_PREFIX]))
@@ -265,7 +265,7 @@ def configure_replay_parser(p: argparse.ArgumentParser) -> None:
 
 def run_replay_bench(args: argparse.Namespace) -> dict[str, Any]:
     """Record (unless ``--file``) and replay; returns the figures (see module doc)."""
-    from .replay import replay
+    from ..recordings.replay import replay
 
     out: dict[str, Any] = {"benchmark": "replay"}
     with tempfile.TemporaryDirectory(prefix="cocarry-bench-replay-") as tmp:
@@ -342,7 +342,7 @@ def run_replay_bench(args: argparse.Namespace) -> dict[str, Any]:
             "goal_x_real_time": 100.0,
         }
         out["replay_costs_us"] = measure_replay_costs(path)
-        from .grade import grade
+        from ..recordings.grade import grade
 
         reports: list[dict[str, Any]] = []
         wall = _best_of(repeats, lambda: reports.append(grade(path)))  # the fastest, as for the replays
@@ -352,7 +352,7 @@ def run_replay_bench(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Standalone entry (``python -m cocarry.recordings.bench_replay``)."""
+    """Standalone entry (``python -m cocarry.commands.bench_replay``)."""
     p = argparse.ArgumentParser(prog="cocarry bench replay", description=__doc__.splitlines()[0])
     configure_replay_parser(p)
     args = p.parse_args(argv)

@@ -22,21 +22,22 @@ import importlib
 import re
 import sys
 
+
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
-    "demo": ("cocarry.server.demo", "run server, two scripted trainees and the dashboard on the embedded Zenoh default"),
-    "serve": ("cocarry.server.serve_cli", "run the authoritative training server"),
-    "trainee": ("cocarry.clients.trainee_cli", "run scripted VR / real-robot trainees against a server"),
-    "dashboard": ("cocarry.web.dashboard_cli", "run the Viser instructor dashboard"),
-    "experiment": ("cocarry.server.experiments", "reproduce the paper's experiments (figures + metrics JSON)"),
-    "tune": ("cocarry.server.tune", "choose the sensor gains dt1, dt2, t3, t4 for a payload (targets + stability)"),
-    "status": ("cocarry.server.status_cli", "ask running servers how their sessions and trainees are doing"),
-    "bench": ("cocarry.server.bench_cli", "benchmarks: physics, latency, replay, attack, dashboard"),
-    "replay": ("cocarry.recordings.replay_cli", "re-simulate an MCAP recording and compare bit for bit"),
-    "grade": ("cocarry.recordings.grade_cli", "grade a recording: metrics per trainee and team"),
-    "playback": ("cocarry.recordings.playback_cli", "play a recording into the dashboard (1× or faster, pause, seek)"),
-    "router": ("cocarry.server.router_cli", "run a Zenoh router for multi-server deployments"),
-    "security": ("cocarry.server.security_cli", "write Zenoh credentials, access control and TLS certificates for a site"),
+    "demo": ("cocarry.commands.demo", "run server, two scripted trainees and the dashboard on the embedded Zenoh default"),
+    "serve": ("cocarry.commands.serve_cli", "run the authoritative training server"),
+    "trainee": ("cocarry.commands.trainee_cli", "run scripted VR / real-robot trainees against a server"),
+    "dashboard": ("cocarry.commands.dashboard_cli", "run the Viser instructor dashboard"),
+    "experiment": ("cocarry.commands.experiments", "reproduce the paper's experiments (figures + metrics JSON)"),
+    "tune": ("cocarry.commands.tune", "choose the sensor gains dt1, dt2, t3, t4 for a payload (targets + stability)"),
+    "status": ("cocarry.commands.status_cli", "ask running servers how their sessions and trainees are doing"),
+    "bench": ("cocarry.commands.bench_cli", "benchmarks: physics, latency, replay, attack, dashboard"),
+    "replay": ("cocarry.commands.replay_cli", "re-simulate an MCAP recording and compare bit for bit"),
+    "grade": ("cocarry.commands.grade_cli", "grade a recording: metrics per trainee and team"),
+    "playback": ("cocarry.commands.playback_cli", "play a recording into the dashboard (1× or faster, pause, seek)"),
+    "router": ("cocarry.commands.router_cli", "run a Zenoh router for multi-server deployments"),
+    "security": ("cocarry.commands.security_cli", "write Zenoh credentials, access control and TLS certificates for a site"),
 }
 
 
@@ -50,24 +51,11 @@ def version() -> str:
         package = "unknown (not installed)"
     try:
         from ..protocol.keys import SCHEMA_VERSION
-        from .physics import PHYSICS_VERSION
+        from ..server.physics import PHYSICS_VERSION
 
         return f"cocarry {package} (wire schema v{SCHEMA_VERSION}, physics version {PHYSICS_VERSION})"
     except ImportError:
         return f"cocarry {package}"
-
-
-_RUST_WHERE = re.compile(r"\s+at\s+(?:/|[A-Za-z]:\\)\S*?\.rs:\d+\.?")
-
-
-def zenoh_error(exc: BaseException | str) -> str:
-    """A Zenoh error's text without the Rust source locations it carries ("... at /root/.cargo/.../tcp.rs:61.").
-
-    >>> zenoh_error("Can not create a new TCP listener bound to tcp/127.0.0.1:7447: [127.0.0.1:7447: "
-    ...             "Address already in use (os error 98) at /root/.cargo/git/x/tcp.rs:61.] at /root/y/unicast.rs:338.")
-    'Can not create a new TCP listener bound to tcp/127.0.0.1:7447: [127.0.0.1:7447: Address already in use (os error 98)]'
-    """
-    return _RUST_WHERE.sub("", str(exc)).strip()
 
 
 _ROLE = re.compile(r":(?:mod|func|class|meth|attr|data|obj|exc|ref|doc):`~?([^`]+)`")

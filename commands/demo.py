@@ -34,7 +34,8 @@ from typing import Any
 
 from ..protocol import cocarry_pb2 as pb
 from ..protocol import frames
-from .runtime import DEFAULT_LISTEN, DEFAULT_RECORD_DIR, ServerConfig, SessionConflictError, SessionSpec, TrainingServer
+from ..recordings.recorder import open_recorder
+from ..server.runtime import DEFAULT_LISTEN, DEFAULT_RECORD_DIR, ServerConfig, SessionConflictError, SessionSpec, TrainingServer
 
 SESSION = "demo"
 
@@ -78,7 +79,7 @@ def simulate_team(
     and loss: ``cocarry grade`` grades it the same (the tests grade the shipped scenarios so)."""
     from ..clients.scripted import MotionSpec, make_motion, offset_pose
     from ..recordings.recorder import RecorderThread, SessionRecorder
-    from .session import SessionCore, session_task
+    from ..server.session import SessionCore, session_task
 
     text = (Path(scenario) if scenario is not None and Path(scenario).exists() else scenario_path(str(scenario or DEFAULT_SCENARIO))).read_text()
     core = SessionCore.from_toml(text, session)
@@ -147,7 +148,7 @@ def _trainee_commands(args: argparse.Namespace) -> list[list[str]]:
     common = ["--session", SESSION, "--connect", args.listen, "--jitter-ms", str(args.jitter_ms), "--loss", str(args.loss)]
     if args.duration is not None:
         common += ["--duration", str(args.duration)]
-    base = [sys.executable, "-m", "cocarry.server.cli", "trainee"]
+    base = [sys.executable, "-m", "cocarry.commands.cli", "trainee"]
     if _is_antagonism(args):  # the paper's: trainee1 pulls, trainee2 holds still
         return [
             [*base, "--trainee", "trainee1", "--motion", "antagonist", "--seed", "1", *common],
@@ -226,7 +227,7 @@ def run(args: argparse.Namespace) -> int:
         record_dir=None if args.no_record else args.record,
     )
     try:
-        server = TrainingServer(config)
+        server = TrainingServer(config, open_recorder=open_recorder)
     except ValueError as exc:
         print(f"cocarry demo: {exc}", file=sys.stderr)
         return 2

@@ -20,8 +20,8 @@ import sys
 import threading
 from pathlib import Path
 
-from .access import access_token, add_access_arguments, start_message
-from .dashboard import DEFAULT_CONNECT, Dashboard
+from ..web.access import access_token, add_access_arguments, start_message
+from ..web.dashboard import DEFAULT_CONNECT, Dashboard
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:

@@ -51,9 +51,9 @@ from typing import Any
 
 import numpy as np
 
-from . import paper_scenarios as sc
-from . import stability as st
-from .config import SessionConfig, default_config
+from ..server import paper_scenarios as sc
+from ..server import stability as st
+from ..server.config import SessionConfig, default_config
 
 GAINS = ("dt1", "dt2", "t3", "t4")
 RANGES = {"dt1": (0.005, 0.2), "dt2": (0.05, 2.0), "t3": (0.002, 0.2), "t4": (0.0, 0.5)}
@@ -251,7 +251,7 @@ def search(cfg: SessionConfig, targets: Targets = Targets(), budget: int = 100, 
 
 def config_toml(cfg: SessionConfig, gains: dict[str, float], params=None) -> str:
     """The session TOML (physics config + [runtime] table) of ``cfg`` with the sensor gains set."""
-    from .session import CoreParams, session_toml
+    from ..server.session import CoreParams, session_toml
 
     return session_toml(with_gains(cfg, gains), params if params is not None else CoreParams())
 
@@ -397,7 +397,7 @@ def run(args: argparse.Namespace) -> int:
     params = None
     base = None
     if args.config is not None:
-        from .session import parse_session_toml
+        from ..server.session import parse_session_toml
 
         try:
             base, params = parse_session_toml(args.config.read_text())

@@ -217,9 +217,9 @@ def _bench_one(n: int, args: argparse.Namespace, tmp: Path, client: str = "pytho
 
     from ..protocol import cocarry_pb2 as pb
     from ..protocol import codec, keys
-    from .config import default_config
-    from .physics import SessionModel
-    from .session import CoreParams, session_toml
+    from ..server.config import default_config
+    from ..server.physics import SessionModel
+    from ..server.session import CoreParams, session_toml
 
     per = args.trainees_per_session or n
     counts = [min(per, n - i) for i in range(0, n, per)]
@@ -240,7 +240,7 @@ def _bench_one(n: int, args: argparse.Namespace, tmp: Path, client: str = "pytho
     ep = f"tcp/127.0.0.1:{port}"
     server_id = f"bench-{port}"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "cocarry.server.cli", "serve", "--listen", ep, *session_args, "--no-record", "--echo", "--server-id", server_id],
+        [sys.executable, "-m", "cocarry.commands.cli", "serve", "--listen", ep, *session_args, "--no-record", "--echo", "--server-id", server_id],
         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
     )
     echo_ep = f"tcp/127.0.0.1:{_free_port()}"

@@ -21,7 +21,8 @@ import logging
 import sys
 from pathlib import Path
 
-from .runtime import (
+from ..recordings.recorder import open_recorder
+from ..server.runtime import (
     DEFAULT_LISTEN,
     DEFAULT_RECORD_DIR,
     ServerConfig,
@@ -133,7 +134,7 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"cocarry serve: {exc}", file=sys.stderr)
         return 2
-    server = TrainingServer(config)
+    server = TrainingServer(config, open_recorder=open_recorder)
     install_signal_handlers(server)
     try:
         server.start()

@@ -24,7 +24,7 @@ import json
 import sys
 from pathlib import Path
 
-from . import security as sec
+from ..server import security as sec
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
@@ -48,7 +48,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Write the site; 0 on success, 2 on bad input."""
-    from .runtime import SessionSpec
+    from ..server.runtime import SessionSpec
 
     try:
         specs = [SessionSpec.parse(text) for text in args.session] or [SessionSpec("demo")]

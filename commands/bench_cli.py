@@ -22,7 +22,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
         pass
     p = sub.add_parser("replay", help="replay and grading speed (× real time) of a two-trainee recording")
     try:
-        from ..recordings.bench_replay import configure_replay_parser
+        from .bench_replay import configure_replay_parser
 
         configure_replay_parser(p)
     except ImportError:
@@ -32,7 +32,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
     configure_attack_parser(p)
     p = sub.add_parser("dashboard", help="server tick figures with 0 and with N browsers on the dashboard")
-    from ..web.bench_dashboard import configure_dashboard_parser
+    from .bench_dashboard import configure_dashboard_parser
 
     configure_dashboard_parser(p)
     for p in sub.choices.values():
@@ -58,11 +58,11 @@ def run(args: argparse.Namespace) -> int:
 
         result = run_latency_bench(args)
     elif args.bench == "dashboard":
-        from ..web.bench_dashboard import run_dashboard_bench
+        from .bench_dashboard import run_dashboard_bench
 
         result = run_dashboard_bench(args)
     else:
-        from ..recordings.bench_replay import run_replay_bench
+        from .bench_replay import run_replay_bench
 
         result = run_replay_bench(args)
     if args.json:

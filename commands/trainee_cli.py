@@ -22,7 +22,7 @@ import sys
 import threading
 from pathlib import Path
 
-from .scripted import ANTAGONIST_TARGET, MOTIONS, MotionSpec, ScriptedTrainee, ScriptedTraineeConfig
+from ..clients.scripted import ANTAGONIST_TARGET, MOTIONS, MotionSpec, ScriptedTrainee, ScriptedTraineeConfig
 
 
 def _six(text: str) -> tuple[float, ...]:
@@ -63,7 +63,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the scripted trainee; 0 on success, 2 on bad arguments, 1 when the server is unreachable."""
-    from .sdk import ServerUnavailable
+    from ..clients.sdk import ServerUnavailable
 
     try:
         motion = MotionSpec(

@@ -73,7 +73,7 @@ def run_dashboard_bench(args: argparse.Namespace) -> dict[str, Any]:
     endpoint = f"tcp/127.0.0.1:{zenoh_port}"
     duration = 3 * args.window + 40
     demo = subprocess.Popen(
-        [sys.executable, "-m", "cocarry.server.cli", "demo", "--listen", endpoint, "--duration", str(duration),
+        [sys.executable, "-m", "cocarry.commands.cli", "demo", "--listen", endpoint, "--duration", str(duration),
          "--no-record", "--dashboard-port", str(web_port)],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
     )

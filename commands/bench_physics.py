@@ -18,7 +18,7 @@ import time
 
 import numpy as np
 
-from . import paper_scenarios as sc
+from ..server import paper_scenarios as sc
 
 PAPER_SOLUTION_TIME = 0.1852  # s per simulated second, paper Table 2 ("proposed")
 TARGET_TWO_TRAINEE = 0.05  # issue goal for the 2-trainee 6-DOF session
@@ -35,8 +35,8 @@ def _time_case(cfg, motion, seconds: float, repeats: int) -> float:
 def _compiled_us_per_tick(n_trainees: int, ticks: int, repeats: int) -> float:
     """µs per tick of the session core's compiled path (SessionModel.advance_flat, ``ticks`` a
     call) for ``n_trainees`` holding handles offset 1 cm from their proxies: the best of repeats."""
-    from .config import default_config
-    from .physics import HandleCommands, SessionModel
+    from ..server.config import default_config
+    from ..server.physics import HandleCommands, SessionModel
 
     model = SessionModel(default_config(n_trainees=n_trainees))
     state = model.initial_state()

@@ -38,7 +38,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from .playback import PlaybackConfig, Player
+    from ..recordings.playback import PlaybackConfig, Player
 
     if not args.file.exists():
         print(f"cocarry playback: {args.file} does not exist", file=sys.stderr)

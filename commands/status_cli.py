@@ -92,7 +92,7 @@ def run(args: argparse.Namespace) -> int:
     import zenoh
 
     from ..clients.sdk import client_config, config_endpoints
-    from .cli import zenoh_error
+    from ..protocol.zenoh_text import zenoh_error
     from ..protocol import codec, keys
     from ..protocol import cocarry_pb2 as pb
 

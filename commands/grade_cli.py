@@ -43,8 +43,8 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from .grade import NotARecording, format_table, grade_with_series, load_rubric, plot_report
-    from .reader import find_parts
+    from ..recordings.grade import NotARecording, format_table, grade_with_series, load_rubric, plot_report
+    from ..recordings.reader import find_parts
 
     try:
         rubric = load_rubric(args.rubric)

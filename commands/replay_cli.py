@@ -69,8 +69,8 @@ def _override_error(key: str, raw: str, exc: Exception) -> str:
 def _check_overrides(path: Path, overrides: dict, raw: list[str]) -> int | str:
     """Each --set tried on the recording's config: an exit status (2) after saying what is wrong,
     "no change" when the values are the recording's own, else "ok"."""
-    from .reader import Recording, condition
-    from .replay import make_core
+    from ..recordings.reader import Recording, condition
+    from ..recordings.replay import make_core
 
     try:
         recording = Recording(path)
@@ -96,7 +96,7 @@ def _check_overrides(path: Path, overrides: dict, raw: list[str]) -> int | str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from .replay import counterfactual, parse_overrides, replay
+    from ..recordings.replay import counterfactual, parse_overrides, replay
 
     try:
         overrides = parse_overrides(args.overrides)
