@@ -121,9 +121,12 @@ class SessionSpec:
     config_path: Path | None = None
     config_toml: str | None = None
     n_trainees: int = 2  # for the default config
+    resume_from: Any = None  # a pb.Checkpoint (a recording has one a second): the session starts there, under its TOML
 
     def load(self) -> tuple[Any, CoreParams]:
         """(SessionConfig, CoreParams) of this session; errors name the file."""
+        if self.resume_from is not None:
+            return parse_session_toml(self.resume_from.config_toml)
         if self.config_toml is not None:
             return parse_session_toml(self.config_toml)
         if self.config_path is not None:
@@ -376,7 +379,12 @@ class TrainingServer:
             cfg, params = spec.load()
             if self.config.record_dir is not None:
                 params = dataclasses.replace(params, recording=True)
-            self._sessions[spec.name] = _SessionRuntime(self, SessionCore(cfg, spec.name, params))
+            if spec.resume_from is not None:  # a restarted worker's session, from its last checkpoint
+                core = SessionCore.from_checkpoint(spec.resume_from.config_toml, spec.name, spec.resume_from.core_json)
+                core.recording = core.recording or self.config.record_dir is not None
+            else:
+                core = SessionCore(cfg, spec.name, params)
+            self._sessions[spec.name] = _SessionRuntime(self, core)
             self._sessions[spec.name].task = spec.task()
         self._inbox: collections.deque[tuple[str, bytes, int]] = collections.deque(maxlen=self.config.inbox_size)
         self._presence_events: collections.deque[tuple[str, str, bool]] = collections.deque(maxlen=4096)
