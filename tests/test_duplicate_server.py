@@ -216,7 +216,7 @@ def test_connect_without_listen_means_client_mode(tmp_path: Path) -> None:
     conf.write_text('{ mode: "peer", connect: { endpoints: ["%s"] }, scouting: { multicast: { enabled: false } } }\n' % ep)
     assert mode(zenoh_config=conf, connect=(ep,)) == '"peer"'  # a file's mode is kept ...
     assert mode(zenoh_config=conf, mode="client") == '"client"'  # ... unless --mode says otherwise
-    from cocarry.server import serve_cli
+    from cocarry.commands import serve_cli
     import argparse
 
     parser = argparse.ArgumentParser()

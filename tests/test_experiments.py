@@ -13,7 +13,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from cocarry.server import experiments as ex
+from cocarry.commands import experiments as ex
 from cocarry.server import paper_scenarios as sc
 from cocarry.server import stability as st
 from cocarry.server.config import PoseConfig, default_config

@@ -336,7 +336,7 @@ def test_serve_refuses_a_bad_session_config(tmp_path):
 def test_serve_checkpoint_interval_is_checked_where_the_config_loads():
     import argparse
 
-    from cocarry.server import serve_cli
+    from cocarry.commands import serve_cli
 
     parser = argparse.ArgumentParser()
     serve_cli.configure_parser(parser)

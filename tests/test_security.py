@@ -265,7 +265,7 @@ def test_mtls_refuses_a_certificate_from_another_ca(tmp_path: Path) -> None:
 
 
 def test_security_cli_writes_a_site_and_refuses_a_plaintext_side_door(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from cocarry.server import security_cli
+    from cocarry.commands import security_cli
 
     assert security_cli.main(["init", "--out", str(tmp_path / "s"), "--session", "room1", "--trainees", "3",
                               "--listen", "tls/127.0.0.1:1", "--tls", "mtls", "--identify-by", "both", "--json"]) == 0

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cocarry.server import tune
+from cocarry.commands import tune
 
 BUDGET = 7
 
