@@ -3,10 +3,18 @@
 Cases: the 1-DOF step of Table 2 (one trainee, full 6-D model, x only) and the
 two-trainee 6-DOF antagonism session, one ``SessionModel.step`` call per tick as the
 paper's solver steps; then the server's own path (``SessionModel.advance_flat``,
-many ticks a call) for 2, 8 and 32 trainees.
+many ticks a call) for 2, 8 and 32 trainees (``--trainees``).
 Figures are wall-clock seconds per simulated second on this machine; the
 paper's figure (MATLAB, its machine) is printed beside them, and the ratio of
 our two cases is measured in the same run.
+
+``--peer mujoco`` also builds the equivalent MuJoCo scene for each trainee count (a free payload
+with the session config's mass, inertia and size; per trainee a 3P3R robot welded to it at the
+trainee's proxy point, its end pulled by a mocap handle through a soft weld; 1 ms step) and times
+``mj_step`` over the same ticks with the same handle command, in the same process right after ours
+(commands/peer_mujoco.py says what maps to what). It is not the same method: MuJoCo solves
+constraints, cocarry runs the paper's virtual sensors and motor-driven virtual robots, so the
+ratio is of cost per simulated millisecond of an equivalent scene.
 """
 
 from __future__ import annotations
@@ -32,13 +40,35 @@ def _time_case(cfg, motion, seconds: float, repeats: int) -> float:
     return best
 
 
-def _compiled_us_per_tick(n_trainees: int, ticks: int, repeats: int) -> float:
+PEERS = ("mujoco",)
+PEER_SCENE = (
+    "a free payload (the session config's mass, inertia, size); per trainee a 3P3R robot (3 prismatic + "
+    "3 revolute joints) welded to the payload at the trainee's proxy point, its end pulled by a mocap "
+    "handle through a soft weld (solref/solimp); 1 ms step; every handle held 1 cm off its proxy in x"
+)
+PEER_METHOD = (
+    "not the same method: MuJoCo solves constraints, cocarry runs the paper's virtual sensors and "
+    "motor-driven virtual robots; the ratio is of cost per simulated ms of an equivalent scene"
+)
+
+
+def _session_config(n_trainees: int):
+    """The default session config (server/session.py's TOML) with ``n_trainees`` trainees."""
+    from ..server.session import default_session_toml, parse_session_toml
+
+    try:
+        return parse_session_toml(default_session_toml(n_trainees))[0]
+    except ValueError as exc:
+        raise SystemExit(f"cocarry bench physics: no session with {n_trainees} trainees: {exc}") from None
+
+
+def _compiled_us_per_tick(cfg, ticks: int, repeats: int) -> float:
     """µs per tick of the session core's compiled path (SessionModel.advance_flat, ``ticks`` a
-    call) for ``n_trainees`` holding handles offset 1 cm from their proxies: the best of repeats."""
-    from ..server.config import default_config
+    call) for ``cfg``'s trainees holding handles offset 1 cm from their proxies: the best of repeats."""
     from ..server.physics import HandleCommands, SessionModel
 
-    model = SessionModel(default_config(n_trainees=n_trainees))
+    n_trainees = len(cfg.trainees)
+    model = SessionModel(cfg)
     state = model.initial_state()
     raw = state.proxy_T.copy()
     raw[:, 0, 3] += 0.01
@@ -59,14 +89,49 @@ def _compiled_us_per_tick(n_trainees: int, ticks: int, repeats: int) -> float:
 def configure_physics_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seconds", type=float, default=2.0, help="simulated seconds per case (default 2)")
     p.add_argument("--repeats", type=int, default=3, help="repeats; the best is reported (default 3)")
+    p.add_argument("--trainees", type=int, nargs="+", default=[2, 8, 32], metavar="N",
+                   help="trainee counts of the server-path (and peer) case (default 2 8 32)")  # fmt: skip
+    p.add_argument("--ticks", type=int, default=500, help="1 ms ticks per timed run of the server path and the peer (default 500)")
+    p.add_argument("--peer", choices=PEERS, default=None,
+                   help=f"also time an equivalent scene in another simulator, in the same run: {PEER_SCENE}. "
+                   f"It is {PEER_METHOD}. Needs the mujoco package (pip install mujoco)")  # fmt: skip
+    p.description = __doc__  # (cocarry's plain_help takes the markup out)
 
 
 def run_physics_bench(args: argparse.Namespace) -> dict:
+    counts = list(getattr(args, "trainees", None) or [2, 8, 32])
+    ticks = int(getattr(args, "ticks", 500))
+    peer = getattr(args, "peer", None)
+    if min(counts) < 1 or ticks < 1 or args.repeats < 1:
+        raise SystemExit("cocarry bench physics: --trainees, --ticks and --repeats must be at least 1")
+    mujoco = None
+    if peer == "mujoco":  # before anything runs: a missing peer is said at once
+        from .peer_mujoco import import_mujoco
+
+        try:
+            mujoco = import_mujoco()
+        except ImportError as exc:
+            raise SystemExit(f"cocarry bench physics --peer mujoco: {exc}") from None
+    configs = {n: _session_config(n) for n in counts}
     one = sc.single_config()
     one_dof = _time_case(one, sc.noisy_step_x(0.4, 0.001, 7, one.dt), args.seconds, args.repeats)
     ant = sc.antagonism_config()
     two = _time_case(ant, sc.payload_goal(sc.ANTAGONISM_GOAL), args.seconds, args.repeats)
-    return {
+    # the server's path: the session core runs quiet stretches of ticks in one compiled call;
+    # the peer's right after ours, per trainee count, on the same session config
+    compiled, peers = {}, {}
+    for n in counts:
+        compiled[str(n)] = _compiled_us_per_tick(configs[n], ticks, args.repeats)
+        if mujoco is not None:
+            from .peer_mujoco import time_steps
+
+            theirs = time_steps(configs[n], n, ticks, args.repeats)
+            peers[str(n)] = {
+                "compiled_us_per_tick": compiled[str(n)],
+                "mujoco_us_per_step": theirs,
+                "ratio_mujoco_to_ours": theirs / compiled[str(n)],
+            }
+    result = {
         "machine": {
             "cpus": os.cpu_count(),
             "load_average_1min": os.getloadavg()[0],  # other work on the machine inflates wall-clock figures
@@ -83,9 +148,20 @@ def run_physics_bench(args: argparse.Namespace) -> dict:
         "target_two_trainee_s_per_sim_s": TARGET_TWO_TRAINEE,
         "meets_target": bool(two <= TARGET_TWO_TRAINEE),
         "real_time": bool(two < 1.0),
-        # the server's path: the session core runs quiet stretches of ticks in one compiled call
-        "compiled_us_per_tick": {str(n): _compiled_us_per_tick(n, 500, args.repeats) for n in (2, 8, 32)},
+        "compiled_ticks_per_call": ticks,
+        "compiled_us_per_tick": compiled,
     }
+    if mujoco is not None:
+        result["peer"] = {
+            "name": "mujoco",
+            "version": mujoco.__version__,
+            "scene": PEER_SCENE,
+            "method": PEER_METHOD,
+            "ticks": ticks,
+            "timing": f"mj_step(nstep={ticks}) after 50 warm-up steps, best of {args.repeats}, in this process right after ours",
+            "per_trainees": peers,
+        }
+    return result
 
 
 def format_physics(result: dict) -> str:
@@ -97,8 +173,23 @@ def format_physics(result: dict) -> str:
             f"({result['per_step_us_two_trainee']:.0f} µs per 1 ms step; target {TARGET_TWO_TRAINEE} s: "
             f"{'met' if result['meets_target'] else 'NOT met'})",
             f"  ratio 2-trainee / paper:     {result['ratio_two_trainee_to_paper']:.2f}",
-            "  server path (session core, 500 ticks a call), µs per 1 ms tick: "
+            f"  server path (session core, {result.get('compiled_ticks_per_call', 500)} ticks a call), µs per 1 ms tick: "
             + ", ".join(f"{n} trainees {us:.1f}" for n, us in result["compiled_us_per_tick"].items()),
+            *_peer_lines(result.get("peer")),
             f"  (load average {result['machine']['load_average_1min']:.1f} on {result['machine']['cpus']} CPUs)",
         ]
     )
+
+
+def _peer_lines(peer: dict | None) -> list[str]:
+    if not peer:
+        return []
+    lines = [f"  peer: MuJoCo {peer['version']} on an equivalent scene, µs per 1 ms step, measured in this run:"]
+    for n, row in peer["per_trainees"].items():
+        lines.append(
+            f"    {n} trainees: cocarry {row['compiled_us_per_tick']:.1f}, MuJoCo {row['mujoco_us_per_step']:.1f}, "
+            f"ratio MuJoCo / cocarry {row['ratio_mujoco_to_ours']:.2f}"
+        )
+    lines.append(f"    scene: {peer['scene']}")
+    lines.append(f"    ({peer['method']})")
+    return lines
