@@ -2,7 +2,8 @@
 
 For each trainee count the bench starts a real ``cocarry serve`` subprocess
 (own process and GIL, as in production) on a free loopback port, with one
-session holding the trainees (or sessions of ``--trainees-per-session``).
+session holding the trainees, or sessions of ``--sessions-of K`` trainees each
+(all of them served by that one server process).
 This process then plays every trainee at 90 Hz (phases staggered, holding
 still) from one Zenoh client session and measures, per pose, the time from
 ``put`` to the arrival of the first WrenchOut whose ``answers_seq`` is that
@@ -16,10 +17,14 @@ session clock dropped because the physics could not keep up), the tick rate
 and the server residence time (receive -> publish of the answer).
 
 ``--client native`` (or ``both``) plays the trainees through the native client library instead
-(``clients/native``, its ``latency`` example: one process, each trainee joined, 90 Hz), against a
-server started the same way, so what the Python client costs is not counted as the server's. Each
-trainee measures its own round trips; the native run reports the median of the trainees' p50 and
-the worst trainee's p99. ``both`` measures the two clients one after the other in the same run.
+(``clients/native``, its ``latency`` example: one process per session, each trainee joined with its
+own Zenoh session, 90 Hz), against a server started the same way, so what the Python client costs
+is not counted as the server's. Each trainee measures its own round trips; the native run reports
+the median of the trainees' p50 and the worst trainee's p99 (an upper bound of the pooled p99).
+``both`` measures the two clients one after the other in the same run.
+
+CPU is read from /proc over the measured window: the server process's CPU seconds per wall second
+beside the clients' (the native client processes, or this process when it plays the trainees).
 """
 
 from __future__ import annotations
@@ -38,7 +43,10 @@ from typing import Any
 import numpy as np
 
 TARGET_TRAINEES = 8
-TARGET_P99_MS = 3.0
+TARGET_P99_MS = 2.0
+# issue 18's bar, with the clients on the same machine: (trainees, p99 ms at most, real-time fraction at least)
+TARGETS = ((8, 2.0, None), (64, 5.0, 0.99))
+NATIVE_TAIL_S = 2.0  # the native clients run this much past the measured window (their joins end at different times)
 ECHO_PREFIX = "cocarry/v1/@bench"
 
 # A bare echo peer in its own process: the Zenoh (+ Python callback) floor without the server's load.
@@ -58,18 +66,97 @@ with zenoh.open(c) as z:
 """
 
 
+_FIGURES = """\
+what each figure means (per trainee count; --json gives them all, under "runs"):
+  p50 / p99 / max ms    pose -> wrench round trip: put of a HandlePose to the arrival of the first WrenchOut
+                        answering it. python: pooled over every pose of every trainee. native: p50 is the
+                        median of the trainees' own p50, p99 / max the worst trainee's (p99: an upper bound
+                        of the pooled p99)
+  sessions              how many sessions the trainees were spread over (--sessions-of K: K each, the last
+                        one may hold fewer), all served by one `cocarry serve` process
+  real time             simulated ticks / (wall seconds x 1000 x sessions) over the window: 1.00 = every
+                        session kept its 1 kHz clock
+  overruns              ticks the session clocks dropped in the window because the physics thread was late
+  srv CPU               the server process's CPU seconds (user + system, all threads, from /proc) per wall
+                        second of the window: 1.00 = one core busy
+  cli CPU               the same for the trainees' side: the native client processes (one per session),
+                        or this bench process when it plays the Python trainees (its pings included)
+  machine               the whole machine's busy CPU seconds per wall second in the window (/proc/stat: the
+                        server, the clients and everything else running, e.g. other users)
+  floor p99             python only: put/echo round trip through a bare Zenoh peer in its own process
+  srv echo p99          python only: put/echo round trip through the server's own Zenoh callback
+The window: after --warmup (and, for native, after every trainee's first pose was accepted), --seconds long.
+"""
+
+
 def configure_latency_parser(p: argparse.ArgumentParser) -> None:
     """Arguments of ``cocarry bench latency``."""
     p.description = __doc__.split("\n\n")[0]
+    p.formatter_class = argparse.RawDescriptionHelpFormatter
+    p.epilog = _FIGURES
     p.add_argument("--trainees", type=int, nargs="+", default=[2, 8, 32], metavar="N", help="trainee counts (default 2 8 32)")
     p.add_argument("--seconds", type=float, default=5.0, help="measured seconds per count (default 5)")
     p.add_argument("--warmup", type=float, default=1.0, help="seconds before measuring (default 1)")
     p.add_argument("--rate", type=float, default=90.0, help="pose rate per trainee (default 90 Hz)")
-    p.add_argument("--trainees-per-session", type=int, default=0, metavar="K", help="split trainees into sessions of K (default: one session)")
+    p.add_argument("--sessions-of", "--trainees-per-session", dest="sessions_of", type=int, default=0, metavar="K",
+                   help="spread the trainees over sessions of K trainees each, all served by one server process "
+                   "(default: one session holding them all)")
     p.add_argument("--client", choices=("python", "native", "both"), default="python",
-                   help="who plays the trainees: this process in Python, the native client library, or both in turn (default python)")
+                   help="who plays the trainees: this process in Python, the native client library (one process per session), "
+                   "or both in turn (default python)")
     if not any(a.dest == "json" for a in p._actions):
         p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+
+
+_CLK_TCK = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+
+
+def process_cpu_s(pid: int) -> float | None:
+    """CPU seconds (user + system, all threads) of a running process, from /proc; None once it is gone."""
+    try:
+        text = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    fields = text[text.rindex(")") + 2 :].split()  # after "pid (comm) ": state is fields[0], utime fields[11]
+    return (int(fields[11]) + int(fields[12])) / _CLK_TCK
+
+
+def machine_busy_s() -> float:
+    """The machine's busy CPU seconds since boot (every core; /proc/stat, idle and iowait left out)."""
+    try:
+        values = [int(v) for v in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:9]]
+    except OSError:
+        return 0.0
+    return (sum(values) - values[3] - values[4]) / _CLK_TCK
+
+
+class CpuWindow:
+    """CPU seconds per wall second of groups of processes over one window (``start`` ... ``stop``)."""
+
+    def __init__(self, groups: dict[str, list[int]]) -> None:
+        self.groups = groups
+        self.t0 = self.t1 = 0.0
+        self.before: dict[str, float] = {}
+        self.after: dict[str, float] = {}
+
+    def _read(self) -> dict[str, float]:
+        out = {name: sum(process_cpu_s(pid) or 0.0 for pid in pids) for name, pids in self.groups.items()}
+        out["machine"] = machine_busy_s()
+        return out
+
+    def start(self) -> None:
+        self.t0, self.before = time.monotonic(), self._read()
+
+    def stop(self) -> None:
+        self.t1, self.after = time.monotonic(), self._read()
+
+    def result(self) -> dict[str, Any]:
+        wall = max(1e-9, self.t1 - self.t0)
+        out: dict[str, Any] = {"window_s": self.t1 - self.t0}
+        for name in self.before:
+            out[f"{name}_s_per_s"] = (self.after[name] - self.before[name]) / wall
+        out["processes"] = {name: len(pids) for name, pids in self.groups.items()}
+        return out
 
 
 def _free_port() -> int:
@@ -199,29 +286,74 @@ def native_latency_binary() -> Path:
     return target / "release" / "examples" / "latency"
 
 
-def _native_run(ep: str, session: str, trainees: list[str], args: argparse.Namespace) -> dict[str, Any]:
-    """Run the native ``latency`` example against the server at ``ep``; its JSON, checked."""
+def native_start(ep: str, session: str, trainees: list[str], seconds: float, args: argparse.Namespace, tmp: Path) -> subprocess.Popen:
+    """Start the native ``latency`` example for one session against ``ep`` (stdout and stderr to files in ``tmp``)."""
     binary = native_latency_binary()
     if not binary.is_file():
         raise RuntimeError(f"the native client is not built ({binary} missing): run `make native`, or set CARGO_TARGET_DIR to its build")
-    cmd = [str(binary), "--connect", ep, "--session", session, "--trainees", ",".join(trainees), "--seconds", str(args.seconds),
+    cmd = [str(binary), "--connect", ep, "--session", session, "--trainees", ",".join(trainees), "--seconds", str(seconds),
            "--rate", str(args.rate), "--warmup", str(args.warmup), "--json"]  # fmt: skip
-    done = subprocess.run(cmd, capture_output=True, text=True, timeout=args.seconds + args.warmup + 60)
-    if done.returncode != 0:
-        raise RuntimeError(f"the native latency client failed (exit {done.returncode}): {done.stderr.strip()[-400:]}")
-    return json.loads(done.stdout)
+    out = open(tmp / f"native-{session}-{os.getpid()}-{time.monotonic_ns()}.out", "w+")  # noqa: SIM115 - closed in native_finish
+    err = open(out.name[:-4] + ".err", "w+")  # noqa: SIM115
+    proc = subprocess.Popen(cmd, stdout=out, stderr=err, text=True)
+    proc.out_file, proc.err_file = out, err  # type: ignore[attr-defined]
+    return proc
+
+
+def native_finish(proc: subprocess.Popen, timeout: float) -> dict[str, Any]:
+    """Wait for a native ``latency`` process; its JSON, checked (RuntimeError saying what went wrong)."""
+    try:
+        proc.wait(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+    out, err = proc.out_file, proc.err_file  # type: ignore[attr-defined]
+    try:
+        out.seek(0), err.seek(0)
+        stdout, stderr = out.read(), err.read()
+    finally:
+        out.close(), err.close()
+    if proc.returncode != 0:
+        raise RuntimeError(f"the native latency client failed (exit {proc.returncode}): {stderr.strip()[-400:]}")
+    return json.loads(stdout)
+
+
+def _native_latency(per: list[dict[str, Any]]) -> dict[str, Any]:
+    """The native trainees' figures: median of their p50, worst p99 and max (no raw samples to pool)."""
+    answered = sum(int(t["answered"]) for t in per)
+    if not answered:
+        return {"n": 0, "p50": None, "p99": None, "max": None, "mean": None, "p99_best_trainee": None}
+    live = [t for t in per if int(t["answered"]) > 0]
+    return {"n": answered, "p50": float(np.median([t["p50_ms"] for t in live])),
+            "p99": max(float(t["p99_ms"]) for t in live), "max": max(float(t["max_ms"]) for t in live),
+            "mean": sum(float(t["mean_ms"]) * int(t["answered"]) for t in per) / answered,
+            "p99_best_trainee": min(float(t["p99_ms"]) for t in live)}  # fmt: skip
+
+
+def _statuses(z: Any, names: list[str], timeout: float = 2.0) -> dict[str, Any]:
+    """Every session's Status, the queries sent together (so the snapshots are of about one instant)."""
+    from ..protocol import cocarry_pb2 as pb
+    from ..protocol import codec, keys
+
+    pending = {name: z.get(keys.status_key(name), timeout=timeout) for name in names}
+    out: dict[str, Any] = {}
+    for name, replies in pending.items():
+        out[name] = None
+        for reply in replies:
+            if reply.ok is not None and out[name] is None:
+                msg = codec.decode(pb.Status, reply.ok.payload.to_bytes(), max_bytes=codec.MAX_OUTPUT_BYTES)
+                out[name] = None if isinstance(msg, codec.Rejection) else msg
+    return out
 
 
 def _bench_one(n: int, args: argparse.Namespace, tmp: Path, client: str = "python") -> dict[str, Any]:
     import zenoh
 
-    from ..protocol import cocarry_pb2 as pb
-    from ..protocol import codec, keys
     from ..server.config import default_config
     from ..server.physics import SessionModel
     from ..server.session import CoreParams, session_toml
 
-    per = args.trainees_per_session or n
+    per = args.sessions_of or n
     counts = [min(per, n - i) for i in range(0, n, per)]
     sessions: dict[str, list[str]] = {}
     proxies: dict[tuple[str, str], np.ndarray] = {}
@@ -236,6 +368,7 @@ def _bench_one(n: int, args: argparse.Namespace, tmp: Path, client: str = "pytho
         state = SessionModel(cfg).initial_state()
         for i, t in enumerate(cfg.trainee_names):
             proxies[(name, t)] = state.proxy_T[i].copy()
+    names = list(sessions)
     port = _free_port()
     ep = f"tcp/127.0.0.1:{port}"
     server_id = f"bench-{port}"
@@ -255,6 +388,7 @@ def _bench_one(n: int, args: argparse.Namespace, tmp: Path, client: str = "pytho
     conf.insert_json5("connect/endpoints", f'["{ep}", "{echo_ep}"]')
     conf.insert_json5("scouting/multicast/enabled", "false")
     z = None
+    natives: list[subprocess.Popen] = []
     try:
         deadline = time.monotonic() + 30.0
         while z is None:
@@ -264,66 +398,91 @@ def _bench_one(n: int, args: argparse.Namespace, tmp: Path, client: str = "pytho
                 if time.monotonic() > deadline or proc.poll() is not None:
                     raise RuntimeError(f"bench server did not start: {proc.stderr.read() if proc.poll() is not None else 'timeout'}")
                 time.sleep(0.1)
-
-        def status(name: str) -> pb.Status | None:
-            for reply in z.get(keys.status_key(name), timeout=2.0):
-                if reply.ok is not None:
-                    msg = codec.decode(pb.Status, reply.ok.payload.to_bytes(), max_bytes=codec.MAX_OUTPUT_BYTES)
-                    return None if isinstance(msg, codec.Rejection) else msg
-            return None
-
-        while status("bench0") is None:
-            if time.monotonic() > deadline:
-                raise RuntimeError("bench server never answered its status query")
+        while any(v is None for v in _statuses(z, names).values()):
+            if time.monotonic() > deadline or proc.poll() is not None:
+                raise RuntimeError("bench server never answered its status queries")
             time.sleep(0.1)
         if client == "native":
-            before = {s: status(s) for s in sessions}
+            native_s = args.seconds + NATIVE_TAIL_S
+            natives = [native_start(ep, s, sessions[s], native_s, args, tmp) for s in names]
+            cpu = CpuWindow({"server": [proc.pid], "clients": [p.pid for p in natives]})
+            ready: dict[str, float] = {}  # when every trainee of a session had a pose accepted (they publish)
+            deadline = time.monotonic() + 30.0 + 2.0 * len(names)
+            while len(ready) < len(names):
+                if time.monotonic() > deadline:
+                    raise RuntimeError(f"the native trainees of {len(names) - len(ready)} session(s) never had a pose accepted")
+                for p in natives:
+                    if p.poll() is not None:
+                        native_finish(p, 1.0)  # raises with its message
+                        raise RuntimeError("a native latency client stopped early")
+                now = time.monotonic()
+                for s, st in _statuses(z, [s for s in names if s not in ready]).items():
+                    if st is not None and st.trainees and all(t.accepted > 0 for t in st.trainees):
+                        ready[s] = now
+                time.sleep(0.25)
+            window_start = max(ready.values()) + args.warmup
+            window_end = min(window_start + args.seconds, min(ready.values()) + args.warmup + native_s - 0.6)
+            time.sleep(max(0.0, window_start - time.monotonic()))
+            cpu.start()
+            before = _statuses(z, names)
             t0 = time.monotonic()
-            native = _native_run(ep, "bench0", sessions["bench0"], args)
-            wall = time.monotonic() - t0  # (the ticks and overruns: the whole run, its joins and warm-up too)
-            after = {s: status(s) for s in sessions}
-            per = native["per_trainee"]
-            answered = sum(int(t["answered"]) for t in per)
-            latency = {"n": answered, "p50": float(np.median([t["p50_ms"] for t in per])),
-                       "p99": max(float(t["p99_ms"]) for t in per), "max": max(float(t["max_ms"]) for t in per),
-                       "mean": sum(float(t["mean_ms"]) * int(t["answered"]) for t in per) / max(1, answered)}  # fmt: skip
-            sent_per_s = sum(int(t["sent"]) for t in per) / wall
+            time.sleep(max(0.1, window_end - time.monotonic()))
+            after = _statuses(z, names)
+            wall = time.monotonic() - t0
+            cpu.stop()
+            outs = [native_finish(p, native_s + args.warmup + 60.0) for p in natives]
+            trainees = [t for o in outs for t in o["per_trainee"]]
+            latency = _native_latency(trainees)
+            sent_per_s = sum(int(t["sent"]) for t in trainees) / (args.warmup + native_s)
             echo_ms: dict[str, list[float]] = {"zenoh_floor_ms": [], "server_echo_ms": []}
         else:
+            cpu = CpuWindow({"server": [proc.pid], "clients": [os.getpid()]})
             driver = _Driver(z, sessions, proxies, args.rate, server_id)
             thread = threading.Thread(target=driver.run, name="bench-driver", daemon=True)
             thread.start()
             time.sleep(args.warmup)
-            before = {s: status(s) for s in sessions}
+            cpu.start()
+            before = _statuses(z, names)
             driver.measuring = True
             t0 = time.monotonic()
             time.sleep(args.seconds)
             driver.measuring = False
+            after = _statuses(z, names)
             wall = time.monotonic() - t0
-            after = {s: status(s) for s in sessions}
+            cpu.stop()
             driver.stop.set()
             thread.join()
             driver.close()
             latency, echo_ms = _percentiles(driver.latencies_ms), driver.echo_ms
             sent_per_s = driver.sent_count / (wall + args.warmup)
-        overruns = sum(after[s].tick_overruns - before[s].tick_overruns for s in sessions)
-        ticks = sum(after[s].tick - before[s].tick for s in sessions)
-        residence = [t.latency_ms for s in sessions for t in after[s].trainees if t.latency_ms > 0]
+        if any(after[s] is None or before[s] is None for s in names):
+            raise RuntimeError("the server did not answer a status query in the measured window")
+        overruns = sum(after[s].tick_overruns - before[s].tick_overruns for s in names)
+        ticks = sum(after[s].tick - before[s].tick for s in names)
+        residence = [t.latency_ms for s in names for t in after[s].trainees if t.latency_ms > 0]
         return {
             "client": client,
             "trainees": n,
-            "sessions": len(sessions),
+            "sessions": len(names),
+            "trainees_per_session": per,
             "seconds": wall,
             "poses_sent_per_s": sent_per_s,
             "latency_ms": latency,
             "zenoh_floor_ms": _percentiles(echo_ms["zenoh_floor_ms"]),
             "server_echo_ms": _percentiles(echo_ms["server_echo_ms"]),
             "tick_overruns": int(overruns),
-            "ticks_per_s_per_session": ticks / wall / len(sessions),
-            "real_time_fraction": ticks / (wall * 1000.0 * len(sessions)),
+            "ticks_per_s_per_session": ticks / wall / len(names),
+            "real_time_fraction": ticks / (wall * 1000.0 * len(names)),
             "server_residence_ms_mean": float(np.mean(residence)) if residence else None,
+            "cpu": cpu.result(),
         }
     finally:
+        for p in natives:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+            for f in (p.out_file, p.err_file):  # type: ignore[attr-defined]
+                f.close()
         if z is not None:
             z.close()
         echo.stdin.close()
@@ -340,43 +499,67 @@ def _bench_one(n: int, args: argparse.Namespace, tmp: Path, client: str = "pytho
 
 
 def format_latency(result: dict[str, Any]) -> str:
+    m = result["machine"]
     lines = [
-        f"pose -> wrench latency over Zenoh loopback ({result['machine']['cpus']} CPUs, load {result['machine']['load_before']})",
-        f"{'client':>7} {'trainees':>8} {'p50 ms':>8} {'p99 ms':>8} {'max ms':>8} {'floor p50':>9} {'floor p99':>9} {'srv echo p99':>12} {'overruns':>9} {'real time':>9}",
+        f"pose -> wrench latency over Zenoh loopback ({m['cpus']} CPUs, load {m['load_before']} before, {m['load_after']} after)",
+        f"{'client':>7} {'trainees':>8} {'sessions':>8} {'p50 ms':>8} {'p99 ms':>8} {'max ms':>8} {'floor p99':>9} {'srv echo p99':>12} "
+        f"{'overruns':>9} {'real time':>9} {'srv CPU':>8} {'cli CPU':>8} {'machine':>8}",
     ]
     for r in result["runs"]:
-        lat, floor, srv = r["latency_ms"], r["zenoh_floor_ms"], r["server_echo_ms"]
+        lat, floor, srv, cpu = r["latency_ms"], r["zenoh_floor_ms"], r["server_echo_ms"], r["cpu"]
         fmt = lambda v: f"{v:8.2f}" if v is not None else "       -"  # noqa: E731
         lines.append(
-            f"{r['client']:>7} {r['trainees']:>8} {fmt(lat['p50'])} {fmt(lat['p99'])} {fmt(lat['max'])} {fmt(floor['p50']):>9} {fmt(floor['p99']):>9} {fmt(srv['p99']):>12} "
-            f"{r['tick_overruns']:>9} {r['real_time_fraction']:>8.0%}"
+            f"{r['client']:>7} {r['trainees']:>8} {r['sessions']:>8} {fmt(lat['p50'])} {fmt(lat['p99'])} {fmt(lat['max'])} {fmt(floor['p99']):>9} "
+            f"{fmt(srv['p99']):>12} {r['tick_overruns']:>9} {r['real_time_fraction']:>9.2f} {cpu['server_s_per_s']:>8.2f} "
+            f"{cpu['clients_s_per_s']:>8.2f} {cpu['machine_s_per_s']:>8.2f}"
         )
-    t = result["target"]
-    lines.append(f"target: {t['trainees']} trainees p99 <= {t['p99_ms']} ms: {'met' if t['met'] else 'NOT met'} ({t['measured_p99_ms']})")
+    for t in result["targets"]:
+        bar = f"p99 <= {t['p99_ms']} ms" + (f", real time >= {t['real_time_fraction']}" if t["real_time_fraction"] else "")
+        state = "not run" if t["met"] is None else ("met" if t["met"] else "NOT met")
+        lines.append(f"target ({t['client']}): {t['trainees']} trainees {bar}: {state}")
+    lines.append("(cocarry bench latency --help says what each figure means)")
     return "\n".join(lines)
+
+
+def _targets(runs: list[dict[str, Any]], client: str) -> list[dict[str, Any]]:
+    out = []
+    for trainees, p99_ms, rt in TARGETS:
+        run = next((r for r in runs if r["trainees"] == trainees and r["client"] == client), None)
+        met = None
+        if run is not None:
+            p99 = run["latency_ms"]["p99"]
+            met = p99 is not None and p99 <= p99_ms and (rt is None or run["real_time_fraction"] >= rt)
+        out.append({"client": client, "trainees": trainees, "p99_ms": p99_ms, "real_time_fraction": rt, "met": met,
+                    "sessions_of": None if run is None else run["trainees_per_session"]})  # fmt: skip
+    return out
 
 
 def run_latency_bench(args: argparse.Namespace) -> dict[str, Any]:
     """Run the bench for every ``args.trainees`` count; returns one JSON-able dict."""
     from tqdm import tqdm
 
+    if args.sessions_of < 0:
+        raise SystemExit("cocarry bench latency: --sessions-of takes a number of trainees per session (1 or more)")
     machine = {"cpus": os.cpu_count(), "load_before": [round(v, 2) for v in os.getloadavg()]}
     runs = []
     with tempfile.TemporaryDirectory(prefix="cocarry-bench-") as tmp:
         clients = ("python", "native") if args.client == "both" else (args.client,)
-        if "native" in clients and args.trainees_per_session:
-            raise SystemExit("cocarry bench latency: --client native plays one session; leave out --trainees-per-session")
         cases = [(n, c) for n in args.trainees for c in clients]
         for n, c in tqdm(cases, desc="bench latency", unit="run", file=sys.stderr):
-            runs.append(_bench_one(n, args, Path(tmp), c))
+            try:
+                runs.append(_bench_one(n, args, Path(tmp), c))
+            except RuntimeError as exc:
+                raise SystemExit(f"cocarry bench latency ({n} trainees, {c} client): {exc}") from None
     machine["load_after"] = [round(v, 2) for v in os.getloadavg()]
     target_run = next((r for r in runs if r["trainees"] == TARGET_TRAINEES and r["client"] == clients[0]), None)
     measured = None if target_run is None else target_run["latency_ms"]["p99"]
     result: dict[str, Any] = {
         "bench": "latency",
         "rate_hz": args.rate,
+        "sessions_of": args.sessions_of or None,
         "runs": runs,
         "target": {"trainees": TARGET_TRAINEES, "p99_ms": TARGET_P99_MS, "measured_p99_ms": measured, "met": measured is not None and measured <= TARGET_P99_MS},
+        "targets": [t for c in clients for t in _targets(runs, c)],
         "machine": machine,
     }
     if not getattr(args, "json", False):
