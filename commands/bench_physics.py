@@ -11,7 +11,8 @@ our two cases is measured in the same run.
 ``--peer mujoco`` also builds the equivalent MuJoCo scene for each trainee count (a free payload
 with the session config's mass, inertia and size; per trainee a 3P3R robot welded to it at the
 trainee's proxy point, its end pulled by a mocap handle through a soft weld; 1 ms step) and times
-``mj_step`` over the same ticks with the same handle command, in the same process right after ours
+``mj_step`` over the same ticks with the same handle command, in the same process right after ours,
+under each of MuJoCo's stock solvers (Newton, CG, PGS), and compares with the fastest
 (commands/peer_mujoco.py says what maps to what). It is not the same method: MuJoCo solves
 constraints, cocarry runs the paper's virtual sensors and motor-driven virtual robots, so the
 ratio is of cost per simulated millisecond of an equivalent scene.
@@ -94,7 +95,8 @@ def configure_physics_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ticks", type=int, default=500, help="1 ms ticks per timed run of the server path and the peer (default 500)")
     p.add_argument("--peer", choices=PEERS, default=None,
                    help=f"also time an equivalent scene in another simulator, in the same run: {PEER_SCENE}. "
-                   f"It is {PEER_METHOD}. Needs the mujoco package (pip install mujoco)")  # fmt: skip
+                   f"It is {PEER_METHOD}. MuJoCo is timed under each stock solver (Newton, CG, PGS) and the fastest "
+                   "is compared. Needs the mujoco package (pip install mujoco)")  # fmt: skip
     p.description = __doc__  # (cocarry's plain_help takes the markup out)
 
 
@@ -123,13 +125,16 @@ def run_physics_bench(args: argparse.Namespace) -> dict:
     for n in counts:
         compiled[str(n)] = _compiled_us_per_tick(configs[n], ticks, args.repeats)
         if mujoco is not None:
-            from .peer_mujoco import time_steps
+            from .peer_mujoco import SOLVERS, time_steps
 
-            theirs = time_steps(configs[n], n, ticks, args.repeats)
+            by_solver = {solver: time_steps(configs[n], n, ticks, args.repeats, solver) for solver in SOLVERS}
+            fastest = min(by_solver, key=by_solver.get)
             peers[str(n)] = {
                 "compiled_us_per_tick": compiled[str(n)],
-                "mujoco_us_per_step": theirs,
-                "ratio_mujoco_to_ours": theirs / compiled[str(n)],
+                "mujoco_us_per_step": by_solver[fastest],  # the fastest stock solver: the peer at its best
+                "mujoco_solver": fastest,
+                "mujoco_us_per_step_by_solver": by_solver,
+                "ratio_mujoco_to_ours": by_solver[fastest] / compiled[str(n)],
             }
     result = {
         "machine": {
@@ -158,7 +163,8 @@ def run_physics_bench(args: argparse.Namespace) -> dict:
             "scene": PEER_SCENE,
             "method": PEER_METHOD,
             "ticks": ticks,
-            "timing": f"mj_step(nstep={ticks}) after 50 warm-up steps, best of {args.repeats}, in this process right after ours",
+            "timing": f"mj_step(nstep={ticks}) after 50 warm-up steps, best of {args.repeats}, in this process right after "
+            "ours, for each stock solver (Newton, CG, PGS); mujoco_us_per_step is the fastest",
             "per_trainees": peers,
         }
     return result
@@ -186,9 +192,10 @@ def _peer_lines(peer: dict | None) -> list[str]:
         return []
     lines = [f"  peer: MuJoCo {peer['version']} on an equivalent scene, µs per 1 ms step, measured in this run:"]
     for n, row in peer["per_trainees"].items():
+        others = ", ".join(f"{s} {us:.1f}" for s, us in row["mujoco_us_per_step_by_solver"].items() if s != row["mujoco_solver"])
         lines.append(
-            f"    {n} trainees: cocarry {row['compiled_us_per_tick']:.1f}, MuJoCo {row['mujoco_us_per_step']:.1f}, "
-            f"ratio MuJoCo / cocarry {row['ratio_mujoco_to_ours']:.2f}"
+            f"    {n} trainees: cocarry {row['compiled_us_per_tick']:.1f}, MuJoCo {row['mujoco_us_per_step']:.1f} "
+            f"({row['mujoco_solver']}, its fastest solver here; {others}), ratio MuJoCo / cocarry {row['ratio_mujoco_to_ours']:.2f}"
         )
     lines.append(f"    scene: {peer['scene']}")
     lines.append(f"    ({peer['method']})")

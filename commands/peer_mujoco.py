@@ -23,11 +23,13 @@ What maps to what (:func:`build_scene`, all values from the :class:`SessionConfi
   end effector with ``solref = (√(2·dt1·dt2), 1)`` — the virtual sensor's time constant, critically
   damped — and ``solimp = (0.9, 0.95, 0.001)`` (MuJoCo's default impedance).
 * ``dt`` → ``timestep``; gravity ``robot.gravity`` (a weightless station by default); MuJoCo's default
-  integrator (Euler) and solver (Newton).
+  integrator (Euler) and solver (Newton; :func:`time_steps` can pick CG or PGS, which solve this
+  scene's equality-only problem to the same answer: over 1 s they agree to within 4e-5 m).
 
 So the scene has ``6·N + 6`` degrees of freedom (``6·N + 7`` qpos), ``2·N`` weld equalities and ``N``
 mocap bodies. :func:`time_steps` times ``mj_step`` on it with every handle held 1 cm off its proxy
-along x, the handle command of the bench's own compiled case.
+along x, the handle command of the bench's own compiled case; the bench times each of MuJoCo's stock
+solvers and compares with the fastest (at 32 trainees CG is ~4× faster than the default Newton here).
 """
 
 from __future__ import annotations
@@ -163,12 +165,20 @@ def build_scene(cfg: SessionConfig, n_trainees: int | None = None):
     return model, data
 
 
-def time_steps(cfg: SessionConfig, n_trainees: int, ticks: int, repeats: int) -> float:
-    """µs per ``mj_step`` of the scene with every handle held ``HANDLE_OFFSET_M`` off its proxy along x:
-    ``WARMUP_STEPS`` steps, then ``ticks`` steps (one ``mj_step(nstep=ticks)`` call, so no Python per step,
-    as the compiled case runs its ticks in one call) from that same state each repeat; the best of repeats."""
+SOLVERS = ("Newton", "CG", "PGS")
+"""MuJoCo's stock constraint solvers (Newton is its default); the bench times each and reports the fastest."""
+
+
+def time_steps(cfg: SessionConfig, n_trainees: int, ticks: int, repeats: int, solver: str = "Newton") -> float:
+    """µs per ``mj_step`` of the scene, solved by ``solver``, with every handle held ``HANDLE_OFFSET_M``
+    off its proxy along x: ``WARMUP_STEPS`` steps, then ``ticks`` steps (one ``mj_step(nstep=ticks)``
+    call, so no Python per step, as the compiled case runs its ticks in one call) from that same state
+    each repeat; the best of repeats."""
     mujoco = import_mujoco()
+    if solver not in SOLVERS:
+        raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
     model, data = build_scene(cfg, n_trainees)
+    model.opt.solver = getattr(mujoco.mjtSolver, f"mjSOL_{solver.upper()}")
     data.mocap_pos[:, 0] += HANDLE_OFFSET_M
     mujoco.mj_step(model, data, nstep=WARMUP_STEPS)
     spec = mujoco.mjtState.mjSTATE_INTEGRATION
@@ -181,5 +191,5 @@ def time_steps(cfg: SessionConfig, n_trainees: int, ticks: int, repeats: int) ->
         mujoco.mj_step(model, data, nstep=ticks)
         best = min(best, (time.perf_counter() - t0) / ticks)
     if not np.all(np.isfinite(data.qpos)):
-        raise RuntimeError(f"the MuJoCo scene with {n_trainees} trainees diverged (non-finite state)")
+        raise RuntimeError(f"the MuJoCo scene with {n_trainees} trainees diverged under {solver} (non-finite state)")
     return best * 1e6

@@ -110,7 +110,9 @@ def test_bench_physics_peer_mujoco_json_prints_both_figures_and_their_ratio() ->
     assert list(peer["per_trainees"]) == ["2"] and list(result["compiled_us_per_tick"]) == ["2"]
     row = peer["per_trainees"]["2"]
     assert row["compiled_us_per_tick"] == result["compiled_us_per_tick"]["2"] > 0
-    assert row["mujoco_us_per_step"] > 0
+    assert row["mujoco_us_per_step"] > 0 and set(row["mujoco_us_per_step_by_solver"]) == {"Newton", "CG", "PGS"}
+    assert row["mujoco_us_per_step"] == min(row["mujoco_us_per_step_by_solver"].values())
+    assert row["mujoco_us_per_step_by_solver"][row["mujoco_solver"]] == row["mujoco_us_per_step"]
     assert row["ratio_mujoco_to_ours"] == pytest.approx(row["mujoco_us_per_step"] / row["compiled_us_per_tick"])
 
 
@@ -118,7 +120,7 @@ def test_bench_physics_text_and_help_say_what_the_peer_is(capsys) -> None:
     assert main(["bench", "physics", "--peer", "mujoco", "--trainees", "1", "--seconds", "0.02", "--repeats", "1", "--ticks", "20"]) == 0
     text = capsys.readouterr().out
     assert "1 trainees: cocarry" in text and "MuJoCo" in text and "ratio MuJoCo / cocarry" in text
-    assert "not the same method" in text
+    assert "not the same method" in text and "its fastest solver here" in text
     with pytest.raises(SystemExit):
         main(["bench", "physics", "--help"])
     help_text = " ".join(capsys.readouterr().out.split())
@@ -132,3 +134,18 @@ def test_without_mujoco_the_bench_says_how_to_install_it(monkeypatch, capsys) ->
     message = str(exc.value.code)
     assert "MuJoCo is not installed" in message and "pip install mujoco" in message
     assert capsys.readouterr().out == ""  # said before any case ran: nothing half-printed on stdout
+
+
+def test_each_stock_solver_steps_the_scene_to_the_same_answer() -> None:
+    """The bench compares with MuJoCo's fastest solver: each solves this equality-only scene alike."""
+    cfg = session(2)
+    finals = {}
+    for solver in ("Newton", "CG", "PGS"):
+        model, data = build_scene(cfg)
+        model.opt.solver = getattr(mujoco.mjtSolver, f"mjSOL_{solver.upper()}")
+        data.mocap_pos[:, 0] += 0.05
+        _step(model, data, 300)
+        finals[solver] = data.qpos.copy()
+    assert finals["Newton"][0] - cfg.payload.initial_pose.position[0] > 1e-3
+    for solver in ("CG", "PGS"):
+        assert np.abs(finals[solver] - finals["Newton"]).max() < 1e-4, solver
