@@ -8,6 +8,15 @@ Examples::
     cocarry serve --zenoh-config site/clients/server.json5 --record /data/rec
 
 Recording is on by default, into ``out/recordings/<session>-<time>.mcap``.
+
+Several sessions run in worker processes (``--workers N``, default one per CPU,
+never more than there are sessions): the process opens a Zenoh router on the
+``--listen`` endpoints and starts one ``cocarry serve`` worker per group of
+sessions behind it (see :mod:`cocarry.commands.workers`); a worker that dies is
+restarted and its sessions resume from their last recorded checkpoint. One
+session, or ``--workers 1``, runs in this one process, as it always did; so do
+``--zenoh-config`` and ``--mode`` (a site's own Zenoh config) unless ``--workers``
+asks otherwise, which is refused.
 SIGINT/SIGTERM stop cleanly (recordings flushed and closed, tokens undeclared)
 with exit code 0. Exit code 3: a session is already served by another server,
 refused at start-up, or given up later to a server that claimed it first (when
@@ -17,7 +26,9 @@ no session is left); 2: bad arguments or Zenoh would not open.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
+import os
 import sys
 from pathlib import Path
 
@@ -91,12 +102,28 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--batch-ms", type=float, default=4.0, help="pacing period of the physics thread (default 4 ms)")
     parser.add_argument("--echo", action="store_true", help="diagnostics: echo cocarry/v1/@bench/<server-id>/ping on .../pong (latency floor)")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    work = parser.add_argument_group("worker processes")
+    work.add_argument(
+        "--workers", type=int, default=None, metavar="N",
+        help="run the sessions in N worker processes (round-robin in the order given) behind one Zenoh router that "
+        "this process opens on the --listen endpoints; a worker that dies is restarted and its sessions resume from "
+        "their last recorded checkpoint (with --no-record they start afresh at tick 0). Default: one per CPU "
+        f"({os.cpu_count() or 1} here), never more than there are sessions; one session, or --workers 1, runs in this "
+        "process. Not with --zenoh-config or --mode (there the default is one process)",
+    )  # fmt: skip
+    work.add_argument(
+        "--worker-restarts", type=int, default=5, metavar="K",
+        help="a worker that dies within 30 s of its start K times in a row is not restarted: cocarry serve stops, "
+        "exit code 1, naming its sessions and why (default 5)",
+    )  # fmt: skip
+    work.add_argument("--resume-checkpoint", action="append", default=[], metavar="NAME=FILE", help=argparse.SUPPRESS)
 
 
 def build_server_config(args: argparse.Namespace) -> ServerConfig:
     """The ServerConfig the parsed arguments describe (ValueError on bad input)."""
     specs = [SessionSpec.parse(text) for text in args.session] or [SessionSpec("demo")]
     specs = [s if s.config_path is not None else SessionSpec(s.name, n_trainees=args.trainees) for s in specs]
+    specs = _resumed(specs, getattr(args, "resume_checkpoint", []))
     for spec in specs:
         spec.load()  # fail here, with the file name, not in the middle of start-up
     if args.rotate_mb is not None and not args.rotate_mb >= 0.005:
@@ -122,8 +149,68 @@ def build_server_config(args: argparse.Namespace) -> ServerConfig:
     )
 
 
+def _resumed(specs: list[SessionSpec], given: list[str]) -> list[SessionSpec]:
+    """``--resume-checkpoint NAME=FILE`` (a worker's, from its parent): session NAME starts at the pb.Checkpoint in FILE."""
+    from ..protocol import cocarry_pb2 as pb
+
+    by_name = {s.name: i for i, s in enumerate(specs)}
+    for text in given:
+        name, sep, path = text.partition("=")
+        if not sep or name not in by_name:
+            raise ValueError(f"--resume-checkpoint {text!r}: expected NAME=FILE for one of the sessions given")
+        try:
+            cp = pb.Checkpoint.FromString(Path(path).read_bytes())
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"--resume-checkpoint {text!r}: cannot read the checkpoint ({exc})") from exc
+        if cp.session != name or not cp.core_json:
+            raise ValueError(f"--resume-checkpoint {text!r}: not a checkpoint of session {name!r}")
+        specs[by_name[name]] = dataclasses.replace(specs[by_name[name]], resume_from=cp)
+    return specs
+
+
+def worker_count(args: argparse.Namespace, n_sessions: int) -> int:
+    """How many processes serve the sessions (1: this one, today's path); ValueError when --workers cannot be honoured.
+
+    Default: one per CPU, at most one per session; a site's own Zenoh config (``--zenoh-config``/``--mode``) keeps
+    the one-process default: its credentials, TLS and ACL are written for one server, not for a router and workers.
+    """
+    explicit = args.workers is not None
+    if explicit and args.workers < 1:
+        raise ValueError(f"--workers must be at least 1, got {args.workers}")
+    wanted = args.workers if explicit else (os.cpu_count() or 1)
+    n = max(1, min(wanted, n_sessions))
+    if n > 1 and (args.zenoh_config is not None or args.mode is not None):
+        if explicit:
+            raise ValueError("--workers N > 1 runs a Zenoh router of its own on plain --listen/--connect endpoints and "
+                             "cannot take --zenoh-config or --mode; run one process (--workers 1), or put a router with "
+                             "your config in front (zenohd or cocarry router) and start one cocarry serve --connect per "
+                             "group of sessions")  # fmt: skip
+        return 1
+    if args.worker_restarts < 1:
+        raise ValueError(f"--worker-restarts must be at least 1, got {args.worker_restarts}")
+    return n
+
+
+def _worker_args(args: argparse.Namespace) -> list[str]:
+    """The options every worker gets from the parent's (endpoints, ids, sessions and --duration are the parent's)."""
+    out = ["--trainees", str(args.trainees), "--checkpoint-interval", repr(args.checkpoint_interval), "--batch-ms", repr(args.batch_ms)]
+    out += ["--no-record"] if args.no_record else ["--record", str(args.record)]
+    if args.rotate_mb is not None:
+        out += ["--rotate-mb", repr(args.rotate_mb)]
+    if args.rotate_s is not None:
+        out += ["--rotate-s", repr(args.rotate_s)]
+    for flag, on in (("--no-unknown-session-reports", args.no_unknown_session_reports), ("--trust-server-claims", args.trust_server_claims),
+                     ("--downsample-inputs", args.downsample_inputs), ("--echo", args.echo), ("--verbose", args.verbose)):  # fmt: skip
+        if on:
+            out.append(flag)
+    return out
+
+
 def run(args: argparse.Namespace) -> int:
     """Run the server until a signal or ``--duration``; 0 on a clean stop."""
+    from . import workers
+
+    workers.worker_init()  # a worker of `cocarry serve --workers N` stops with its parent
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
@@ -131,9 +218,15 @@ def run(args: argparse.Namespace) -> int:
     )
     try:
         config = build_server_config(args)
+        n_workers = worker_count(args, len(config.sessions))
     except ValueError as exc:
         print(f"cocarry serve: {exc}", file=sys.stderr)
         return 2
+    if n_workers > 1:
+        print(f"cocarry serve: {len(config.sessions)} sessions in {n_workers} worker processes ({workers.describe_plan(config, n_workers)})",
+              file=sys.stderr)  # fmt: skip
+        supervisor = workers.Supervisor(args, config, n_workers, _worker_args(args), restart_limit=args.worker_restarts)
+        return supervisor.run(duration=args.duration)
     server = TrainingServer(config, open_recorder=open_recorder)
     install_signal_handlers(server)
     try:
