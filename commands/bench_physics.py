@@ -11,8 +11,8 @@ our two cases is measured in the same run.
 ``--peer mujoco`` also builds the equivalent MuJoCo scene for each trainee count (a free payload
 with the session config's mass, inertia and size; per trainee a 3P3R robot welded to it at the
 trainee's proxy point, its end pulled by a mocap handle through a soft weld; 1 ms step) and times
-``mj_step`` over the same ticks with the same handle command, in the same process right after ours,
-under each of MuJoCo's stock solvers (Newton, CG, PGS), and compares with the fastest
+``mj_step`` over the same ticks with the same handle command, in the same process, its runs taking
+turns with ours, under each of MuJoCo's stock solvers (Newton, CG, PGS), and compares with the fastest
 (commands/peer_mujoco.py says what maps to what). It is not the same method: MuJoCo solves
 constraints, cocarry runs the paper's virtual sensors and motor-driven virtual robots, so the
 ratio is of cost per simulated millisecond of an equivalent scene.
@@ -63,9 +63,10 @@ def _session_config(n_trainees: int):
         raise SystemExit(f"cocarry bench physics: no session with {n_trainees} trainees: {exc}") from None
 
 
-def _compiled_us_per_tick(cfg, ticks: int, repeats: int) -> float:
-    """µs per tick of the session core's compiled path (SessionModel.advance_flat, ``ticks`` a
-    call) for ``cfg``'s trainees holding handles offset 1 cm from their proxies: the best of repeats."""
+def _compiled_timer(cfg, ticks: int):
+    """A function that runs the session core's compiled path (SessionModel.advance_flat, ``ticks`` a call)
+    for ``cfg``'s trainees holding handles offset 1 cm from their proxies, from the same state each call
+    (50 ticks in), and returns the seconds per tick."""
     from ..server.physics import HandleCommands, SessionModel
 
     n_trainees = len(cfg.trainees)
@@ -79,12 +80,19 @@ def _compiled_us_per_tick(cfg, ticks: int, repeats: int) -> float:
         max_extrapolation_s=0.0, kick=np.zeros(6), kick_until=0,
     )  # fmt: skip
     flat, _, _ = model.advance_flat(model.flatten(state), 0, commands, 50)
-    best = float("inf")
-    for _ in range(repeats):
+
+    def run() -> float:
         t0 = time.perf_counter()
         model.advance_flat(flat, 50, commands, ticks)
-        best = min(best, (time.perf_counter() - t0) / ticks)
-    return best * 1e6
+        return (time.perf_counter() - t0) / ticks
+
+    return run
+
+
+def _compiled_us_per_tick(cfg, ticks: int, repeats: int) -> float:
+    """µs per tick of :func:`_compiled_timer`'s run: the best of repeats."""
+    run = _compiled_timer(cfg, ticks)
+    return min(run() for _ in range(repeats)) * 1e6
 
 
 def configure_physics_parser(p: argparse.ArgumentParser) -> None:
@@ -120,22 +128,31 @@ def run_physics_bench(args: argparse.Namespace) -> dict:
     ant = sc.antagonism_config()
     two = _time_case(ant, sc.payload_goal(sc.ANTAGONISM_GOAL), args.seconds, args.repeats)
     # the server's path: the session core runs quiet stretches of ticks in one compiled call;
-    # the peer's right after ours, per trainee count, on the same session config
+    # the peer on the same session config, its runs taking turns with ours (so a change of load on the
+    # machine meets both), and the best of the repeats of each
     compiled, peers = {}, {}
     for n in counts:
-        compiled[str(n)] = _compiled_us_per_tick(configs[n], ticks, args.repeats)
-        if mujoco is not None:
-            from .peer_mujoco import SOLVERS, time_steps
+        if mujoco is None:
+            compiled[str(n)] = _compiled_us_per_tick(configs[n], ticks, args.repeats)
+            continue
+        from .peer_mujoco import SOLVERS, step_timer
 
-            by_solver = {solver: time_steps(configs[n], n, ticks, args.repeats, solver) for solver in SOLVERS}
-            fastest = min(by_solver, key=by_solver.get)
-            peers[str(n)] = {
-                "compiled_us_per_tick": compiled[str(n)],
-                "mujoco_us_per_step": by_solver[fastest],  # the fastest stock solver: the peer at its best
-                "mujoco_solver": fastest,
-                "mujoco_us_per_step_by_solver": by_solver,
-                "ratio_mujoco_to_ours": by_solver[fastest] / compiled[str(n)],
-            }
+        timers = {"ours": _compiled_timer(configs[n], ticks)}
+        timers.update((solver, step_timer(configs[n], n, ticks, solver)) for solver in SOLVERS)
+        best = dict.fromkeys(timers, float("inf"))
+        for _ in range(args.repeats):
+            for name, run in timers.items():
+                best[name] = min(best[name], run())
+        compiled[str(n)] = best.pop("ours") * 1e6
+        by_solver = {solver: seconds * 1e6 for solver, seconds in best.items()}
+        fastest = min(by_solver, key=by_solver.get)
+        peers[str(n)] = {
+            "compiled_us_per_tick": compiled[str(n)],
+            "mujoco_us_per_step": by_solver[fastest],  # the fastest stock solver: the peer at its best
+            "mujoco_solver": fastest,
+            "mujoco_us_per_step_by_solver": by_solver,
+            "ratio_mujoco_to_ours": by_solver[fastest] / compiled[str(n)],
+        }
     result = {
         "machine": {
             "cpus": os.cpu_count(),
@@ -163,8 +180,8 @@ def run_physics_bench(args: argparse.Namespace) -> dict:
             "scene": PEER_SCENE,
             "method": PEER_METHOD,
             "ticks": ticks,
-            "timing": f"mj_step(nstep={ticks}) after 50 warm-up steps, best of {args.repeats}, in this process right after "
-            "ours, for each stock solver (Newton, CG, PGS); mujoco_us_per_step is the fastest",
+            "timing": f"mj_step(nstep={ticks}) after 50 warm-up steps under each stock solver (Newton, CG, PGS), in this "
+            f"process, each run taking turns with ours; best of {args.repeats} each; mujoco_us_per_step is the fastest solver's",
             "per_trainees": peers,
         }
     return result

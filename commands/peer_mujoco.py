@@ -169,11 +169,11 @@ SOLVERS = ("Newton", "CG", "PGS")
 """MuJoCo's stock constraint solvers (Newton is its default); the bench times each and reports the fastest."""
 
 
-def time_steps(cfg: SessionConfig, n_trainees: int, ticks: int, repeats: int, solver: str = "Newton") -> float:
-    """µs per ``mj_step`` of the scene, solved by ``solver``, with every handle held ``HANDLE_OFFSET_M``
-    off its proxy along x: ``WARMUP_STEPS`` steps, then ``ticks`` steps (one ``mj_step(nstep=ticks)``
-    call, so no Python per step, as the compiled case runs its ticks in one call) from that same state
-    each repeat; the best of repeats."""
+def step_timer(cfg: SessionConfig, n_trainees: int, ticks: int, solver: str = "Newton"):
+    """A function that runs ``ticks`` steps of the scene, solved by ``solver``, and returns the seconds per
+    step. Every handle is held ``HANDLE_OFFSET_M`` off its proxy along x; each call starts from the same
+    state, ``WARMUP_STEPS`` steps in, and runs one ``mj_step(nstep=ticks)`` (no Python per step, as the
+    compiled case runs its ticks in one call)."""
     mujoco = import_mujoco()
     if solver not in SOLVERS:
         raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
@@ -184,12 +184,20 @@ def time_steps(cfg: SessionConfig, n_trainees: int, ticks: int, repeats: int, so
     spec = mujoco.mjtState.mjSTATE_INTEGRATION
     start = np.empty(mujoco.mj_stateSize(model, spec))
     mujoco.mj_getState(model, data, start, spec)
-    best = float("inf")
-    for _ in range(repeats):
+
+    def run() -> float:
         mujoco.mj_setState(model, data, start, spec)
         t0 = time.perf_counter()
         mujoco.mj_step(model, data, nstep=ticks)
-        best = min(best, (time.perf_counter() - t0) / ticks)
-    if not np.all(np.isfinite(data.qpos)):
-        raise RuntimeError(f"the MuJoCo scene with {n_trainees} trainees diverged under {solver} (non-finite state)")
-    return best * 1e6
+        seconds = (time.perf_counter() - t0) / ticks
+        if not np.all(np.isfinite(data.qpos)):
+            raise RuntimeError(f"the MuJoCo scene with {n_trainees} trainees diverged under {solver} (non-finite state)")
+        return seconds
+
+    return run
+
+
+def time_steps(cfg: SessionConfig, n_trainees: int, ticks: int, repeats: int, solver: str = "Newton") -> float:
+    """µs per ``mj_step`` of :func:`step_timer`'s run: the best of ``repeats``."""
+    run = step_timer(cfg, n_trainees, ticks, solver)
+    return min(run() for _ in range(repeats)) * 1e6
