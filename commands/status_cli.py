@@ -114,7 +114,9 @@ def run(args: argparse.Namespace) -> int:
     try:
         wanted = [keys.status_key(s) for s in args.sessions] or [f"{keys.PREFIX}/*/status"]
         for key in wanted:
-            for reply in z.get(key, timeout=args.timeout):
+            # servers reply on the query's key (the wildcard): Zenoh's default consolidation kept one reply per key,
+            # so behind a router only one server's sessions were listed (issue 18: sessions over worker processes)
+            for reply in z.get(key, timeout=args.timeout, consolidation=zenoh.ConsolidationMode.NONE):
                 if reply.ok is None:
                     continue
                 msg = codec.decode(pb.Status, reply.ok.payload.to_bytes(), max_bytes=codec.MAX_OUTPUT_BYTES)
