@@ -35,12 +35,19 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     from .bench_dashboard import configure_dashboard_parser
 
     configure_dashboard_parser(p)
+    from .bench_capacity import configure_capacity_parser
+
+    configure_capacity_parser(sub.add_parser("capacity", help="the capacity plan (docs/capacity.md) on loopback: predicted beside measured"))
     for p in sub.choices.values():
         if not any(a.dest == "json" for a in p._actions):
             p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.bench == "capacity":
+        from .bench_capacity import main_capacity
+
+        return main_capacity(args)
     if args.bench == "physics":
         from .bench_physics import format_physics, run_physics_bench
 

@@ -372,10 +372,12 @@ def _bench_one(n: int, args: argparse.Namespace, tmp: Path, client: str = "pytho
     port = _free_port()
     ep = f"tcp/127.0.0.1:{port}"
     server_id = f"bench-{port}"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "cocarry.commands.cli", "serve", "--listen", ep, *session_args, "--no-record", "--echo", "--server-id", server_id],
-        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-    )
+    server_log = tmp / f"server-{port}.log"  # a file, not a pipe: a pipe nobody reads fills up and stalls the server's logging
+    with open(server_log, "w") as log:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "cocarry.commands.cli", "serve", "--listen", ep, *session_args, "--no-record", "--echo", "--server-id", server_id],
+            stdout=subprocess.DEVNULL, stderr=log, text=True,
+        )
     echo_ep = f"tcp/127.0.0.1:{_free_port()}"
     echo = subprocess.Popen(
         [sys.executable, "-c", _ECHO_SCRIPT.format(ep=echo_ep, prefix=f"{ECHO_PREFIX}/bare-{server_id}")],
@@ -396,7 +398,7 @@ def _bench_one(n: int, args: argparse.Namespace, tmp: Path, client: str = "pytho
                 z = zenoh.open(conf)
             except zenoh.ZError:
                 if time.monotonic() > deadline or proc.poll() is not None:
-                    raise RuntimeError(f"bench server did not start: {proc.stderr.read() if proc.poll() is not None else 'timeout'}")
+                    raise RuntimeError(f"bench server did not start: {server_log.read_text()[-600:] if proc.poll() is not None else 'timeout'}")
                 time.sleep(0.1)
         while any(v is None for v in _statuses(z, names).values()):
             if time.monotonic() > deadline or proc.poll() is not None:

@@ -325,13 +325,13 @@ class Supervisor:
         if w.quick_deaths >= self.restart_limit:
             print(
                 f"cocarry serve: worker {w.label} (session(s) {_names(w.sessions)}) died {w.quick_deaths} times in a row "
-                f"within {QUICK_DEATH_S:g} s of starting; the last time {why}" + (f" ({said})" if said else "")
+                f"within {QUICK_DEATH_S:g} s of starting; the last time {why}" + (f" ({said})" if said and rc > 0 else "")
                 + "; not restarting it. Fix the cause named above and start cocarry serve again.",
                 file=sys.stderr,
             )  # fmt: skip
             return 1
         log.warning("worker %s (session(s) %s) %s after %.1f s%s; restarting it", w.label, _names(w.sessions), why, lived,
-                    f" ({said})" if said and rc != 0 else "")  # fmt: skip
+                    f" ({said})" if said and rc > 0 else "")  # fmt: skip
         for name in w.sessions:
             self._plan_resume(w, name)
         delay = 0.0 if w.quick_deaths == 0 else min(8.0, 0.5 * 2 ** (w.quick_deaths - 1))

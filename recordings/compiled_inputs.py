@@ -30,8 +30,8 @@ import numpy as np
 from numba import njit
 
 from ..protocol import cocarry_pb2 as pb
-from . import kernels
-from .kernels import drop_stale_cache, pack_commands_into
+from ..server import kernels
+from ..server.kernels import drop_stale_cache, pack_commands_into
 
 # why run_handle_poses stopped
 STOP_END = 0  # every input taken
@@ -436,7 +436,7 @@ def run_handle_poses(
 
 def drop_stale_caches() -> bool:
     """Drop :func:`run_handle_poses`' cached machine code if :mod:`cocarry.server.kernels` changed since
-    (it compiles ``kernels.pack_commands_into`` into itself; numba checks only this file). ``physics.warm_up`` calls it."""
+    (it compiles ``kernels.pack_commands_into`` into itself; numba checks only this file). ``wire_match.warm_up`` calls it."""
     try:
         return drop_stale_cache(Path(run_handle_poses._cache._cache_path), Path(kernels.__file__),
                                 "compiled_inputs.*.nb[ic]", "compiled_inputs.kernels-sha256")  # fmt: skip

@@ -15,7 +15,7 @@ and outputs, and an output is first compared as bytes, carrying the recorded
 at a fraction of the cost of parsing and re-serializing both.
 
 A clean recording is decided in bulk: the core keeps its WrenchOuts and SessionStates as
-rows (``SessionCore.collect_wrench_rows`` / ``collect_state_rows``) and runs the physics
+rows (``ReplayCore.collect_wrench_rows`` / ``collect_state_rows``, :mod:`cocarry.recordings.replay_core`) and runs the physics
 only when its state is needed (``defer_physics``: the queued stretches in one compiled
 call); :mod:`cocarry.recordings.wire_match` encodes the rows as protobuf does and compares
 them with the recorded bytes in compiled loops. Anything else — a difference, a dropped
@@ -167,7 +167,7 @@ class ReplayResult:
     start_failed: bool = False  # the segment's starting checkpoint could not be restored
     inputs_out_of_order: int = 0
     bulk: bool = False  # the WrenchOuts were compared in bulk (wire_match), not one message at a time
-    inputs_compiled: int = 0  # inputs the core took on its compiled path (SessionCore.take_recorded)
+    inputs_compiled: int = 0  # inputs the core took on its compiled path (ReplayCore.take_recorded)
     mismatches: int = 0
     first_mismatch: Mismatch | None = None
     notes: list[str] = field(default_factory=list)
@@ -208,30 +208,21 @@ def parse_overrides(items: list[str] | None) -> dict[str, Any]:
     return out
 
 
-def make_core(config_toml: str, session: str, overrides: dict[str, Any] | None = None) -> Any:
-    """A SessionCore for a recording's config, optionally with overrides
+def make_core(config_toml: str, session: str, overrides: dict[str, Any] | None = None) -> Any:  # replay_core.ReplayCore (imported when needed: the physics is heavy)
+    """Replay's session core for a recording's config, optionally with overrides
     (``runtime.*`` keys go to the core parameters, the rest to the physics config)."""
-    from ..server import session as session_mod
+    from ..server.session import parse_session_toml
+    from .replay_core import ReplayCore
 
-    parse = getattr(session_mod, "parse_session_toml", None)
-    if parse is not None:
-        cfg, params = parse(config_toml)
-    else:  # a core without runtime parameters
-        from ..server.config import SessionConfig
-
-        cfg, params = SessionConfig.from_toml(config_toml), None
+    cfg, params = parse_session_toml(config_toml)
     overrides = dict(overrides or {})
-    runtime = {k: v for k, v in overrides.items() if k.startswith("runtime.")}
     physics = {k: v for k, v in overrides.items() if not k.startswith("runtime.")}
     if physics:
         cfg = cfg.with_overrides(physics)
-    for key, value in runtime.items():
-        if params is None:
-            raise ValueError(f"{key}: this SessionCore has no runtime parameters")
-        params = params.with_value(key[len("runtime.") :], value)
-    if params is None:
-        return session_mod.SessionCore(cfg, session)
-    return session_mod.SessionCore(cfg, session, params)
+    for key, value in overrides.items():
+        if key.startswith("runtime."):
+            params = params.with_value(key[len("runtime.") :], value)
+    return ReplayCore(cfg, session, params)
 
 
 def _input_applier(core: Any) -> Callable[[pb.RecordedInput], None]:
@@ -297,7 +288,7 @@ def _output_tick(msg: Message, default: int) -> int:
 
 
 INPUT_RUN = 256
-"""Recorded inputs handed to the core at once when its physics is deferred (``SessionCore.take_recorded``)."""
+"""Recorded inputs handed to the core at once when its physics is deferred (``ReplayCore.take_recorded``)."""
 
 RUN_TICKS = 4096
 """The most ticks the core runs in one ``take_recorded`` call: the outputs in between are compared
@@ -410,7 +401,7 @@ class _Comparator:
         return self._compare_canonical(msg, head, topic, seq, core_tick)
 
     def feed_wrench_rows(self, rows: Any, topics: list[str], fields: Any) -> None:
-        """Compare a run of replayed WrenchOuts (``session.WrenchRows``; ``topics`` per trainee index)
+        """Compare a run of replayed WrenchOuts (``replay_core.WrenchRows``; ``topics`` per trainee index)
         with their recorded counterparts in one compiled pass; anything but equal bytes: :class:`_Bail`."""
         from .wire_match import first_unequal
 
@@ -424,7 +415,7 @@ class _Comparator:
         self.result.outputs_compared += len(recorded)
 
     def feed_state_rows(self, rows: Any, key: str, fields: Any) -> None:
-        """:meth:`feed_wrench_rows` for SessionStates (``session.StateRows``, or messages: fed one by one)."""
+        """:meth:`feed_wrench_rows` for SessionStates (``replay_core.StateRows``, or messages: fed one by one)."""
         from .wire_match import states_first_unequal
 
         if isinstance(rows, list):
@@ -625,7 +616,7 @@ def _replay_segment(
     replays the segment again message by message, whose result is the one returned: the same
     verdict, counts and first mismatch either way.
     """
-    from ..server.session import DeferredPhysicsError
+    from .replay_core import DeferredPhysicsError
 
     if progress is not None:  # a second pass must not take the progress bar back
         report, furthest = progress, [0]
@@ -650,7 +641,8 @@ def _replay_segment_once(
     fresh_core: Any,
     bulk: bool,
 ) -> ReplayResult:
-    from ..server.session import SCHEMA_VERSION, SessionCore
+    from ..server.session import SCHEMA_VERSION
+    from .replay_core import ReplayCore
 
     recording = Recording(path)
     result = ReplayResult(ok=False, file=str(path))
@@ -669,7 +661,7 @@ def _replay_segment_once(
             start_cp = pb.Checkpoint.FromString(m.data)
             # a forked worker may take over the unused core's model (its own copy): no second build
             model = fresh_core.model if fresh_core is not None else None
-            core = SessionCore.from_checkpoint(start_cp.config_toml, session, start_cp.core_json, model=model)
+            core = ReplayCore.from_checkpoint(start_cp.config_toml, session, start_cp.core_json, model=model)
         except Exception as exc:  # noqa: BLE001 - an unusable checkpoint is reported, never crashed on
             result.notes.append(f"checkpoint #{segment.start} cannot be replayed from ({type(exc).__name__}: {exc})")
             result.start_failed = True
@@ -762,7 +754,7 @@ def _replay_segment_once(
         result.checkpoints_verified += 1
         return True
 
-    # Deferred, the core takes runs of inputs at once (SessionCore.take_recorded): those read and not applied yet.
+    # Deferred, the core takes runs of inputs at once (ReplayCore.take_recorded): those read and not applied yet.
     runs = bulk and core.model.fused
     waiting: list[pb.RecordedInput] = []
 

@@ -2,7 +2,7 @@
 
 A two-trainee session publishes ~640 WrenchOuts a simulated second; building each
 as a protobuf message to serialize and compare costs more than the physics that
-made it. Replay instead hands a run of them here as columns (``session.WrenchRows``):
+made it. Replay instead hands a run of them here as columns (``replay_core.WrenchRows``):
 each is encoded the way protobuf's own serializer writes a ``pb.WrenchOut`` (fields
 in number order, proto3 defaults left out by their bits, so -0.0 is written;
 ``wrench`` and its ``force``/``torque`` always present) and compared with the
@@ -30,7 +30,8 @@ from ..protocol import cocarry_pb2 as pb
 from ..server import physics
 from ..server.kernels import GENERATION_FLAG_W, drop_stale_cache
 from ..server.physics import team_and_internal_compiled
-from ..server.session import SCHEMA_VERSION, WrenchRows
+from ..server.session import SCHEMA_VERSION
+from .replay_core import WrenchRows
 
 _SERVER_TIME_TAG = (8 << 3) | 0  # WrenchOut.server_time_ns, a varint
 _U64 = np.uint64
@@ -494,11 +495,13 @@ def quaternion_of_matrix(m: np.ndarray) -> tuple[float, float, float, float] | N
 def warm_up() -> None:
     """Compile (or load from numba's cache) the bulk comparison, as replay calls it (set-up calls this,
     so no first replay pays for compilation): a few ticks of a default session, compared with themselves."""
-    drop_stale_caches()
-    from . import reader
-    from ..server.session import ROLE_OF_CONFIG, SessionCore, default_session_toml
+    from . import compiled_inputs, reader
+    from ..server.session import ROLE_OF_CONFIG, default_session_toml
+    from .replay_core import ReplayCore
 
-    core = SessionCore.from_toml(default_session_toml(2), "warmup")
+    drop_stale_caches()
+    compiled_inputs.drop_stale_caches()
+    core = ReplayCore.from_toml(default_session_toml(2), "warmup")
     core.collect_wrench_rows()
     core.collect_state_rows()
     core.defer_physics()

@@ -1,7 +1,7 @@
 """Each flat record of the compiled path, declared once.
 
 The compiled session step (:mod:`cocarry.server.kernels`) and the compiled input path
-(:mod:`cocarry.server.compiled_inputs`) read and write plain float64 vectors: the physics state,
+(:mod:`cocarry.recordings.compiled_inputs`) read and write plain float64 vectors: the physics state,
 the constants of a session's model, one stretch's handle commands. Each is declared here, once, as
 a :class:`FlatRecord`: its fields in order, their shapes in the symbols ``n`` (trainees) and ``nj``
 (robot joints). Everything else comes from that one list, as MuJoCo's state sizes and bindings come

@@ -637,15 +637,13 @@ def warm_up() -> None:
     """Compile (or load from numba's cache) everything a session step runs, with the compiled
     step's exact call signature: build one default session model, which takes one step (set-up
     and the test suite call this, so no server start-up deadline pays for compilation)."""
-    from . import compiled_inputs
     from .config import default_config
 
     kernels.warm_up()
-    compiled_inputs.drop_stale_caches()
 
     model = SessionModel(default_config(2))
     model.team_and_internal_wrench(np.zeros((2, 6)))
-    state = model.initial_state()  # and replay's batches of stretches (SessionCore.defer_physics)
+    state = model.initial_state()  # and replay's batches of stretches (recordings.replay_core.ReplayCore.defer_physics)
     hold = HandleCommands(np.zeros(2, dtype=bool), np.tile(np.eye(4), (2, 1, 1)), state.proxy_T.copy(), np.zeros((2, 3)),
                           np.zeros((2, 3)), np.zeros(2, dtype=np.int64), 0.0, np.zeros(6), 0)  # fmt: skip
     model.advance_flat_batch(model.flatten(state), np.zeros(1, dtype=np.int64), pack_commands(hold)[None], np.ones(1, dtype=np.int64))

@@ -1,4 +1,4 @@
-"""The compiled input path (server/compiled_inputs.py, SessionCore.take_recorded) is the Python one.
+"""The compiled input path (recordings/compiled_inputs.py, ReplayCore.take_recorded) is the Python one.
 
 Two cores replay the same recorded inputs with deferred physics and outputs as rows: one input by
 input (advance + apply_recorded), one in runs through take_recorded. After every run their
@@ -20,15 +20,16 @@ from hypothesis import strategies as st
 from cocarry.protocol import cocarry_pb2 as pb
 from cocarry.protocol import frames, keys
 from cocarry.recordings.wire_match import encode_session_states, state_fields
-from cocarry.server import compiled_inputs as ci
+from cocarry.recordings import compiled_inputs as ci
 from cocarry.server.config import default_config
+from cocarry.recordings.replay_core import ReplayCore
 from cocarry.server.session import ROLE_OF_CONFIG, SCHEMA_VERSION, CoreParams, SessionCore
 
 S = "ci"
 NAMES = ("trainee1", "trainee2")
 
 
-def _pose_msg(core: SessionCore, i: int, seq: int, tick: int, **fields) -> pb.HandlePose:  # noqa: ANN003
+def _pose_msg(core: ReplayCore, i: int, seq: int, tick: int, **fields) -> pb.HandlePose:  # noqa: ANN003
     T = core.model.initial_state().proxy_T[i].copy()
     T[:3, 3] += [0.05 * math.sin(tick * 0.01), 0.02 * i, 0.01 * math.cos(tick * 0.013)]
     c, s = math.cos(tick * 0.002), math.sin(tick * 0.002)
@@ -118,7 +119,7 @@ def record(
     clock stepped back, a kick, a pause, a reset and a parameter change; ``clock_step``: the receive
     clock steps back 1.5 s for a while (the rate window's cut is then Python's)."""
     rng = np.random.default_rng(seed)
-    core = SessionCore(default_config(2), S, params)
+    core = ReplayCore(default_config(2), S, params)
     events: list[tuple[int, int, str, bytes]] = []  # (tick, receive ns, key, payload)
     spoiled = seed  # every kind in turn
     for i in range(2):
@@ -167,15 +168,15 @@ def record(
     return recs
 
 
-def _deferred_core(params: CoreParams) -> SessionCore:
-    core = SessionCore(default_config(2), S, params)
+def _deferred_core(params: CoreParams) -> ReplayCore:
+    core = ReplayCore(default_config(2), S, params)
     core.collect_wrench_rows()
     core.collect_state_rows()
     core.defer_physics()
     return core
 
 
-def _outputs(core: SessionCore, messages: list) -> dict[str, list[bytes]]:
+def _outputs(core: ReplayCore, messages: list) -> dict[str, list[bytes]]:
     fields = state_fields(SCHEMA_VERSION, S, NAMES, [ROLE_OF_CONFIG[s.role] for s in core.slots], core.model.flat_offsets)
     out: dict[str, list[bytes]] = {}
     for key, msg in messages:
@@ -430,7 +431,7 @@ def test_what_the_decoder_accepts_protobuf_parses_to_the_same_values(data: bytes
 
 
 def test_the_decoder_takes_the_messages_clients_send():
-    core = SessionCore(default_config(2), S)
+    core = ReplayCore(default_config(2), S)
     for seq in (1, 2**63 + 5, 2**64 - 1):
         msg = _pose_msg(core, 0, seq, 100)
         ok, ints, pose = _decode(msg.SerializeToString())
@@ -497,7 +498,7 @@ def test_a_run_cut_by_max_ticks_at_a_status_change_is_where_python_would_be(what
     """Cut at the tick a trainee goes stale (or is let go), the core is where advance() leaves it:
     that tick's status update is the next call's, as it is the next advance's."""
     params = CoreParams(stale_after_s=0.02, release_timeout_s=0.08)  # 20 and 80 ticks
-    core = SessionCore(default_config(2), S, params)
+    core = ReplayCore(default_config(2), S, params)
     recs = []
     for k, tick in enumerate([10, 20, 30, 40, 50, 400], 1):
         core.advance(tick - core.tick)

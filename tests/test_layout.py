@@ -24,7 +24,7 @@ def test_the_checked_in_accessors_are_the_ones_the_table_generates() -> None:
 def test_no_offset_is_counted_by_hand_in_the_compiled_path() -> None:
     # The patterns the hand-counted layouts had: "40 * n + 8", "22 + 18 * n", fparams[3], iparams[2], row[40 * n ...].
     hand = re.compile(r"\b\d+ \* n \+ \d+\b|\b\d+ \+ \d+ \* n\b|\b[fi]params\[\d+\]|\brow\[\d+ \* n")
-    for name in ("server/kernels.py", "server/physics.py", "server/session.py", "server/compiled_inputs.py", "recordings/replay.py"):
+    for name in ("server/kernels.py", "server/physics.py", "server/session.py", "recordings/compiled_inputs.py", "recordings/replay_core.py", "recordings/replay.py"):
         hits = [line.strip() for line in (ROOT / name).read_text().splitlines() if hand.search(line)]
         assert not hits, f"{name} counts offsets by hand: {hits}"
 
@@ -80,7 +80,7 @@ def test_a_model_flattens_by_the_table_and_packs_commands_by_name() -> None:
 
 def test_structured_records_name_every_field_the_input_path_reads() -> None:
     # The compiled input path reads its parameters and slots by field name: each name is declared once.
-    source = (ROOT / "server/compiled_inputs.py").read_text()
+    source = (ROOT / "recordings/compiled_inputs.py").read_text()
     for field in layout.INPUT_PARAMS.names:
         assert re.search(rf"\bp\.{field}\b", source), f"INPUT_PARAMS.{field} is declared but never read"
     for field in layout.SLOT.names:

@@ -19,7 +19,8 @@ from cocarry.recordings.replay import replay
 from cocarry.recordings.wire_match import encode_wrench_outs, first_unequal, trainee_fields
 from cocarry.server import kernels
 from cocarry.server.config import default_config
-from cocarry.server.session import SCHEMA_VERSION, SessionCore, WrenchRows, saturation_masks
+from cocarry.recordings.replay_core import ReplayCore, WrenchRows, saturation_masks
+from cocarry.server.session import SCHEMA_VERSION, SessionCore
 
 from test_replay import edit_output, rewrite
 from test_session_batching import PARAMS, S, _script
@@ -96,13 +97,13 @@ def test_saturation_masks_are_the_cores():
     assert saturation_masks(flags).tolist() == [SessionCore._saturation_mask(f.tolist()) for f in flags]
 
 
-def _run(rows: bool, deferred: bool = False, extra: list | None = None) -> tuple[dict[str, list[bytes]], SessionCore]:
+def _run(rows: bool, deferred: bool = False, extra: list | None = None) -> tuple[dict[str, list[bytes]], ReplayCore]:
     """The batching script (stale, released, back, a kick, a pause) with WrenchOuts as messages or rows,
     and ``deferred``: SessionStates as rows and the physics deferred, the rows taken now and then."""
     from cocarry.recordings.wire_match import encode_session_states, state_fields
     from cocarry.server.session import ROLE_OF_CONFIG
 
-    core = SessionCore(default_config(2), S, PARAMS)
+    core = ReplayCore(default_config(2), S, PARAMS)
     if rows:
         core.collect_wrench_rows()
     if deferred:
@@ -131,7 +132,7 @@ def _run(rows: bool, deferred: bool = False, extra: list | None = None) -> tuple
     return by_topic, core
 
 
-def drive(core: SessionCore, chunk: int, collect, extra: list | tuple = ()) -> None:  # noqa: ANN001
+def drive(core: ReplayCore, chunk: int, collect, extra: list | tuple = ()) -> None:  # noqa: ANN001
     """The batching script (and ``extra`` events) through ``core``, advancing at most ``chunk`` ticks a call;
     ``collect(outputs)`` after each."""
     for tick, key, payload in sorted(_script() + list(extra), key=lambda e: e[0]) + [(1000, "", b"")]:
@@ -159,7 +160,7 @@ def test_rows_need_every_trainee_virtual():
     from cocarry.server.session import default_session_toml
 
     text = default_session_toml(2).replace('role = "vr"', 'role = "real"', 1)
-    core = SessionCore.from_toml(text, S)
+    core = ReplayCore.from_toml(text, S)
     assert core.slots[0].role == "real"
     with pytest.raises(ValueError, match="every trainee virtual"):
         core.collect_wrench_rows()
@@ -257,8 +258,8 @@ def test_degenerate_rotations_are_left_to_the_slow_path():
     assert quaternion_of_matrix(np.zeros((4, 4))) == (1.0, 0.0, 0.0, 0.0)  # as frames gives it: not degenerate there
 
 
-def _states(rows: bool) -> tuple[list, SessionCore]:
-    core = SessionCore(default_config(2), S, PARAMS)
+def _states(rows: bool) -> tuple[list, ReplayCore]:
+    core = ReplayCore(default_config(2), S, PARAMS)
     if rows:
         core.collect_state_rows()
     out: list = []
@@ -304,7 +305,7 @@ energy_doubles = st.one_of(
 
 
 @functools.cache
-def _state_rows_and_core() -> tuple[object, SessionCore]:
+def _state_rows_and_core() -> tuple[object, ReplayCore]:
     taken, core = _states(rows=True)
     return max(taken, key=len), core
 
@@ -355,7 +356,7 @@ def test_state_rows_become_messages_when_the_model_leaves_the_compiled_path():
     import dataclasses
 
     def run(rows: bool) -> list[bytes]:
-        core = SessionCore(default_config(2), S, PARAMS)
+        core = ReplayCore(default_config(2), S, PARAMS)
         if rows:
             core.collect_state_rows()
         out = [m for _k, m in core.advance(40) if isinstance(m, pb.SessionState)]
@@ -402,9 +403,9 @@ def test_deferred_physics_gives_the_same_outputs_and_state():
 
 def test_a_step_refused_while_deferred_is_raised_where_the_state_is_next_needed(monkeypatch):
     from cocarry.server import physics
-    from cocarry.server.session import DeferredPhysicsError
+    from cocarry.recordings.replay_core import DeferredPhysicsError
 
-    core = SessionCore(default_config(2), S, PARAMS)
+    core = ReplayCore(default_config(2), S, PARAMS)
     with pytest.raises(ValueError, match="collect_wrench_rows"):
         core.defer_physics()
     core.collect_wrench_rows()
@@ -452,7 +453,7 @@ def test_the_longest_names_fit_the_encoders_buffers(tmp_path: Path):
     for m in Recording(path).messages(prefixes=["/out/"]):
         kind = "state" if m.topic.endswith("/state") else "wrench" if m.topic.endswith("/wrench") else "other"
         sizes[kind] = max(sizes.get(kind, 0), len(m.data))
-    core = SessionCore.from_toml(toml, session)
+    core = ReplayCore.from_toml(toml, session)
     wrench_bound = trainee_fields(SCHEMA_VERSION, session, names, core.proxy_frames).max_bytes
     state_bound = state_fields(SCHEMA_VERSION, session, names, [ROLE_OF_CONFIG[s.role] for s in core.slots], core.model.flat_offsets).max_bytes(n)
     assert sizes["wrench"] < wrench_bound and sizes["state"] < state_bound, (sizes, wrench_bound, state_bound)
