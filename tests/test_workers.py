@@ -165,12 +165,13 @@ def test_killed_worker_is_restarted_and_its_session_resumes_from_its_checkpoint(
                     w = pose_round_trip(client)
                     assert w.session == session and w.trainee == "trainee1"
 
-                # beta runs past its first checkpoints (one a second) and their flush into the file
-                old = wait_until(lambda: (s := status(z, "beta")) is not None and s.tick >= 2500 and s, START_TIMEOUT_S,
-                                 "session beta to pass tick 2500")  # fmt: skip
+                # beta runs past its first checkpoints (one a second) and their flush into the file (at least every second)
+                old = wait_until(lambda: (s := status(z, "beta")) is not None and s.tick >= 3500 and s, START_TIMEOUT_S,
+                                 "session beta to pass tick 3500")  # fmt: skip
                 alpha_before = status(z, "alpha", timeout=5.0)
                 assert alpha_before is not None and old.recording_path and alpha_before.recording_path
 
+                killed_at = time.monotonic()
                 os.kill(w2, signal.SIGKILL)
                 alpha_ticks = [alpha_before.tick]
 
@@ -184,6 +185,7 @@ def test_killed_worker_is_restarted_and_its_session_resumes_from_its_checkpoint(
                     return s_b if s_b is not None and s_b.recording_path != old.recording_path else None
 
                 after = wait_until(beta_back, START_TIMEOUT_S, "session beta to answer again from a restarted worker")
+                back_s = time.monotonic() - killed_at
                 pids = parent.worker_pids("w2")
                 assert len(pids) == 2 and pids[1] != w2 and not _alive(w2), parent.text()
                 assert after.server_id == "sup-w2"
@@ -193,6 +195,8 @@ def test_killed_worker_is_restarted_and_its_session_resumes_from_its_checkpoint(
                 assert last.session == "beta" and last.tick > 0
                 assert after.tick >= last.tick, (after.tick, last.tick)
                 assert f"session beta resumes from tick {last.tick}," in parent.text()
+                print(f"\nrestart: beta answered again {back_s:.1f} s after the SIGKILL, at tick {after.tick}, resumed from "
+                      f"tick {last.tick} (last Status before the kill: tick {old.tick} or later)")  # fmt: skip
                 assert Path(after.recording_path).name.endswith(f"-t{last.tick}.mcap"), after.recording_path
 
                 # alpha was never interrupted: one worker start, ticks only rising, still answering poses
@@ -264,3 +268,54 @@ def test_which_runs_use_worker_processes() -> None:
     flat = " ".join(out.split())
     assert "--workers N" in flat and "start afresh at tick 0" in flat and "--worker-restarts K" in flat
     assert "--resume-checkpoint" not in flat  # the parent's, not the user's
+
+
+def measure_round_trips(workers: int, n: int, log: Path) -> dict[str, float]:
+    """Pose -> wrench round trips (ms) of one trainee in each of two sessions, ``--workers`` 1 or 2 (not a test)."""
+    import numpy as np
+
+    port = free_port()
+    parent = Parent(["--workers", str(workers), "--listen", endpoint(port), "--session", "alpha", "--session", "beta",
+                     "--no-record"], log)  # fmt: skip
+    try:
+        def opened() -> zenoh.Session | None:
+            parent.alive()
+            try:
+                conf = zenoh.Config()
+                conf.insert_json5("mode", '"client"')
+                conf.insert_json5("connect/endpoints", json.dumps([endpoint(port)]))
+                return zenoh.open(conf)
+            except zenoh.ZError:
+                return None
+
+        with wait_until(opened, START_TIMEOUT_S, "cocarry serve to listen") as z:
+            wait_until(lambda: status(z, "alpha") and status(z, "beta"), START_TIMEOUT_S, "both sessions")
+        rts: list[float] = []
+        with TraineeClient("alpha", "trainee1", [endpoint(port)]) as a, TraineeClient("beta", "trainee1", [endpoint(port)]) as b:
+            assert a.join(timeout=10.0).accepted and b.join(timeout=10.0).accepted
+            for _ in range(n):
+                for client in (a, b):
+                    mine = client.my_state(client.wait_for_state(timeout=5.0))
+                    t0 = time.perf_counter()
+                    sent = client.publish_pose(frames.pose_to_matrix(mine.proxy))
+                    client.wait_for_wrench(timeout=5.0, answering_seq=sent.seq)
+                    rts.append((time.perf_counter() - t0) * 1e3)
+                time.sleep(0.011)  # about 90 Hz per trainee
+        rts = rts[len(rts) // 6:]  # past the start
+        return {"p50_ms": float(np.percentile(rts, 50)), "p99_ms": float(np.percentile(rts, 99)), "n": len(rts)}
+    finally:
+        parent.stop()
+
+
+if __name__ == "__main__":  # python tests/test_workers.py [--round-trips N]: the router hop's cost, printed
+    import tempfile
+
+    ap = argparse.ArgumentParser(description="pose->wrench round trips with --workers 1 and 2 (two sessions)")
+    ap.add_argument("--round-trips", type=int, default=600)
+    ap.add_argument("--repeat", type=int, default=2)
+    cli = ap.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        for _ in range(cli.repeat):
+            for w in (1, 2):
+                r = measure_round_trips(w, cli.round_trips, Path(tmp) / f"serve-{w}.log")
+                print(json.dumps({"workers": w, **r, "load_avg_1min": os.getloadavg()[0]}), flush=True)
