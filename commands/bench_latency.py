@@ -46,7 +46,7 @@ TARGET_TRAINEES = 8
 TARGET_P99_MS = 2.0
 # issue 18's bar, with the clients on the same machine: (trainees, p99 ms at most, real-time fraction at least)
 TARGETS = ((8, 2.0, None), (64, 5.0, 0.99))
-NATIVE_TAIL_S = 2.0  # the native clients run this much past the measured window (their joins end at different times)
+NATIVE_TAIL_S = 3.0  # the native clients run this much past the measured window (their joins end at different times)
 ECHO_PREFIX = "cocarry/v1/@bench"
 
 # A bare echo peer in its own process: the Zenoh (+ Python callback) floor without the server's load.
@@ -73,12 +73,12 @@ what each figure means (per trainee count; --json gives them all, under "runs"):
                         median of the trainees' own p50, p99 / max the worst trainee's (p99: an upper bound
                         of the pooled p99)
   sessions              how many sessions the trainees were spread over (--sessions-of K: K each, the last
-                        one may hold fewer), all served by one `cocarry serve` process
+                        one may hold fewer), all served by one `cocarry serve` (and its --workers)
   real time             simulated ticks / (wall seconds x 1000 x sessions) over the window: 1.00 = every
                         session kept its 1 kHz clock
   overruns              ticks the session clocks dropped in the window because the physics thread was late
-  srv CPU               the server process's CPU seconds (user + system, all threads, from /proc) per wall
-                        second of the window: 1.00 = one core busy
+  srv CPU               the server's CPU seconds (user + system, all threads, from /proc; with workers the
+                        parent and every worker process) per wall second of the window: 1.00 = one core busy
   cli CPU               the same for the trainees' side: the native client processes (one per session),
                         or this bench process when it plays the Python trainees (its pings included)
   machine               the whole machine's busy CPU seconds per wall second in the window (/proc/stat: the
@@ -101,6 +101,9 @@ def configure_latency_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sessions-of", "--trainees-per-session", dest="sessions_of", type=int, default=0, metavar="K",
                    help="spread the trainees over sessions of K trainees each, all served by one server process "
                    "(default: one session holding them all)")
+    p.add_argument("--workers", type=int, default=None, metavar="N",
+                   help="the server's worker processes (cocarry serve --workers; default: its own default, one per CPU "
+                   "and never more than sessions); server CPU counts the server and all its workers")
     p.add_argument("--client", choices=("python", "native", "both"), default="python",
                    help="who plays the trainees: this process in Python, the native client library (one process per session), "
                    "or both in turn (default python)")
@@ -346,6 +349,67 @@ def _statuses(z: Any, names: list[str], timeout: float = 2.0) -> dict[str, Any]:
     return out
 
 
+def process_tree(pid: int) -> list[int]:
+    """``pid`` and its descendants now (a ``cocarry serve`` with workers is a parent and its worker processes)."""
+    children: dict[int, list[int]] = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                text = (entry / "stat").read_text()
+            except OSError:
+                continue
+            ppid = int(text[text.rindex(")") + 2 :].split()[1])
+            children.setdefault(ppid, []).append(int(entry.name))
+    out, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        out.append(p)
+        todo += children.get(p, [])
+    return out
+
+
+def natives_ready(z: Any, natives: list[subprocess.Popen], names: list[str], start: Any, deadline_s: float,
+                  finished_ok_restarts: bool = True) -> tuple[list[subprocess.Popen], dict[str, float], int]:  # fmt: skip
+    """Wait until every native client process (one per session of ``names``) has had a pose of each trainee accepted.
+
+    A client that stopped first (on a loaded machine a Join can miss the client's 5 s) is started again with
+    ``start(j)``, at most 3 times per session, and counted; so is one that already finished its run (its
+    window is lost). Returns the processes, when each session was first seen publishing, and the restarts.
+    """
+    ready: dict[str, float] = {}
+    base: dict[str, dict[str, int]] = {n: {} for n in names}  # accepted counts when its client (re)started
+    restarts = 0
+    deadline = time.monotonic() + deadline_s
+    while len(ready) < len(names):
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"the native trainees of {len(names) - len(ready)} session(s) never had a pose accepted "
+                               f"({restarts} client restarts); is the machine overloaded?")  # fmt: skip
+        statuses = _statuses(z, names)
+        for j, p in enumerate(natives):
+            if p.poll() is None:
+                continue
+            try:
+                native_finish(p, 1.0)
+                why = "finished its run before every session was publishing"
+                if not finished_ok_restarts:
+                    raise RuntimeError(f"a native client {why}")
+            except RuntimeError as exc:
+                why = str(exc)
+            if restarts >= 3 * len(names):
+                raise RuntimeError(f"the native clients kept stopping ({restarts} restarts): {why}")
+            restarts += 1
+            st = statuses.get(names[j])
+            base[names[j]] = {} if st is None else {t.trainee: t.accepted for t in st.trainees}
+            ready.pop(names[j], None)
+            natives[j] = start(j)
+        now = time.monotonic()
+        for n, st in statuses.items():
+            if n not in ready and st is not None and st.trainees and all(t.accepted > base[n].get(t.trainee, 0) for t in st.trainees):
+                ready[n] = now
+        time.sleep(0.25)
+    return natives, ready, restarts
+
+
 def _bench_one(n: int, args: argparse.Namespace, tmp: Path, client: str = "python") -> dict[str, Any]:
     import zenoh
 
@@ -375,7 +439,8 @@ def _bench_one(n: int, args: argparse.Namespace, tmp: Path, client: str = "pytho
     server_log = tmp / f"server-{port}.log"  # a file, not a pipe: a pipe nobody reads fills up and stalls the server's logging
     with open(server_log, "w") as log:
         proc = subprocess.Popen(
-            [sys.executable, "-m", "cocarry.commands.cli", "serve", "--listen", ep, *session_args, "--no-record", "--echo", "--server-id", server_id],
+            [sys.executable, "-m", "cocarry.commands.cli", "serve", "--listen", ep, *session_args, "--no-record", "--echo", "--server-id", server_id,
+             *([] if getattr(args, "workers", None) is None else ["--workers", str(args.workers)])],
             stdout=subprocess.DEVNULL, stderr=log, text=True,
         )
     echo_ep = f"tcp/127.0.0.1:{_free_port()}"
@@ -406,22 +471,10 @@ def _bench_one(n: int, args: argparse.Namespace, tmp: Path, client: str = "pytho
             time.sleep(0.1)
         if client == "native":
             native_s = args.seconds + NATIVE_TAIL_S
-            natives = [native_start(ep, s, sessions[s], native_s, args, tmp) for s in names]
-            cpu = CpuWindow({"server": [proc.pid], "clients": [p.pid for p in natives]})
-            ready: dict[str, float] = {}  # when every trainee of a session had a pose accepted (they publish)
-            deadline = time.monotonic() + 30.0 + 2.0 * len(names)
-            while len(ready) < len(names):
-                if time.monotonic() > deadline:
-                    raise RuntimeError(f"the native trainees of {len(names) - len(ready)} session(s) never had a pose accepted")
-                for p in natives:
-                    if p.poll() is not None:
-                        native_finish(p, 1.0)  # raises with its message
-                        raise RuntimeError("a native latency client stopped early")
-                now = time.monotonic()
-                for s, st in _statuses(z, [s for s in names if s not in ready]).items():
-                    if st is not None and st.trainees and all(t.accepted > 0 for t in st.trainees):
-                        ready[s] = now
-                time.sleep(0.25)
+            start = lambda j: native_start(ep, names[j], sessions[names[j]], native_s, args, tmp)  # noqa: E731
+            natives = [start(j) for j in range(len(names))]
+            natives, ready, restarts = natives_ready(z, natives, names, start, 30.0 + 5.0 * len(names))
+            cpu = CpuWindow({"server": process_tree(proc.pid), "clients": [p.pid for p in natives]})
             window_start = max(ready.values()) + args.warmup
             window_end = min(window_start + args.seconds, min(ready.values()) + args.warmup + native_s - 0.6)
             time.sleep(max(0.0, window_start - time.monotonic()))
@@ -438,7 +491,8 @@ def _bench_one(n: int, args: argparse.Namespace, tmp: Path, client: str = "pytho
             sent_per_s = sum(int(t["sent"]) for t in trainees) / (args.warmup + native_s)
             echo_ms: dict[str, list[float]] = {"zenoh_floor_ms": [], "server_echo_ms": []}
         else:
-            cpu = CpuWindow({"server": [proc.pid], "clients": [os.getpid()]})
+            restarts = 0
+            cpu = CpuWindow({"server": process_tree(proc.pid), "clients": [os.getpid()]})
             driver = _Driver(z, sessions, proxies, args.rate, server_id)
             thread = threading.Thread(target=driver.run, name="bench-driver", daemon=True)
             thread.start()
@@ -477,6 +531,8 @@ def _bench_one(n: int, args: argparse.Namespace, tmp: Path, client: str = "pytho
             "real_time_fraction": ticks / (wall * 1000.0 * len(names)),
             "server_residence_ms_mean": float(np.mean(residence)) if residence else None,
             "cpu": cpu.result(),
+            "server_processes": len(cpu.groups["server"]),
+            "client_restarts": restarts,
         }
     finally:
         for p in natives:
