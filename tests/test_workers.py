@@ -206,10 +206,10 @@ def test_killed_worker_is_restarted_and_its_session_resumes_from_its_checkpoint(
                 # and beta's trainee, who joined the killed worker, is answered by the new one
                 assert pose_round_trip(tb).session == "beta"
     finally:
-        rc = parent.stop()
+        rc = parent.stop(signal.SIGINT)  # a Ctrl-C (SIGTERM takes the same path)
     log = parent.log.read_text()
     assert rc == 0, log
-    # SIGTERM stopped the workers cleanly: every recording of a live worker is closed with its final statistics
+    # SIGINT stopped the workers cleanly: every recording of a live worker is closed with its final statistics
     new = Recording(after.recording_path, all_parts=False)
     assert (new.last_stats or {}).get("final") is True, log
     assert (Recording(alpha_before.recording_path, all_parts=False).last_stats or {}).get("final") is True, log
@@ -314,8 +314,12 @@ if __name__ == "__main__":  # python tests/test_workers.py [--round-trips N]: th
     ap.add_argument("--round-trips", type=int, default=600)
     ap.add_argument("--repeat", type=int, default=2)
     cli = ap.parse_args()
-    with tempfile.TemporaryDirectory() as tmp:
-        for _ in range(cli.repeat):
-            for w in (1, 2):
-                r = measure_round_trips(w, cli.round_trips, Path(tmp) / f"serve-{w}.log")
-                print(json.dumps({"workers": w, **r, "load_avg_1min": os.getloadavg()[0]}), flush=True)
+    tmp = Path(tempfile.mkdtemp(prefix="cocarry-workers-rt-"))
+    for run in range(cli.repeat):
+        for w in (1, 2):
+            log = tmp / f"serve-{run}-{w}.log"
+            try:
+                r = measure_round_trips(w, cli.round_trips, log)
+            except (AssertionError, TimeoutError) as exc:
+                sys.exit(f"--workers {w}: {exc} (the server's log: {log})")
+            print(json.dumps({"workers": w, **r, "load_avg_1min": os.getloadavg()[0]}), flush=True)
