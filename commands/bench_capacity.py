@@ -78,8 +78,8 @@ what each figure means (per size; predicted = from the plan's figures for that t
   server CPU per trainee      the server processes' CPU seconds per wall second, divided by the trainees
   client CPU per trainee      the same for the native client processes
   router CPU                  all routers' CPU seconds per wall second
-  machine CPU                 predicted: the sum of the above; measured: the machine's busy CPU (/proc/stat:
-                              everything, other users too). More than the cores: the plan says it does not fit
+  total CPU                   servers + clients + routers (CPU s/s); more than the machine's cores: it does not fit
+  machine busy                measured only: the whole machine's busy CPU (/proc/stat: other users' too)
   real time / overruns        measured only: simulated ticks / (wall x 1 kHz x sessions); ticks dropped
   server residence            measured only: the servers' mean time from receiving a pose to publishing its answer
                               (Status); the round trip itself is `cocarry bench latency --client native`'s figure
@@ -141,7 +141,7 @@ def predict(topo: dict[str, Any], plan: dict[str, float] = PLAN) -> dict[str, fl
         "server_cpu_per_trainee": server_cpu / t,
         "client_cpu_per_trainee": client_cpu / t,
         "router_cpu_s_per_s": router_cpu,
-        "machine_cpu_s_per_s": server_cpu + client_cpu + router_cpu,
+        "total_cpu_s_per_s": server_cpu + client_cpu + router_cpu,
     }
 
 
@@ -331,7 +331,8 @@ def run_size(topo: dict[str, Any], args: argparse.Namespace, tmp: Path, tag: str
         "server_cpu_per_trainee": c["server_s_per_s"] / t,
         "client_cpu_per_trainee": c["clients_s_per_s"] / t,
         "router_cpu_s_per_s": c["routers_s_per_s"],
-        "machine_cpu_s_per_s": c["machine_s_per_s"],
+        "total_cpu_s_per_s": c["server_s_per_s"] + c["clients_s_per_s"] + c["routers_s_per_s"],
+        "machine_busy_s_per_s": c["machine_s_per_s"],
         "router_cpu_s_per_MB": c["routers_s_per_s"] / (router_bytes / wall / 1e6) if router_bytes else None,
         "core_cpu_s_per_s": c["core_s_per_s"],
         "server_out_B_per_s": server_sent / wall,
@@ -348,7 +349,7 @@ def run_size(topo: dict[str, Any], args: argparse.Namespace, tmp: Path, tag: str
 
 _ROWS = ("up_B_per_s_per_trainee", "down_B_per_s_per_trainee", "core_in_B_per_s", "core_out_B_per_s", "edge_uplink_up_B_per_s",
          "edge_uplink_down_B_per_s", "edge_in_B_per_s", "edge_out_B_per_s", "edge_fan_out", "server_cpu_per_trainee",
-         "client_cpu_per_trainee", "router_cpu_s_per_s", "machine_cpu_s_per_s")  # fmt: skip
+         "client_cpu_per_trainee", "router_cpu_s_per_s", "total_cpu_s_per_s")  # fmt: skip
 
 
 def calibrate(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
@@ -404,13 +405,14 @@ def format_capacity(result: dict[str, Any]) -> str:
         t, me = sz["topology"], sz["measured"]
         res = me["server_residence_ms_mean"]
         lines.append(
-            f"S={t['sessions']}: {t['trainees']} trainees, {t['servers']} servers, {t['routers']} routers; real time {me['real_time_fraction']:.2f}, "
+            f"S={t['sessions']}: {t['trainees']} trainees, {t['servers']} servers, {t['routers']} routers; machine busy "
+            f"{me['machine_busy_s_per_s']:.2f} of {m['cpus']} CPUs; real time {me['real_time_fraction']:.2f}, "
             f"{me['tick_overruns']} overruns, server residence {res if res is None else round(res, 2)} ms, {me['client_restarts']} client restarts"
         )
     if len(result["sizes"]) >= 2:
         a, b = result["sizes"][0], result["sizes"][-1]
         ratio = lambda d, key: d[key] if d.get(key) else float("nan")  # noqa: E731
-        for key in ("core_in_B_per_s", "machine_cpu_s_per_s"):
+        for key in ("core_in_B_per_s", "total_cpu_s_per_s"):
             lines.append(
                 f"scaling {a['topology']['sessions']} -> {b['topology']['sessions']} sessions, {key}: predicted x{ratio(b['predicted'], key) / ratio(a['predicted'], key):.2f}, "
                 f"measured x{ratio(b['measured'], key) / ratio(a['measured'], key):.2f}"

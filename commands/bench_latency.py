@@ -349,6 +349,16 @@ def _statuses(z: Any, names: list[str], timeout: float = 2.0) -> dict[str, Any]:
     return out
 
 
+def split_sessions(trainees: int, sessions_of: int) -> list[int]:
+    """Trainees per session: sessions of ``sessions_of`` (the last may hold fewer); 0: one session.
+
+    >>> split_sessions(64, 4) == [4] * 16, split_sessions(5, 2), split_sessions(8, 0)
+    (True, [2, 2, 1], [8])
+    """
+    per = sessions_of or trainees
+    return [min(per, trainees - i) for i in range(0, trainees, per)]
+
+
 def process_tree(pid: int) -> list[int]:
     """``pid`` and its descendants now (a ``cocarry serve`` with workers is a parent and its worker processes)."""
     children: dict[int, list[int]] = {}
@@ -418,7 +428,7 @@ def _bench_one(n: int, args: argparse.Namespace, tmp: Path, client: str = "pytho
     from ..server.session import CoreParams, session_toml
 
     per = args.sessions_of or n
-    counts = [min(per, n - i) for i in range(0, n, per)]
+    counts = split_sessions(n, args.sessions_of)
     sessions: dict[str, list[str]] = {}
     proxies: dict[tuple[str, str], np.ndarray] = {}
     session_args: list[str] = []
