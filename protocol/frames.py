@@ -96,10 +96,7 @@ def quaternion_to_matrix(q_wxyz: ArrayLike) -> FloatArray:
 
 
 def matrix_to_quaternion(R: ArrayLike) -> FloatArray:
-    """Unit quaternion (w, x, y, z), w >= 0, of a rotation matrix.
-
-    Shepperd's method: it divides by the largest of 4w², 4x², 4y², 4z², so it
-    stays accurate for rotations near π (where w -> 0).
+    """Unit quaternion (w, x, y, z), w >= 0, of a rotation matrix (:func:`quaternions_of_rotations` of one).
 
     >>> matrix_to_quaternion(np.diag([1.0, -1.0, -1.0])).tolist()  # π about x
     [0.0, 1.0, 0.0, 0.0]
@@ -107,26 +104,46 @@ def matrix_to_quaternion(R: ArrayLike) -> FloatArray:
     m = np.asarray(R, dtype=np.float64)
     if m.shape != (3, 3):
         raise ValueError(f"rotation matrix must be 3x3, got shape {m.shape}")
-    trace = m[0, 0] + m[1, 1] + m[2, 2]
-    candidates = (trace, m[0, 0], m[1, 1], m[2, 2])
-    k = int(np.argmax(candidates))
-    if k == 0:
-        s = 2.0 * np.sqrt(max(1.0 + trace, 0.0))
-        q = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
-    elif k == 1:
-        s = 2.0 * np.sqrt(max(1.0 + m[0, 0] - m[1, 1] - m[2, 2], 0.0))
-        q = [(m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s]
-    elif k == 2:
-        s = 2.0 * np.sqrt(max(1.0 + m[1, 1] - m[0, 0] - m[2, 2], 0.0))
-        q = [(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s]
-    else:
-        s = 2.0 * np.sqrt(max(1.0 + m[2, 2] - m[0, 0] - m[1, 1], 0.0))
-        q = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
-    norm = _norm4(*(float(c) for c in q))
-    out = np.array([float(c) / norm for c in q], dtype=np.float64)
-    if out[0] < 0.0:
-        out = -out
-    return out + 0.0  # + 0.0 turns -0.0 into 0.0 so printed examples stay clean
+    return quaternions_of_rotations(m)
+
+
+def quaternions_of_rotations(R: FloatArray) -> FloatArray:
+    """Unit quaternions (w, x, y, z), w >= 0, of rotation matrices ``R`` (..., 3, 3): (..., 4).
+
+    Shepperd's method: each divides by the largest of 4w², 4x², 4y², 4z² (the first largest of the
+    trace and the diagonal), so it stays accurate for rotations near π (where w -> 0). The one
+    conversion of the package: the server's SessionStates (all of a state's poses in one call),
+    :func:`matrix_to_pose`, and replay's bulk check of recorded SessionStates all call it, so a
+    quaternion is the same bits wherever it is made. Element-wise IEEE operations only, in a fixed
+    order: a batch gives each matrix the bits it gets alone. Degenerate input (not a rotation, NaN)
+    gives what the arithmetic gives, without a warning.
+
+    >>> quaternions_of_rotations(np.stack([np.eye(3), np.diag([-1.0, 1.0, -1.0])])).tolist()  # 0 and π about y
+    [[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]]
+    """
+    m = np.asarray(R, dtype=np.float64)
+    m00, m01, m02 = m[..., 0, 0], m[..., 0, 1], m[..., 0, 2]
+    m10, m11, m12 = m[..., 1, 0], m[..., 1, 1], m[..., 1, 2]
+    m20, m21, m22 = m[..., 2, 0], m[..., 2, 1], m[..., 2, 2]
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        trace = m00 + m11 + m22
+        k = np.argmax(np.stack([trace, m00, m11, m22], axis=-1), axis=-1)  # the first largest (NaN: the first NaN)
+        radicand = np.choose(k, [1.0 + trace, 1.0 + m00 - m11 - m22, 1.0 + m11 - m00 - m22, 1.0 + m22 - m00 - m11])
+        s = 2.0 * np.sqrt(np.where(0.0 > radicand, 0.0, radicand))  # (max(r, 0.0), as Python takes it: NaN stays)
+        quarter = 0.25 * s
+        a, b, c = (m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s  # the pairs each branch divides by s
+        d, e, f = (m01 + m10) / s, (m02 + m20) / s, (m12 + m21) / s
+        q = np.stack([
+            np.choose(k, [quarter, a, b, c]),
+            np.choose(k, [a, quarter, d, e]),
+            np.choose(k, [b, d, quarter, f]),
+            np.choose(k, [c, e, f, quarter]),
+        ], axis=-1)  # fmt: skip
+        w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+        norm = np.sqrt(w * w + x * x + y * y + z * z)  # (the order of _norm4)
+        q = q / norm[..., None]
+    q = np.where(q[..., :1] < 0.0, -q, q)
+    return q + 0.0  # + 0.0 turns -0.0 into 0.0 so printed examples stay clean
 
 
 # --- protobuf <-> numpy --------------------------------------------------------
@@ -259,40 +276,6 @@ def msg_to_twist(m: pb.Twist) -> FloatArray:
 # tests/test_frames.py holds them equal on random and degenerate inputs.
 
 
-def _quaternion_of_rows(m: list[float], o: int) -> tuple[float, float, float, float]:
-    """:func:`matrix_to_quaternion` of the rotation in the row-major 4x4 ``m[o:o + 16]``, in Python floats.
-
-    Same operations in the same order, the same :func:`_norm4`. Anything non-finite
-    or degenerate goes to :func:`matrix_to_quaternion` itself.
-    """
-    m00, m01, m02 = m[o], m[o + 1], m[o + 2]
-    m10, m11, m12 = m[o + 4], m[o + 5], m[o + 6]
-    m20, m21, m22 = m[o + 8], m[o + 9], m[o + 10]
-    trace = m00 + m11 + m22
-    # np.argmax((trace, m00, m11, m22)): the first largest candidate
-    if trace >= m00 and trace >= m11 and trace >= m22:
-        s = 2.0 * math.sqrt(max(1.0 + trace, 0.0))
-        q = (0.25 * s, (m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s) if s > 0.0 else None
-    elif m00 >= m11 and m00 >= m22:
-        s = 2.0 * math.sqrt(max(1.0 + m00 - m11 - m22, 0.0))
-        q = ((m21 - m12) / s, 0.25 * s, (m01 + m10) / s, (m02 + m20) / s) if s > 0.0 else None
-    elif m11 >= m22:
-        s = 2.0 * math.sqrt(max(1.0 + m11 - m00 - m22, 0.0))
-        q = ((m02 - m20) / s, (m01 + m10) / s, 0.25 * s, (m12 + m21) / s) if s > 0.0 else None
-    else:
-        s = 2.0 * math.sqrt(max(1.0 + m22 - m00 - m11, 0.0))
-        q = ((m10 - m01) / s, (m02 + m20) / s, (m12 + m21) / s, 0.25 * s) if s > 0.0 else None
-    if q is not None:
-        norm = _norm4(*q)
-        if 0.0 < norm < math.inf:  # also false for NaN
-            w, x, y, z = q[0] / norm, q[1] / norm, q[2] / norm, q[3] / norm
-            if w < 0.0:
-                w, x, y, z = -w, -x, -y, -z
-            return w + 0.0, x + 0.0, y + 0.0, z + 0.0
-    w, x, y, z = matrix_to_quaternion(np.array([[m00, m01, m02], [m10, m11, m12], [m20, m21, m22]])).tolist()
-    return w, x, y, z
-
-
 def fill_pose_unchecked(target: pb.Pose, T: FloatArray) -> None:
     """Write the 4x4 float64 transform ``T`` into ``target``: the :func:`matrix_to_pose` values.
 
@@ -301,31 +284,26 @@ def fill_pose_unchecked(target: pb.Pose, T: FloatArray) -> None:
     >>> msg.proxy == matrix_to_pose(np.eye(4))
     True
     """
-    fill_pose_flat_unchecked(target, T.ravel().tolist(), 0)
+    fill_pose_parts_unchecked(target, T[:3, 3].tolist(), quaternions_of_rotations(T[:3, :3]).tolist())
 
 
-def fill_pose_flat_unchecked(target: pb.Pose, m: list[float], o: int) -> None:
-    """:func:`fill_pose_unchecked` of the transform stored row-major in ``m[o:o + 16]`` (Python floats):
-    poses straight out of a flat state vector's ``tolist()``.
+def fill_pose_parts_unchecked(target: pb.Pose, position: list[float], quaternion: list[float]) -> None:
+    """Write a position (x, y, z) and a quaternion (w, x, y, z), Python floats, into ``target``: the
+    server computes all of a SessionState's quaternions in one :func:`quaternions_of_rotations` call.
 
     >>> msg = pb.Pose()
-    >>> fill_pose_flat_unchecked(msg, [9.0, *np.eye(4).ravel().tolist()], 1)
-    >>> msg == matrix_to_pose(np.eye(4))
+    >>> fill_pose_parts_unchecked(msg, [1.0, 2.0, 3.0], [1.0, 0.0, 0.0, 0.0])
+    >>> msg == matrix_to_pose(np.array([[1.0, 0, 0, 1], [0, 1, 0, 2], [0, 0, 1, 3], [0, 0, 0, 1]]))
     True
     """
     p = target.position
-    p.x, p.y, p.z = m[o + 3], m[o + 7], m[o + 11]
+    p.x, p.y, p.z = position
     q = target.orientation
-    q.w, q.x, q.y, q.z = _quaternion_of_rows(m, o)
+    q.w, q.x, q.y, q.z = quaternion
 
 
 def _fill_six(first: pb.Vec3, second: pb.Vec3, v6: FloatArray) -> None:
     first.x, first.y, first.z, second.x, second.y, second.z = v6.tolist()
-
-
-def fill_six_flat_unchecked(first: pb.Vec3, second: pb.Vec3, m: list[float], o: int) -> None:
-    """Write ``m[o:o + 6]`` (Python floats) into two Vec3s: a wrench [f, τ] or a twist [v, ω]."""
-    first.x, first.y, first.z, second.x, second.y, second.z = m[o], m[o + 1], m[o + 2], m[o + 3], m[o + 4], m[o + 5]
 
 
 def fill_wrench_unchecked(target: pb.Wrench, w6: FloatArray) -> None:
@@ -559,8 +537,8 @@ __all__: Sequence[str] = [
     "fill_twist_unchecked",
     "pose_to_matrix_unchecked",
     "pose_to_matrix_quaternion_unchecked",
-    "fill_pose_flat_unchecked",
-    "fill_six_flat_unchecked",
+    "fill_pose_parts_unchecked",
+    "quaternions_of_rotations",
     "unity_to_server_vector",
     "server_to_unity_vector",
     "unity_to_server_pseudovector",

@@ -531,4 +531,8 @@ class ReplayCore(SessionCore):
     def _state_message(self, row: tuple) -> pb.SessionState:
         """A collected row as its SessionState message."""
         tick, sim_time, paused, recording, flat, wrench_to_lc, slots = row
-        return self._session_state_of(tick, sim_time, paused, recording, flat.tolist(), wrench_to_lc, slots)
+        return self._session_state_of(tick, sim_time, paused, recording, flat, wrench_to_lc, slots)
+
+    def state_messages(self, rows: StateRows) -> list[pb.SessionState]:
+        """The SessionStates of ``rows``, as the live core builds them (server_time_ns 0)."""
+        return [self._state_message(r) for r in rows.rows()]

@@ -1,233 +1,346 @@
-"""Replayed WrenchOuts checked against their recorded bytes in bulk (compiled, numba).
+"""Replayed outputs checked against the recorded messages in bulk: decoded values, compared bit for bit.
 
-A two-trainee session publishes ~640 WrenchOuts a simulated second; building each
-as a protobuf message to serialize and compare costs more than the physics that
-made it. Replay instead hands a run of them here as columns (``replay_core.WrenchRows``):
-each is encoded the way protobuf's own serializer writes a ``pb.WrenchOut`` (fields
-in number order, proto3 defaults left out by their bits, so -0.0 is written;
-``wrench`` and its ``force``/``torque`` always present) and compared with the
-recorded bytes, skipping the recorded ``server_time_ns`` (field 8, the wall clock).
+A two-trainee session publishes ~640 WrenchOuts and 60 SessionStates a simulated second. Replay's core
+(:mod:`cocarry.recordings.replay_core`) keeps them as rows (``WrenchRows``, ``StateRows``); here a run
+of recorded messages is **decoded** into the same columns and the two compared, floats as their bits
+(so -0.0 and NaN payloads count), the recorded wall clock (``server_time_ns``) left out.
 
-Equal bytes mean equal messages; anything else — a value, another serializer's
-field order, unknown fields — is not decided here: replay then compares the slow
-way, which names the field (:mod:`cocarry.recordings.replay`). The encoding is held
-to ``SerializeToString`` by ``tests/test_wire_match.py``.
+* **The columns come from the messages' descriptors** (:class:`Columns`): every scalar leaf of the
+  message (``wrench.force.x``, ``trainees[1].proxy.orientation.w`` ...), numbered once; the field
+  numbers and wire types are protobuf's own (``cocarry_pb2``), not written here.
+* **The decoder is compiled** (:func:`_decode`, numba): it walks the wire format by that table. Why
+  not protobuf's own parser: reading a message's fields through the Python API costs ~5 µs a
+  WrenchOut and ~30 µs a SessionState (measured: ``python -m cocarry.recordings.wire_match``), which
+  would halve replay's speed; decoding here costs well under 1 µs. What it does not take — an unknown
+  field, another wire type, a bad length, more trainees than the session has — it leaves undecided,
+  and replay then compares the slow way, message by message, naming the field
+  (:mod:`cocarry.recordings.replay`).
+* **The expected values are the core's rows**, turned into the same columns with numpy: the poses'
+  quaternions by :func:`cocarry.protocol.frames.quaternions_of_rotations` (the one conversion the live
+  server's SessionStates use), team and internal wrench by ``physics.team_and_internal_wrenches`` (the
+  live path's function, row by row), names from the core.
 
-Only VR trainees' WrenchOuts come here (a real robot's also carry ``proxy_command``).
+Proto3 leaves a default (0, 0.0, "") unwritten, and a decoded absent field is 0 here too, so
+"written as 0" and "not written" are equal: values are compared, not bytes.
 """
 
 from __future__ import annotations
 
-import math
+import sys
+import time
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
+from google.protobuf.descriptor import Descriptor, FieldDescriptor
 from numba import njit
 
 from ..protocol import cocarry_pb2 as pb
-from ..server import physics
-from ..server.kernels import GENERATION_FLAG_W, drop_stale_cache
-from ..server.physics import team_and_internal_compiled
-from ..server.session import SCHEMA_VERSION
-from .replay_core import WrenchRows
+from ..protocol.frames import quaternions_of_rotations
+from ..server.kernels import GENERATION_FLAG_W
+from ..server.layout import STATE
+from ..server.physics import team_and_internal_wrenches
+from ..server.session import SCHEMA_VERSION, SessionCore
+from .replay_core import StateRows, WrenchRows
 
-_SERVER_TIME_TAG = (8 << 3) | 0  # WrenchOut.server_time_ns, a varint
-_U64 = np.uint64
+# what a field is to the decoder (the table's kinds)
+_UNKNOWN, _VARINT, _FIXED64, _FIXED32, _BYTES, _MESSAGE, _REPEATED_MESSAGE = 0, 1, 2, 3, 4, 5, 6
+_KIND = {
+    FieldDescriptor.TYPE_DOUBLE: _FIXED64, FieldDescriptor.TYPE_FIXED64: _FIXED64, FieldDescriptor.TYPE_SFIXED64: _FIXED64,
+    FieldDescriptor.TYPE_FLOAT: _FIXED32, FieldDescriptor.TYPE_FIXED32: _FIXED32, FieldDescriptor.TYPE_SFIXED32: _FIXED32,
+    FieldDescriptor.TYPE_STRING: _BYTES, FieldDescriptor.TYPE_BYTES: _BYTES,
+    FieldDescriptor.TYPE_MESSAGE: _MESSAGE,
+}  # fmt: skip   (every other type is a varint: ints, bools, enums; sint* are not used by cocarry.proto)
+_WIRE_OF_KIND = np.array([-1, 0, 1, 5, 2, 2, 2], dtype=np.int64)
+_MAX_DEPTH = 8
 
 
 @dataclass(frozen=True)
-class TraineeFields:
-    """Each trainee's constant WrenchOut bytes: fields 1-3 (``head``) and field 9 (``frame``), concatenated."""
+class Columns:
+    """A message type flattened to numbered columns, and the table :func:`_decode` walks.
 
-    head: np.ndarray  # uint8
-    head_at: np.ndarray  # int64 (n + 1) offsets
-    frame: np.ndarray
-    frame_at: np.ndarray
+    ``names[c]`` is column c's path; a string takes two columns (``<path>@at``, ``<path>@len``: where
+    its bytes are in the blob); a repeated message ``<path>[]`` of at most ``repeats[path]`` elements
+    takes ``<path>#count`` and that many blocks of its element's columns.
 
-    @property
-    def max_bytes(self) -> int:
-        """An upper bound of one encoded WrenchOut: the longest constant fields and every other at its longest
-        (tick, seq, client time and flags 11 bytes each, sim_time 9, the wrench 62)."""
-        return int(np.diff(self.head_at).max() + np.diff(self.frame_at).max()) + 5 * 11 + 9 + 62 + 16
+    >>> c = Columns.of(pb.Vec3.DESCRIPTOR)
+    >>> c.names, c.index("y")
+    (('x', 'y', 'z'), 1)
+    """
 
+    names: tuple[str, ...]
+    kind: np.ndarray  # int64 (nodes, max field + 1): what each field number of each node is
+    target: np.ndarray  # int64 (nodes, max field + 1): its column (scalars, strings), or child node (messages)
+    repeat_count: np.ndarray  # int64 (nodes, max field + 1): a repeated message's count column
+    repeat_max: np.ndarray  # int64 (nodes, max field + 1): the most elements it may have
+    stride: np.ndarray  # int64 (nodes, 2): a repeated message's element: its columns, where element 0 begins
 
-def trainee_fields(schema_version: int, session: str, trainees: list[str], frames: list[str]) -> TraineeFields:
-    """The constant fields, serialized by protobuf itself (so strings and their lengths are its own)."""
-    heads = [pb.WrenchOut(schema_version=schema_version, session=session, trainee=t).SerializeToString() for t in trainees]
-    tails = [pb.WrenchOut(frame=f).SerializeToString() for f in frames]
+    @staticmethod
+    def of(descriptor: Descriptor, repeats: dict[str, int] | None = None) -> "Columns":
+        repeats = dict(repeats or {})
+        nodes: list[dict[int, tuple[int, int, int, int]]] = []  # per node: field -> (kind, target, count column, max)
+        strides: list[list[int]] = []  # per node: [columns of one element, where element 0 begins] (repeated only)
 
-    head, head_at = _blob(heads)
-    frame, frame_at = _blob(tails)
-    return TraineeFields(head.copy(), head_at, frame.copy(), frame_at)
+        def add(desc: Descriptor, prefix: str, out: list[str]) -> int:
+            """The node of ``desc``; its columns appended to ``out``, its targets indices into ``out``."""
+            node = len(nodes)
+            nodes.append({})
+            strides.append([0, 0])
+            for f in desc.fields:
+                path = prefix + f.name
+                kind = _KIND.get(f.type, _VARINT)
+                repeated = f.is_repeated
+                if repeated and kind != _MESSAGE:
+                    raise ValueError(f"{path}: repeated scalars are not decoded here")
+                if kind == _MESSAGE and repeated:
+                    if path not in repeats:
+                        raise ValueError(f"{path}: say how many elements it may have (repeats={{{path!r}: n}})")
+                    count_col = len(out)
+                    out.append(path + "#count")
+                    element: list[str] = []
+                    child = add(f.message_type, path + "[].", element)  # its targets: indices into one element
+                    strides[child] = [len(element), len(out)]
+                    for i in range(repeats[path]):
+                        out.extend(name.replace(path + "[].", f"{path}[{i}].", 1) for name in element)
+                    nodes[node][f.number] = (_REPEATED_MESSAGE, child, count_col, repeats[path])
+                elif kind == _MESSAGE:
+                    nodes[node][f.number] = (_MESSAGE, add(f.message_type, path + ".", out), 0, 0)
+                elif kind == _BYTES:
+                    nodes[node][f.number] = (_BYTES, len(out), 0, 0)
+                    out.extend([path + "@at", path + "@len"])
+                else:
+                    nodes[node][f.number] = (kind, len(out), 0, 0)
+                    out.append(path)
+            return node
 
+        names: list[str] = []
+        add(descriptor, "", names)
+        width = 1 + max((max(n) if n else 0) for n in nodes)
+        tables = np.zeros((4, len(nodes), width), np.int64)  # kind, target, count column, max
+        for i, fields in enumerate(nodes):
+            for number, entry in fields.items():
+                tables[:, i, number] = entry
+        return Columns(tuple(names), tables[0], tables[1], tables[2], tables[3], np.array(strides, np.int64))
 
-@njit(cache=True, inline="always")
-def _put_varint(buf: np.ndarray, pos: int, value: np.uint64) -> int:
-    v = _U64(value)
-    while v >= _U64(0x80):
-        buf[pos] = (v & _U64(0x7F)) | _U64(0x80)
-        v = v >> _U64(7)
-        pos += 1
-    buf[pos] = v
-    return pos + 1
+    def index(self, name: str) -> int:
+        """The column of ``name``."""
+        return self._index()[name]
 
+    def _index(self) -> dict[str, int]:
+        index = self.__dict__.get("_by_name")
+        if index is None:
+            index = {name: c for c, name in enumerate(self.names)}
+            object.__setattr__(self, "_by_name", index)  # (derived from the frozen names: a view, not state)
+        return index
 
-@njit(cache=True, inline="always")
-def _put_double(buf: np.ndarray, pos: int, tag: int, bits: np.uint64) -> int:
-    """A double field (its tag, then the 8 bytes little-endian), left out when its bits are 0."""
-    if bits == _U64(0):
-        return pos
-    buf[pos] = tag
-    pos += 1
-    for k in range(8):
-        buf[pos + k] = (bits >> _U64(8 * k)) & _U64(0xFF)
-    return pos + 8
-
-
-@njit(cache=True, inline="always")
-def _put_varint_field(buf: np.ndarray, pos: int, tag: int, value: np.uint64) -> int:
-    """A varint field (its tag, then the value), left out when the value is 0 (proto3's default)."""
-    if value == _U64(0):
-        return pos
-    buf[pos] = tag
-    return _put_varint(buf, pos + 1, value)
-
-
-@njit(cache=True, inline="always")
-def _put_vec3(buf: np.ndarray, pos: int, tag: int, b: np.ndarray, ix: int, iy: int, iz: int) -> int:
-    """A Vec3 submessage of the doubles whose bits are b[ix], b[iy], b[iz] (its length fits one byte: at most 27)."""
-    buf[pos] = tag
-    start = pos + 2
-    end = _put_double(buf, start, 0x09, b[ix])
-    end = _put_double(buf, end, 0x11, b[iy])
-    end = _put_double(buf, end, 0x19, b[iz])
-    buf[pos + 1] = end - start
-    return end
-
-
-@njit(cache=True)
-def _put_six(buf: np.ndarray, pos: int, tag: int, b: np.ndarray, o: int) -> int:
-    """A Wrench or Twist submessage (two Vec3s, fields 1 and 2) of the doubles whose bits are b[o:o+6]."""
-    buf[pos] = tag
-    start = pos + 2
-    end = _put_vec3(buf, start, 0x0A, b, o, o + 1, o + 2)
-    end = _put_vec3(buf, end, 0x12, b, o + 3, o + 4, o + 5)
-    buf[pos + 1] = end - start
-    return end
-
-
-@njit(cache=True)
-def _encode(
-    i: int, buf: np.ndarray, slot: np.ndarray, tick: np.ndarray, sim_bits: np.ndarray, seq: np.ndarray, client: np.ndarray,
-    status: np.ndarray, wrench_bits: np.ndarray, saturation: np.ndarray,
-    head: np.ndarray, head_at: np.ndarray, frame: np.ndarray, frame_at: np.ndarray,
-) -> tuple[int, int]:  # fmt: skip
-    """Row ``i`` without its server_time_ns into ``buf``: (its length, where field 8 would go)."""
-    s = slot[i]
-    pos = 0
-    for k in range(head_at[s], head_at[s + 1]):
-        buf[pos] = head[k]
-        pos += 1
-    pos = _put_varint_field(buf, pos, 0x20, tick[i])
-    pos = _put_double(buf, pos, 0x29, sim_bits[i])
-    pos = _put_varint_field(buf, pos, 0x30, seq[i])
-    pos = _put_varint_field(buf, pos, 0x38, _U64(client[i]))  # two's complement: 10 bytes when negative
-    server_time_at = pos
-    for k in range(frame_at[s], frame_at[s + 1]):
-        buf[pos] = frame[k]
-        pos += 1
-    pos = _put_six(buf, pos, 0x52, wrench_bits[i], 0)  # wrench: force and torque, always present
-    pos = _put_varint_field(buf, pos, 0x58, _U64(saturation[i]))
-    pos = _put_varint_field(buf, pos, 0x60, _U64(status[i]))
-    return pos, server_time_at
+    def __len__(self) -> int:
+        return len(self.names)
 
 
 @njit(cache=True)
-def _first_unequal(
-    recorded: np.ndarray, recorded_at: np.ndarray, slot: np.ndarray, tick: np.ndarray, sim_bits: np.ndarray, seq: np.ndarray,
-    client: np.ndarray, status: np.ndarray, wrench_bits: np.ndarray, saturation: np.ndarray,
-    head: np.ndarray, head_at: np.ndarray, frame: np.ndarray, frame_at: np.ndarray, buf: np.ndarray,
-) -> int:  # fmt: skip
-    for i in range(slot.shape[0]):
-        n, cut = _encode(i, buf, slot, tick, sim_bits, seq, client, status, wrench_bits, saturation, head, head_at, frame, frame_at)
-        if not _equal_but_wall_clock(recorded, recorded_at[i], recorded_at[i + 1], buf, n, cut, _SERVER_TIME_TAG):
-            return i
-    return -1
+def _varint(buf, pos, end):  # noqa: ANN001, ANN202
+    """(value, position after it), position -1 if it runs past ``end`` or over 10 bytes."""
+    value = np.uint64(0)
+    for k in range(10):
+        if pos >= end:
+            return value, -1
+        b = buf[pos]
+        pos += 1
+        value |= np.uint64(b & 0x7F) << np.uint64(7 * k)
+        if b < 0x80:
+            return value, pos
+    return value, -1
 
 
-@njit(cache=True, inline="always")
-def _equal_but_wall_clock(recorded: np.ndarray, r0: int, r1: int, buf: np.ndarray, n: int, cut: int, tag: int) -> bool:
-    """Whether recorded[r0:r1] is buf[:n] with, at ``cut``, perhaps a varint field ``tag`` (the wall clock) more."""
-    if r1 - r0 < n:
-        return False
-    for k in range(cut):
-        if recorded[r0 + k] != buf[k]:
-            return False
-    q = r0 + cut
-    if q < r1 and recorded[q] == tag:  # the recorded wall clock: passed over
-        q += 1
-        while q < r1 and recorded[q] >= 0x80:
-            q += 1
-        q += 1
-    if r1 - q != n - cut:
-        return False
-    for k in range(n - cut):
-        if recorded[q + k] != buf[cut + k]:
-            return False
-    return True
+@njit(cache=True)
+def _decode(blob, at, kind, target, repeat_count, repeat_max, stride, out):  # noqa: ANN001, ANN202
+    """Each message ``blob[at[i]:at[i + 1]]`` into row i of ``out`` (uint64: varints as their 64 bits,
+    doubles as their bits, strings as where and how long); ``ok[i]`` False where the table does not
+    take the message (an unknown field, another wire type, a bad length, too many elements, nesting
+    deeper than the table)."""
+    m = at.shape[0] - 1
+    ok = np.ones(m, dtype=np.bool_)
+    ends = np.empty(_MAX_DEPTH, dtype=np.int64)
+    nodes = np.empty(_MAX_DEPTH, dtype=np.int64)
+    bases = np.empty(_MAX_DEPTH, dtype=np.int64)
+    width = kind.shape[1]
+    for i in range(m):
+        row = out[i]
+        row[:] = 0
+        pos, depth = at[i], 0
+        ends[0], nodes[0], bases[0] = at[i + 1], 0, 0
+        good = True
+        while good:
+            if pos == ends[depth]:
+                if depth == 0:
+                    break
+                depth -= 1
+                continue
+            tag, pos = _varint(blob, pos, ends[depth])
+            if pos < 0:
+                good = False
+                break
+            field = np.int64(tag >> np.uint64(3))
+            wire = np.int64(tag & np.uint64(7))
+            node = nodes[depth]
+            if field <= 0 or field >= width or kind[node, field] == _UNKNOWN or _WIRE_OF_KIND[kind[node, field]] != wire:
+                good = False
+                break
+            k = kind[node, field]
+            col = bases[depth] + target[node, field]
+            if k == _VARINT:
+                value, pos = _varint(blob, pos, ends[depth])
+                if pos < 0:
+                    good = False
+                    break
+                row[col] = value
+            elif k == _FIXED64 or k == _FIXED32:
+                size = 8 if k == _FIXED64 else 4
+                if pos + size > ends[depth]:
+                    good = False
+                    break
+                value = np.uint64(0)
+                for b in range(size):
+                    value |= np.uint64(blob[pos + b]) << np.uint64(8 * b)
+                row[col] = value
+                pos += size
+            else:
+                n, pos = _varint(blob, pos, ends[depth])
+                if pos < 0 or n > np.uint64(ends[depth] - pos):
+                    good = False
+                    break
+                n = np.int64(n)
+                if k == _BYTES:
+                    row[col], row[col + 1] = np.uint64(pos), np.uint64(n)
+                    pos += n
+                    continue
+                if depth + 1 >= _MAX_DEPTH:
+                    good = False
+                    break
+                child = target[node, field]
+                base = bases[depth]
+                if k == _REPEATED_MESSAGE:
+                    counter = bases[depth] + repeat_count[node, field]
+                    j = np.int64(row[counter])
+                    if j >= repeat_max[node, field]:
+                        good = False
+                        break
+                    row[counter] = np.uint64(j + 1)
+                    base = bases[depth] + stride[child, 1] + j * stride[child, 0]
+                depth += 1
+                ends[depth], nodes[depth], bases[depth] = pos + n, child, base
+        ok[i] = good
+    return ok
+
+
+@njit(cache=True)
+def _strings_equal(blob, decoded, col, expected, expected_at, which):  # noqa: ANN001, ANN202
+    """Per row: whether the string decoded at column ``col`` is ``expected[expected_at[which[i]]:...]``."""
+    m = decoded.shape[0]
+    same = np.ones(m, dtype=np.bool_)
+    for i in range(m):
+        start, n = np.int64(decoded[i, col]), np.int64(decoded[i, col + 1])
+        e0, e1 = expected_at[which[i]], expected_at[which[i] + 1]
+        if n != e1 - e0:
+            same[i] = False
+            continue
+        for b in range(n):
+            if blob[start + b] != expected[e0 + b]:
+                same[i] = False
+                break
+    return same
 
 
 def _blob(parts: list[bytes]) -> tuple[np.ndarray, np.ndarray]:
     """``parts`` concatenated, and where each starts (n + 1 offsets)."""
     at = np.zeros(len(parts) + 1, dtype=np.int64)
-    at[1:] = np.cumsum([len(p) for p in parts])
+    np.cumsum(np.fromiter(map(len, parts), dtype=np.int64, count=len(parts)), out=at[1:])
     return np.frombuffer(b"".join(parts) or b"\0", dtype=np.uint8), at
 
 
-@njit(cache=True)
-def _encode_all(
-    slot: np.ndarray, tick: np.ndarray, sim_bits: np.ndarray, seq: np.ndarray, client: np.ndarray, status: np.ndarray,
-    wrench_bits: np.ndarray, saturation: np.ndarray, head: np.ndarray, head_at: np.ndarray, frame: np.ndarray, frame_at: np.ndarray,
-    buf: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
-    m = slot.shape[0]
-    out = np.empty(m * buf.shape[0], dtype=np.uint8)
-    at = np.zeros(m + 1, dtype=np.int64)
-    for i in range(m):
-        n, _ = _encode(i, buf, slot, tick, sim_bits, seq, client, status, wrench_bits, saturation, head, head_at, frame, frame_at)
-        out[at[i] : at[i] + n] = buf[:n]
-        at[i + 1] = at[i] + n
-    return out, at
+def decode(columns: Columns, recorded: list[bytes]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(the blob of ``recorded``, their columns (m, len(columns)) uint64, which ones the table took).
 
-
-def _columns(rows: WrenchRows) -> tuple[np.ndarray, ...]:
-    wrench = np.ascontiguousarray(rows.wrench, dtype=np.float64)
-    sim_time = np.ascontiguousarray(rows.sim_time, dtype=np.float64)
-    return (
-        np.ascontiguousarray(rows.slot, dtype=np.int64), np.ascontiguousarray(rows.tick, dtype=np.uint64), sim_time.view(np.uint64),
-        np.ascontiguousarray(rows.seq, dtype=np.uint64), np.ascontiguousarray(rows.client_time_ns, dtype=np.int64),
-        np.ascontiguousarray(rows.status, dtype=np.int64), wrench.view(np.uint64), np.ascontiguousarray(rows.saturation, dtype=np.int64),
-    )  # fmt: skip
-
-
-def encode_wrench_outs(rows: WrenchRows, fields: TraineeFields) -> list[bytes]:
-    """Each row's serialization with server_time_ns left out (0), as ``SerializeToString`` gives it.
-
-    >>> f = trainee_fields(SCHEMA_VERSION, "s", ["a"], ["proxy/a"])
-    >>> r = WrenchRows(np.array([0]), np.array([5], np.uint64), np.array([0.005]), np.array([3], np.uint64),
-    ...                np.array([0]), np.array([1]), np.zeros((1, 6)), np.array([0]))
-    >>> encode_wrench_outs(r, f)[0] == r.message(0, "s", "a", "proxy/a").SerializeToString()
-    True
+    >>> c = Columns.of(pb.Vec3.DESCRIPTOR)
+    >>> _, values, ok = decode(c, [pb.Vec3(x=1.0, z=-0.0).SerializeToString()])
+    >>> values.view(np.float64).tolist(), ok.tolist()
+    ([[1.0, 0.0, -0.0]], [True])
     """
-    out, at = _encode_all(*_columns(rows), fields.head, fields.head_at, fields.frame, fields.frame_at, np.empty(fields.max_bytes, dtype=np.uint8))
-    data = out.tobytes()
-    return [data[at[i] : at[i + 1]] for i in range(len(rows))]
+    blob, at = _blob(recorded)
+    out = np.zeros((len(recorded), len(columns)), dtype=np.uint64)
+    ok = _decode(blob, at, columns.kind, columns.target, columns.repeat_count, columns.repeat_max, columns.stride, out)
+    return blob, out, ok
 
 
-def first_unequal(rows: WrenchRows, recorded: list[bytes], fields: TraineeFields) -> int:
-    """Index of the first row whose encoding differs from ``recorded[i]`` (its server_time_ns aside), -1 if none.
+def _bits(values: Any) -> np.ndarray:
+    return np.ascontiguousarray(values, dtype=np.float64).view(np.uint64)
+
+
+def _ints(values: Any) -> np.ndarray:
+    return np.asarray(values).astype(np.int64).view(np.uint64)  # (two's complement, as a varint carries it)
+
+
+@dataclass(frozen=True)
+class Expected:
+    """What a session's outputs must carry besides the rows: the decoded columns, the strings per row
+    kind (``strings[name]``: the names that column may hold, concatenated), the columns not compared."""
+
+    columns: Columns
+    strings: dict[str, tuple[np.ndarray, np.ndarray]]  # column path -> (bytes, offsets) of its candidates
+    skipped: frozenset[str]
+
+    def first_unequal(self, recorded: list[bytes], expected: np.ndarray, string_choice: dict[str, np.ndarray]) -> int:
+        """Index of the first recorded message whose decoded columns are not ``expected`` (-1: none)."""
+        blob, decoded, ok = decode(self.columns, recorded)
+        ignored = [c for c, name in enumerate(self.columns.names) if name in self.skipped or name.endswith(("@at", "@len"))]
+        strings = decoded[:, ignored].copy()  # (the string columns, for _strings_equal)
+        decoded[:, ignored] = expected[:, ignored]  # not compared as numbers
+        bad = ~ok | (decoded != expected).any(axis=1)
+        decoded[:, ignored] = strings
+        for path, (candidates, at) in self.strings.items():
+            col = self.columns.index(path + "@at")
+            bad |= ~_strings_equal(blob, decoded, col, candidates, at, string_choice[path])
+        hits = np.flatnonzero(bad)
+        return int(hits[0]) if hits.size else -1
+
+
+def _candidates(names: list[str]) -> tuple[np.ndarray, np.ndarray]:
+    data = [n.encode() for n in names]
+    at = np.zeros(len(data) + 1, dtype=np.int64)
+    at[1:] = np.cumsum([len(d) for d in data])
+    return np.frombuffer(b"".join(data) or b"\0", dtype=np.uint8).copy(), at
+
+
+_WRENCH_OUT = Columns.of(pb.WrenchOut.DESCRIPTOR)
+
+
+def trainee_fields(schema_version: int, session: str, trainees: list[str], frames: list[str]) -> Expected:
+    """What a session's VR WrenchOuts carry besides their rows: its name, the trainees' names and frames."""
+    strings = {"session": _candidates([session]), "trainee": _candidates(trainees), "frame": _candidates(frames)}
+    del schema_version  # (SCHEMA_VERSION: the core's own, checked in wrench_columns)
+    return Expected(_WRENCH_OUT, strings, frozenset({"server_time_ns"}))
+
+
+def wrench_columns(rows: WrenchRows, fields: Expected) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """The decoded columns ``rows`` must give (and which candidate string each row's strings are)."""
+    c = fields.columns
+    e = np.zeros((len(rows), len(c)), dtype=np.uint64)
+    e[:, c.index("schema_version")] = SCHEMA_VERSION
+    e[:, c.index("tick")] = rows.tick
+    e[:, c.index("sim_time")] = _bits(rows.sim_time)
+    e[:, c.index("answers_seq")] = rows.seq
+    e[:, c.index("answers_client_time_ns")] = _ints(rows.client_time_ns)
+    for k, name in enumerate(("wrench.force.x", "wrench.force.y", "wrench.force.z", "wrench.torque.x", "wrench.torque.y", "wrench.torque.z")):
+        e[:, c.index(name)] = _bits(rows.wrench[:, k])
+    e[:, c.index("saturation")] = rows.saturation
+    e[:, c.index("status")] = rows.status
+    slot = np.asarray(rows.slot, dtype=np.int64)
+    return e, {"session": np.zeros(len(rows), dtype=np.int64), "trainee": slot, "frame": slot}
+
+
+def first_unequal(rows: WrenchRows, recorded: list[bytes], fields: Expected) -> int:
+    """Index of the first row whose recorded WrenchOut decodes to other values (its server_time_ns
+    aside), or that the decoder leaves to the slow path; -1 if none.
 
     >>> f = trainee_fields(SCHEMA_VERSION, "s", ["a"], ["proxy/a"])
     >>> r = WrenchRows(np.array([0]), np.array([5], np.uint64), np.array([0.005]), np.array([3], np.uint64),
@@ -235,261 +348,97 @@ def first_unequal(rows: WrenchRows, recorded: list[bytes], fields: TraineeFields
     >>> m = r.message(0, "s", "a", "proxy/a"); m.server_time_ns = 1_700_000_000_000_000_000
     >>> first_unequal(r, [m.SerializeToString()], f)
     -1
+    >>> m.wrench.force.x = -0.0
+    >>> first_unequal(r, [m.SerializeToString()], f)
+    0
     """
     if len(recorded) != len(rows):
         raise ValueError(f"{len(rows)} rows but {len(recorded)} recorded messages")
-    blob, at = _blob(recorded)
-    buf = np.empty(fields.max_bytes, dtype=np.uint8)
-    return int(_first_unequal(blob, at, *_columns(rows), fields.head, fields.head_at, fields.frame, fields.frame_at, buf))
+    expected, choice = wrench_columns(rows, fields)
+    return fields.first_unequal(recorded, expected, choice)
 
 
 # ---- SessionState ------------------------------------------------------------------
-_STATE_SERVER_TIME_TAG = (5 << 3) | 0  # SessionState.server_time_ns
+_POSES = (("proxy", "proxy_T"), ("end_effector", "ee_T"), ("handle", "handle_T"))
+_ENERGY = ("energy_to_payload_j", "energy_from_payload_j", "energy_from_hand_j", "energy_stored_j", "energy_balance_rate_w")
+_SIX = (".force.x", ".force.y", ".force.z", ".torque.x", ".torque.y", ".torque.z")
+_TWIST = (".linear.x", ".linear.y", ".linear.z", ".angular.x", ".angular.y", ".angular.z")
 
 
 @dataclass(frozen=True)
 class StateFields:
-    """Constant SessionState bytes: fields 1-2 (``head``), and per trainee its TraineeState fields 1-2
-    (``trainee``, concatenated at ``trainee_at``); ``offsets``: where payload_T, payload_V, proxy_T,
-    ee_T, handle_T, wrench, saturated and energy start in the flat state."""
+    """What a session's SessionStates carry besides their rows (the :class:`Expected` of its size, roles)."""
 
-    head: np.ndarray
-    trainee: np.ndarray
-    trainee_at: np.ndarray
-    offsets: np.ndarray
+    expected: Expected
+    roles: tuple[int, ...]
 
     @property
-    def max_trainee_bytes(self) -> int:
-        """An upper bound of one encoded TraineeState: the longest name and role, status, saturation and
-        last_seq 11 bytes each, three poses 69 bytes each, a wrench 62, five energy doubles 9 bytes each
-        and the generating flag 2."""
-        return int(np.diff(self.trainee_at).max()) + 3 * 11 + 3 * 69 + 62 + 5 * 9 + 2 + 16
-
-    def max_bytes(self, n_trainees: int) -> int:
-        """An upper bound of one encoded SessionState (tick 11 bytes, sim_time 9, the flags 4, the payload's
-        pose 69 and twist 62, two wrenches 62 each, each TraineeState with its tag and length 4 more)."""
-        return int(self.head.shape[0]) + 11 + 9 + 4 + 69 + 62 + 2 * 62 + n_trainees * (self.max_trainee_bytes + 4) + 16
+    def columns(self) -> Columns:
+        return self.expected.columns
 
 
-def state_fields(schema_version: int, session: str, trainees: list[str], roles: list[int], flat_offsets: dict[str, int]) -> StateFields:
-    """The constant fields, serialized by protobuf itself."""
-    head = pb.SessionState(schema_version=schema_version, session=session).SerializeToString()
-    parts = [pb.TraineeState(trainee=t, role=r).SerializeToString() for t, r in zip(trainees, roles)]
-    at = np.zeros(len(parts) + 1, dtype=np.int64)
-    at[1:] = np.cumsum([len(p) for p in parts])
-    names = ("payload_T", "payload_V", "proxy_T", "ee_T", "handle_T", "wrench", "saturated", "energy")
-    return StateFields(
-        np.frombuffer(head, dtype=np.uint8).copy(), np.frombuffer(b"".join(parts), dtype=np.uint8).copy(), at,
-        np.array([flat_offsets[n] for n in names], dtype=np.int64),
-    )  # fmt: skip
+def state_fields(schema_version: int, session: str, trainees: list[str], roles: list[int], flat_offsets: Any = None) -> StateFields:
+    """The session's name and trainees' names and roles, and its SessionState columns (``len(trainees)`` of them)."""
+    del schema_version, flat_offsets  # (the core's SCHEMA_VERSION; the flat state is read by name, layout.STATE)
+    n = len(trainees)
+    columns = Columns.of(pb.SessionState.DESCRIPTOR, {"trainees": n})
+    strings = {"session": _candidates([session]), **{f"trainees[{t}].trainee": _candidates([trainees[t]]) for t in range(n)}}
+    return StateFields(Expected(columns, strings, frozenset({"server_time_ns"})), tuple(roles))
 
 
-@njit(cache=True, inline="always")
-def _sqrt_max0(v: float) -> float:
-    """math.sqrt(max(v, 0.0)) as Python computes it (max keeps its first argument unless 0.0 > v)."""
-    if 0.0 > v:
-        v = 0.0
-    return math.sqrt(v)
+def state_columns(rows: StateRows, fields: StateFields) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """The decoded columns the SessionStates of ``rows`` must give."""
+    c = fields.columns
+    m, n = len(rows), len(fields.roles)
+    e = np.zeros((m, len(c)), dtype=np.uint64)
+    s = STATE.views(np.ascontiguousarray(rows.flat, dtype=np.float64), n=n)  # fields (m, ...) by name
+    e[:, c.index("schema_version")] = SCHEMA_VERSION
+    e[:, c.index("tick")] = rows.tick
+    e[:, c.index("sim_time")] = _bits(rows.sim_time)
+    e[:, c.index("paused")] = rows.paused
+    e[:, c.index("recording")] = rows.recording
+    e[:, c.index("trainees#count")] = n
+    # every pose as the live server converts it: one quaternions_of_rotations call
+    poses = np.concatenate([s.payload_T[:, None], s.proxy_T, s.ee_T, s.handle_T], axis=1)  # (m, 1 + 3n, 4, 4)
+    quaternions = quaternions_of_rotations(poses[..., :3, :3])
 
+    def pose(path: str, k: int) -> None:
+        for a, axis in enumerate("xyz"):
+            e[:, c.index(f"{path}.position.{axis}")] = _bits(poses[:, k, a, 3])
+        for a, axis in enumerate("wxyz"):
+            e[:, c.index(f"{path}.orientation.{axis}")] = _bits(quaternions[:, k, a])
 
-@njit(cache=True)
-def _quaternion_of_rows(m: np.ndarray, o: int, q: np.ndarray) -> bool:
-    """``frames._quaternion_of_rows``: the same operations in the same order, into ``q``; False where
-    that function falls back to numpy (degenerate or non-finite rotations: left to the slow path)."""
-    m00, m01, m02 = m[o], m[o + 1], m[o + 2]
-    m10, m11, m12 = m[o + 4], m[o + 5], m[o + 6]
-    m20, m21, m22 = m[o + 8], m[o + 9], m[o + 10]
-    trace = m00 + m11 + m22
-    if trace >= m00 and trace >= m11 and trace >= m22:
-        s = 2.0 * _sqrt_max0(1.0 + trace)
-        if not s > 0.0:
-            return False
-        w, x, y, z = 0.25 * s, (m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s
-    elif m00 >= m11 and m00 >= m22:
-        s = 2.0 * _sqrt_max0(1.0 + m00 - m11 - m22)
-        if not s > 0.0:
-            return False
-        w, x, y, z = (m21 - m12) / s, 0.25 * s, (m01 + m10) / s, (m02 + m20) / s
-    elif m11 >= m22:
-        s = 2.0 * _sqrt_max0(1.0 + m11 - m00 - m22)
-        if not s > 0.0:
-            return False
-        w, x, y, z = (m02 - m20) / s, (m01 + m10) / s, 0.25 * s, (m12 + m21) / s
-    else:
-        s = 2.0 * _sqrt_max0(1.0 + m22 - m00 - m11)
-        if not s > 0.0:
-            return False
-        w, x, y, z = (m10 - m01) / s, (m02 + m20) / s, (m12 + m21) / s, 0.25 * s
-    norm = math.sqrt(w * w + x * x + y * y + z * z)
-    if not (0.0 < norm < math.inf):
-        return False
-    w, x, y, z = w / norm, x / norm, y / norm, z / norm
-    if w < 0.0:
-        w, x, y, z = -w, -x, -y, -z
-    q[0], q[1], q[2], q[3] = w + 0.0, x + 0.0, y + 0.0, z + 0.0
-    return True
-
-
-@njit(cache=True)
-def _put_pose(buf: np.ndarray, pos: int, tag: int, m: np.ndarray, mb: np.ndarray, o: int, q: np.ndarray, qb: np.ndarray) -> int:
-    """A Pose submessage of the row-major 4x4 at m[o:o+16] (``mb``: m's bits; ``qb``: the bits of the
-    scratch quaternion ``q``); -1 if its rotation is left to the slow path."""
-    if not _quaternion_of_rows(m, o, q):
-        return -1
-    buf[pos] = tag
-    start = pos + 2
-    end = _put_vec3(buf, start, 0x0A, mb, o + 3, o + 7, o + 11)
-    buf[end] = 0x12
-    qs = end + 2
-    qe = _put_double(buf, qs, 0x09, qb[0])
-    qe = _put_double(buf, qe, 0x11, qb[1])
-    qe = _put_double(buf, qe, 0x19, qb[2])
-    qe = _put_double(buf, qe, 0x21, qb[3])
-    buf[end + 1] = qe - qs
-    buf[pos + 1] = qe - start
-    return qe
-
-
-@njit(cache=True)
-def _encode_state(
-    i: int, buf: np.ndarray, tick: np.ndarray, sim_time: np.ndarray, paused: np.ndarray, recording: np.ndarray, flat: np.ndarray,
-    wrench_to_lc: np.ndarray, status: np.ndarray, last_seq: np.ndarray, head: np.ndarray, trainee: np.ndarray,
-    trainee_at: np.ndarray, offsets: np.ndarray, ts: np.ndarray,
-) -> tuple[int, int]:  # fmt: skip
-    """Row ``i`` without its server_time_ns: (its length, where field 5 would go); length -1 if a
-    rotation is left to the slow path. ``buf`` and ``ts`` (one TraineeState, its length not known
-    before it is written) are :meth:`StateFields.max_bytes` and ``max_trainee_bytes`` long."""
-    m = flat[i]
-    mb = m.view(np.uint64)  # the doubles' bits, as written
-    n = status.shape[1]
-    q = np.empty(4)
-    qb = q.view(np.uint64)
-    pos = 0
-    for k in range(head.shape[0]):
-        buf[pos] = head[k]
-        pos += 1
-    pos = _put_varint_field(buf, pos, 0x18, tick[i])
-    pos = _put_double(buf, pos, 0x21, sim_time[i : i + 1].view(np.uint64)[0])
-    cut = pos
-    if paused[i]:
-        buf[pos], buf[pos + 1] = 0x30, 1
-        pos += 2
-    pos = _put_pose(buf, pos, 0x3A, m, mb, offsets[0], q, qb)
-    if pos < 0:
-        return -1, 0
-    pos = _put_six(buf, pos, 0x42, mb, offsets[1])
-    w_at, s_at, e_at = offsets[5], offsets[6], offsets[7]
+    pose("payload_pose", 0)
+    for k, suffix in enumerate(_TWIST):
+        e[:, c.index("payload_twist" + suffix)] = _bits(s.payload_V[:, k])
+    team, internal = team_and_internal_wrenches(rows.wrench_to_lc, s.wrench)
+    for k, suffix in enumerate(_SIX):
+        e[:, c.index("team_wrench" + suffix)] = _bits(team[:, k])
+        e[:, c.index("internal_wrench" + suffix)] = _bits(internal[:, k])
+    masks = ((s.saturated != 0.0) * (1 << np.arange(6))).sum(axis=-1)  # SATURATION_BITS, in wrench order
     for t in range(n):
-        tp = 0
-        for k in range(trainee_at[t], trainee_at[t + 1]):
-            ts[tp] = trainee[k]
-            tp += 1
-        tp = _put_varint_field(ts, tp, 0x18, _U64(status[i, t]))
-        for field, base in ((0x22, offsets[2]), (0x2A, offsets[3]), (0x32, offsets[4])):
-            tp = _put_pose(ts, tp, field, m, mb, base + 16 * t, q, qb)
-            if tp < 0:
-                return -1, 0
-        tp = _put_six(ts, tp, 0x3A, mb, w_at + 6 * t)
-        mask = 0
-        for c in range(6):
-            if m[s_at + 6 * t + c] != 0.0:
-                mask |= 1 << c
-        tp = _put_varint_field(ts, tp, 0x40, _U64(mask))
-        tp = _put_varint_field(ts, tp, 0x48, last_seq[i, t])
-        e = e_at + 5 * t  # the energy observer: fields 10-14 (doubles), 15 (generating, a bool)
-        for c in range(5):
-            tp = _put_double(ts, tp, 0x51 + 8 * c, mb[e + c])
-        if m[e + 4] < -GENERATION_FLAG_W:
-            ts[tp], ts[tp + 1] = 0x78, 1
-            tp += 2
-        buf[pos] = 0x4A
-        pos = _put_varint(buf, pos + 1, _U64(tp))
-        buf[pos : pos + tp] = ts[:tp]
-        pos += tp
-    team, internal = team_and_internal_compiled(wrench_to_lc[i], m[w_at : w_at + 6 * n].copy().reshape(n, 6))
-    pos = _put_six(buf, pos, 0x52, team.view(np.uint64), 0)
-    pos = _put_six(buf, pos, 0x5A, internal.view(np.uint64), 0)
-    if recording[i]:
-        buf[pos], buf[pos + 1] = 0x60, 1
-        pos += 2
-    return pos, cut
+        p = f"trainees[{t}]."
+        e[:, c.index(p + "role")] = fields.roles[t]
+        e[:, c.index(p + "status")] = rows.status[:, t]
+        e[:, c.index(p + "last_seq")] = rows.last_seq[:, t]
+        e[:, c.index(p + "saturation")] = masks[:, t]
+        for j, (name, _) in enumerate(_POSES):
+            pose(p + name, 1 + j * n + t)
+        for k, suffix in enumerate(_SIX):
+            e[:, c.index(p + "wrench" + suffix)] = _bits(s.wrench[:, t, k])
+        for k, name in enumerate(_ENERGY):
+            e[:, c.index(p + name)] = _bits(s.energy[:, t, k])
+        e[:, c.index(p + "generating_energy")] = s.energy[:, t, 4] < -GENERATION_FLAG_W
+    zeros = np.zeros(m, dtype=np.int64)
+    return e, {"session": zeros, **{f"trainees[{t}].trainee": zeros for t in range(n)}}
 
 
-def _state_columns(rows: Any) -> tuple[np.ndarray, ...]:
-    return (
-        np.ascontiguousarray(rows.tick, dtype=np.uint64), np.ascontiguousarray(rows.sim_time, dtype=np.float64),
-        np.ascontiguousarray(rows.paused, dtype=np.bool_), np.ascontiguousarray(rows.recording, dtype=np.bool_),
-        np.ascontiguousarray(rows.flat, dtype=np.float64), np.ascontiguousarray(rows.wrench_to_lc, dtype=np.float64),
-        np.ascontiguousarray(rows.status, dtype=np.int64), np.ascontiguousarray(rows.last_seq, dtype=np.uint64),
-    )  # fmt: skip
-
-
-def _state_buffers(fields: StateFields, n_trainees: int) -> tuple[np.ndarray, np.ndarray]:
-    return np.empty(fields.max_bytes(n_trainees), dtype=np.uint8), np.empty(fields.max_trainee_bytes, dtype=np.uint8)
-
-
-@njit(cache=True)
-def _states_first_unequal(
-    recorded: np.ndarray, recorded_at: np.ndarray, buf: np.ndarray, tick: np.ndarray, sim_time: np.ndarray, paused: np.ndarray,
-    recording: np.ndarray, flat: np.ndarray, wrench_to_lc: np.ndarray, status: np.ndarray, last_seq: np.ndarray,
-    head: np.ndarray, trainee: np.ndarray, trainee_at: np.ndarray, offsets: np.ndarray, ts: np.ndarray,
-) -> int:  # fmt: skip
-    for i in range(tick.shape[0]):
-        n, cut = _encode_state(i, buf, tick, sim_time, paused, recording, flat, wrench_to_lc, status, last_seq, head, trainee, trainee_at, offsets, ts)
-        if n < 0 or not _equal_but_wall_clock(recorded, recorded_at[i], recorded_at[i + 1], buf, n, cut, _STATE_SERVER_TIME_TAG):
-            return i
-    return -1
-
-
-@njit(cache=True)
-def _encode_states(
-    buf: np.ndarray, tick: np.ndarray, sim_time: np.ndarray, paused: np.ndarray, recording: np.ndarray, flat: np.ndarray,
-    wrench_to_lc: np.ndarray, status: np.ndarray, last_seq: np.ndarray, head: np.ndarray, trainee: np.ndarray,
-    trainee_at: np.ndarray, offsets: np.ndarray, ts: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
-    m = tick.shape[0]
-    out = np.empty(m * buf.shape[0], dtype=np.uint8)
-    at = np.zeros(m + 1, dtype=np.int64)
-    for i in range(m):
-        n, _ = _encode_state(i, buf, tick, sim_time, paused, recording, flat, wrench_to_lc, status, last_seq, head, trainee, trainee_at, offsets, ts)
-        if n < 0:
-            at[i + 1] = at[i]
-            continue
-        out[at[i] : at[i] + n] = buf[:n]
-        at[i + 1] = at[i] + n
-    return out, at
-
-
-def encode_session_states(rows: Any, fields: StateFields) -> list[bytes | None]:
-    """Each row's SessionState serialized as protobuf does, server_time_ns 0 (None where a rotation
-    is degenerate: that is left to the slow path)."""
-    cols = _state_columns(rows)
-    buf, ts = _state_buffers(fields, cols[6].shape[1])
-    out, at = _encode_states(buf, *cols, fields.head, fields.trainee, fields.trainee_at, fields.offsets, ts)
-    data = out.tobytes()
-    return [data[at[i] : at[i + 1]] or None for i in range(len(rows))]
-
-
-def states_first_unequal(rows: Any, recorded: list[bytes], fields: StateFields) -> int:
-    """Index of the first row whose encoding differs from ``recorded[i]`` (server_time_ns aside), -1 if none."""
+def states_first_unequal(rows: StateRows, recorded: list[bytes], fields: StateFields) -> int:
+    """Index of the first row whose recorded SessionState decodes to other values (server_time_ns aside), -1 if none."""
     if len(recorded) != len(rows):
         raise ValueError(f"{len(rows)} rows but {len(recorded)} recorded messages")
-    blob, at = _blob(recorded)
-    cols = _state_columns(rows)
-    buf, ts = _state_buffers(fields, cols[6].shape[1])
-    return int(_states_first_unequal(blob, at, buf, *cols, fields.head, fields.trainee, fields.trainee_at, fields.offsets, ts))
-
-
-def quaternion_of_matrix(m: np.ndarray) -> tuple[float, float, float, float] | None:
-    """The compiled ``frames._quaternion_of_rows`` of a 4x4 (row-major) transform; None where that
-    function falls back to numpy (the slow path decides those).
-
-    >>> quaternion_of_matrix(np.eye(4))
-    (1.0, 0.0, 0.0, 0.0)
-    """
-    q = np.empty(4)
-    ok = _quaternion_of_rows(np.ascontiguousarray(m, dtype=np.float64).ravel(), 0, q)
-    return tuple(q.tolist()) if ok else None
+    expected, choice = state_columns(rows, fields)
+    return fields.expected.first_unequal(recorded, expected, choice)
 
 
 def warm_up() -> None:
@@ -499,7 +448,6 @@ def warm_up() -> None:
     from ..server.session import ROLE_OF_CONFIG, default_session_toml
     from .replay_core import ReplayCore
 
-    drop_stale_caches()
     compiled_inputs.drop_stale_caches()
     core = ReplayCore.from_toml(default_session_toml(2), "warmup")
     core.collect_wrench_rows()
@@ -508,18 +456,71 @@ def warm_up() -> None:
     core.advance(20)
     names = [s.name for s in core.slots]
     wrench_fields = trainee_fields(SCHEMA_VERSION, core.session, names, core.proxy_frames)
-    fields = state_fields(SCHEMA_VERSION, core.session, names, [ROLE_OF_CONFIG[s.role] for s in core.slots], core.model.flat_offsets)
+    fields = state_fields(SCHEMA_VERSION, core.session, names, [ROLE_OF_CONFIG[s.role] for s in core.slots])
     rows, states = core.take_wrench_rows(), core.take_state_rows()
-    assert first_unequal(rows, encode_wrench_outs(rows, wrench_fields), wrench_fields) == -1
-    assert states_first_unequal(states, encode_session_states(states, fields), fields) == -1
+    wrench_outs = [rows.message(i, core.session, names[rows.slot[i]], core.proxy_frames[rows.slot[i]]).SerializeToString() for i in range(len(rows))]
+    assert first_unequal(rows, wrench_outs, wrench_fields) == -1
+    session_states = [m.SerializeToString() for m in core.state_messages(states)]
+    assert states_first_unequal(states, session_states, fields) == -1
     reader.preload_compiled()
 
 
-def drop_stale_caches() -> bool:
-    """Drop the encoders' cached machine code if :mod:`cocarry.server.physics` changed since (``_encode_state``
-    compiles ``physics.team_and_internal_compiled`` into itself; numba checks only this file). :func:`warm_up` calls it."""
-    try:
-        return drop_stale_cache(Path(_encode_state._cache._cache_path), Path(physics.__file__), "wire_match.*.nb[ic]",
-                                "wire_match.physics-sha256")  # fmt: skip
-    except (AttributeError, OSError):  # another numba, or no writable cache folder
-        return False
+def _measure(seconds: float = 10.0) -> dict[str, float]:
+    """µs per recorded message: protobuf's own parser and field reads against :func:`decode` (the
+    figures in this module's docstring; ``python -m cocarry.recordings.wire_match``)."""
+    from ..server.session import ROLE_OF_CONFIG, default_session_toml
+    from .replay_core import ReplayCore
+
+    core = ReplayCore.from_toml(default_session_toml(2), "measure")
+    core.collect_wrench_rows()
+    core.collect_state_rows()
+    core.advance(int(seconds / core.cfg.dt))
+    names = [s.name for s in core.slots]
+    rows, states = core.take_wrench_rows(), core.take_state_rows()
+    wrench_outs = [rows.message(i, core.session, names[rows.slot[i]], core.proxy_frames[rows.slot[i]]).SerializeToString() for i in range(len(rows))]
+    session_states = [m.SerializeToString() for m in core.state_messages(states)]
+    w_fields = trainee_fields(SCHEMA_VERSION, core.session, names, core.proxy_frames)
+    s_fields = state_fields(SCHEMA_VERSION, core.session, names, [ROLE_OF_CONFIG[s.role] for s in core.slots])
+
+    def protobuf_wrench(data: bytes) -> tuple:
+        m = pb.WrenchOut.FromString(data)
+        f, t = m.wrench.force, m.wrench.torque
+        return (m.schema_version, m.session, m.trainee, m.tick, m.sim_time, m.answers_seq, m.answers_client_time_ns, m.frame,
+                f.x, f.y, f.z, t.x, t.y, t.z, m.saturation, m.status)  # fmt: skip
+
+    def protobuf_state(data: bytes) -> list:
+        m = pb.SessionState.FromString(data)
+        out = [m.tick, m.sim_time, m.paused, m.recording, m.payload_pose.position.x, m.payload_pose.orientation.w]
+        for tr in m.trainees:
+            for pose in (tr.proxy, tr.end_effector, tr.handle):
+                p, q = pose.position, pose.orientation
+                out += [p.x, p.y, p.z, q.w, q.x, q.y, q.z]
+            w = tr.wrench
+            out += [w.force.x, w.force.y, w.force.z, w.torque.x, w.torque.y, w.torque.z, tr.energy_stored_j, tr.status]
+        return out
+
+    def best(fn: Any, repeats: int = 5) -> float:
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - t0)
+        return min(times)
+
+    first_unequal(rows, wrench_outs, w_fields)
+    states_first_unequal(states, session_states, s_fields)
+    return {
+        "wrench_outs": len(wrench_outs),
+        "session_states": len(session_states),
+        "wrench_out_us_protobuf": best(lambda: [protobuf_wrench(d) for d in wrench_outs]) / len(wrench_outs) * 1e6,
+        "wrench_out_us_compiled": best(lambda: first_unequal(rows, wrench_outs, w_fields)) / len(wrench_outs) * 1e6,
+        "session_state_us_protobuf": best(lambda: [protobuf_state(d) for d in session_states]) / len(session_states) * 1e6,
+        "session_state_us_compiled": best(lambda: states_first_unequal(states, session_states, s_fields)) / len(session_states) * 1e6,
+    }
+
+
+if __name__ == "__main__":  # pragma: no cover - a measurement for the docs, not a command
+    import json
+
+    json.dump(_measure(), sys.stdout)
+    print()

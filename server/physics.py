@@ -609,6 +609,26 @@ def team_and_internal_wrench(wrench_to_lc: np.ndarray, wrench: np.ndarray) -> tu
     return team_and_internal_compiled(np.ascontiguousarray(wrench_to_lc, dtype=np.float64), np.ascontiguousarray(wrench, dtype=np.float64))
 
 
+def team_and_internal_wrenches(wrench_to_lc: np.ndarray, wrench: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`team_and_internal_wrench` of many states at once: ``wrench_to_lc`` (m, N, 6, 6), ``wrench``
+    (m, N, 6) -> (team, internal), each (m, 6); row i is exactly the one-state function's (replay's bulk check).
+
+    >>> team, internal = team_and_internal_wrenches(np.array([[np.eye(6)] * 2]), np.array([[[1.0, 0, 0, 0, 0, 0], [-1.0, 0, 0, 0, 0, 0]]]))
+    >>> internal.tolist()
+    [[1.0, 0.0, 0.0, 0.0, 0.0, 0.0]]
+    """
+    return _team_and_internal_rows(np.ascontiguousarray(wrench_to_lc, dtype=np.float64), np.ascontiguousarray(wrench, dtype=np.float64))
+
+
+@njit(cache=True)
+def _team_and_internal_rows(wrench_to_lc: np.ndarray, wrench: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    m = wrench.shape[0]
+    team, internal = np.empty((m, 6)), np.empty((m, 6))
+    for i in range(m):
+        team[i], internal[i] = team_and_internal_compiled(wrench_to_lc[i], wrench[i])
+    return team, internal
+
+
 @njit(cache=True)
 def team_and_internal_compiled(wrench_to_lc: np.ndarray, wrench: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """:func:`team_and_internal_wrench` (compiled: a SessionState needs it 60 times a

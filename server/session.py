@@ -1269,24 +1269,23 @@ class SessionCore:
     def session_state(self) -> pb.SessionState:
         """The SessionState of the current tick (server_time_ns 0)."""
         self._run_late_physics()
-        # from one list of Python floats of the whole flat state (the fields at model.flat_offsets):
-        # a 2-trainee session sends 60 of these a second, and per-array conversions cost more
         if self.model.fused:
-            values, sim_time = self._flat.tolist(), self._physics_tick * self.model.dt
+            flat, sim_time = self._flat, self._physics_tick * self.model.dt
         else:
-            values, sim_time = self.model.flatten(self.state).tolist(), float(self.state.time)
+            flat, sim_time = self.model.flatten(self.state), float(self.state.time)
         slots = tuple((s.status, s.last_seq or 0) for s in self.slots)
-        return self._session_state_of(self.tick, sim_time, self.paused, self.recording, values, self.model.wrench_to_lc, slots)
+        return self._session_state_of(self.tick, sim_time, self.paused, self.recording, flat, self.model.wrench_to_lc, slots)
 
     def _session_state_of(
-        self, tick: int, sim_time: float, paused: bool, recording: bool, values: list[float], wrench_to_lc: np.ndarray,
+        self, tick: int, sim_time: float, paused: bool, recording: bool, flat: np.ndarray, wrench_to_lc: np.ndarray,
         slots: tuple[tuple[int, int], ...],
     ) -> pb.SessionState:  # fmt: skip
-        """A SessionState from a flat physics state's values and each trainee's (status, last_seq)."""
+        """A SessionState from a flat physics state (:data:`layout.STATE`) and each trainee's (status, last_seq)."""
         from .kernels import GENERATION_FLAG_W
         from .physics import team_and_internal_wrench
 
-        at = self.model.flat_offsets
+        n = len(self.slots)
+        state = STATE.views(flat, n=n)
         msg = pb.SessionState(
             schema_version=SCHEMA_VERSION,
             session=self.session,
@@ -1295,23 +1294,25 @@ class SessionCore:
             paused=paused,
             recording=recording,
         )
-        n = len(self.slots)
-        wrench = np.array(values[at["wrench"] : at["wrench"] + 6 * n]).reshape(n, 6)
-        team, internal = team_and_internal_wrench(wrench_to_lc, wrench)
-        frames.fill_pose_flat_unchecked(msg.payload_pose, values, at["payload_T"])
-        frames.fill_twist_unchecked(msg.payload_twist, np.array(values[at["payload_V"] : at["payload_V"] + 6]))
+        team, internal = team_and_internal_wrench(wrench_to_lc, state.wrench)
+        # every pose's quaternion in one call (payload, then proxies, end effectors, handles), and its position
+        poses = np.concatenate([state.payload_T[None], state.proxy_T, state.ee_T, state.handle_T])
+        quaternions = frames.quaternions_of_rotations(poses[:, :3, :3]).tolist()
+        positions = poses[:, :3, 3].tolist()
+        frames.fill_pose_parts_unchecked(msg.payload_pose, positions[0], quaternions[0])
+        frames.fill_twist_unchecked(msg.payload_twist, state.payload_V)
         frames.fill_wrench_unchecked(msg.team_wrench, team)
         frames.fill_wrench_unchecked(msg.internal_wrench, internal)
+        wrenches, saturated, energies = state.wrench.tolist(), state.saturated.tolist(), state.energy.tolist()
         for s, (status, last_seq) in zip(self.slots, slots):
             i = s.index
-            flags = values[at["saturated"] + 6 * i : at["saturated"] + 6 * i + 6]
-            e = at["energy"] + 5 * i  # the coupling's passivity observer (kernels.ENERGY_*, in column order)
-            to_payload, from_payload, from_hand, stored, balance_rate = values[e : e + 5]
+            # the coupling's passivity observer (kernels.ENERGY_*, in column order)
+            to_payload, from_payload, from_hand, stored, balance_rate = energies[i]
             trainee = msg.trainees.add(
                 trainee=s.name,
                 role=ROLE_OF_CONFIG[s.role],
                 status=status,
-                saturation=self._saturation_mask(flags),
+                saturation=self._saturation_mask(saturated[i]),
                 last_seq=last_seq,
                 energy_to_payload_j=to_payload,
                 energy_from_payload_j=from_payload,
@@ -1320,11 +1321,11 @@ class SessionCore:
                 energy_balance_rate_w=balance_rate,
                 generating_energy=balance_rate < -GENERATION_FLAG_W,
             )
-            frames.fill_pose_flat_unchecked(trainee.proxy, values, at["proxy_T"] + 16 * i)
-            frames.fill_pose_flat_unchecked(trainee.end_effector, values, at["ee_T"] + 16 * i)
-            frames.fill_pose_flat_unchecked(trainee.handle, values, at["handle_T"] + 16 * i)
+            frames.fill_pose_parts_unchecked(trainee.proxy, positions[1 + i], quaternions[1 + i])
+            frames.fill_pose_parts_unchecked(trainee.end_effector, positions[1 + n + i], quaternions[1 + n + i])
+            frames.fill_pose_parts_unchecked(trainee.handle, positions[1 + 2 * n + i], quaternions[1 + 2 * n + i])
             w = trainee.wrench
-            frames.fill_six_flat_unchecked(w.force, w.torque, values, at["wrench"] + 6 * i)
+            w.force.x, w.force.y, w.force.z, w.torque.x, w.torque.y, w.torque.z = wrenches[i]
         return msg
 
     def status(self) -> pb.Status:

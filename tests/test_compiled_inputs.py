@@ -19,7 +19,6 @@ from hypothesis import strategies as st
 
 from cocarry.protocol import cocarry_pb2 as pb
 from cocarry.protocol import frames, keys
-from cocarry.recordings.wire_match import encode_session_states, state_fields
 from cocarry.recordings import compiled_inputs as ci
 from cocarry.server.config import default_config
 from cocarry.recordings.replay_core import ReplayCore
@@ -177,7 +176,6 @@ def _deferred_core(params: CoreParams) -> ReplayCore:
 
 
 def _outputs(core: ReplayCore, messages: list) -> dict[str, list[bytes]]:
-    fields = state_fields(SCHEMA_VERSION, S, NAMES, [ROLE_OF_CONFIG[s.role] for s in core.slots], core.model.flat_offsets)
     out: dict[str, list[bytes]] = {}
     for key, msg in messages:
         out.setdefault(key, []).append(msg.SerializeToString())
@@ -190,7 +188,7 @@ def _outputs(core: ReplayCore, messages: list) -> dict[str, list[bytes]]:
     states = core.take_state_rows()
     if states is not None:
         out.setdefault(core.state_key, []).extend(
-            encode_session_states(states, fields) if not isinstance(states, list) else [m.SerializeToString() for m in states]
+            m.SerializeToString() for m in (states if isinstance(states, list) else core.state_messages(states))
         )
     return out
 

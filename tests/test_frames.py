@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from cocarry.protocol import cocarry_pb2 as pb
@@ -364,3 +364,35 @@ def test_docstring_examples_run() -> None:
 
     result = doctest.testmod(importlib.import_module("cocarry.protocol.frames"))
     assert result.attempted > 0 and result.failed == 0
+
+
+@st.composite
+def _near_identity_and_pi(draw: st.DrawFn) -> np.ndarray:
+    import pinocchio as pin
+
+    axis = np.array(draw(st.tuples(*[st.floats(-1, 1)] * 3)))
+    if np.linalg.norm(axis) < 1e-3:
+        axis = np.array([0.0, 0.0, 1.0])
+    angle = draw(st.one_of(st.floats(-1e-6, 1e-6), st.floats(-math.pi, math.pi), st.floats(math.pi - 1e-6, math.pi), st.just(math.pi)))
+    noise = draw(st.floats(-1e-9, 1e-9))
+    return pin.exp3(axis / np.linalg.norm(axis) * angle) + noise  # slightly off orthonormal too
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(_near_identity_and_pi(), min_size=1, max_size=7))
+def test_a_batch_of_rotations_gives_each_the_bits_it_gets_alone(rotations: list) -> None:
+    """The server converts a SessionState's poses in one call and replay converts thousands: each
+    quaternion must be the bits of :func:`matrix_to_quaternion` of its matrix alone."""
+    batch = fr.quaternions_of_rotations(np.array(rotations))
+    alone = np.array([fr.matrix_to_quaternion(R) for R in rotations])
+    assert batch.view(np.uint64).tolist() == alone.view(np.uint64).tolist()
+    assert np.all(batch[:, 0] >= 0.0) and np.allclose(np.linalg.norm(batch, axis=1), 1.0)
+
+
+def test_degenerate_rotations_give_what_the_arithmetic_gives_without_warnings() -> None:
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        out = fr.quaternions_of_rotations(np.array([np.full((3, 3), np.nan), np.eye(3) * 1e308, np.zeros((3, 3))]))
+    assert np.isnan(out[0]).all() and out[2].tolist() == [1.0, 0.0, 0.0, 0.0]

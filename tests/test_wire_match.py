@@ -1,5 +1,6 @@
-"""Replay's bulk WrenchOut comparison: its encoding is protobuf's, byte for byte; the session core's
-rows are the messages it would have sent; and replay takes the bulk path only where it is exact."""
+"""Replay's bulk comparison: a recorded message decodes to the values protobuf reads from it, a
+message that differs in any value from the core's rows is found, the rows are the messages the
+core would have sent, and replay takes the bulk path only where it is exact."""
 
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ from hypothesis import strategies as st
 
 from cocarry.protocol import cocarry_pb2 as pb
 from cocarry.recordings.replay import replay
-from cocarry.recordings.wire_match import encode_wrench_outs, first_unequal, trainee_fields
+from cocarry.recordings.wire_match import first_unequal, trainee_fields
 from cocarry.server import kernels
 from cocarry.server.config import default_config
 from cocarry.recordings.replay_core import ReplayCore, WrenchRows, saturation_masks
@@ -50,46 +51,83 @@ def messages(rows: WrenchRows) -> list[pb.WrenchOut]:
     return [rows.message(i, S, NAMES[rows.slot[i]], f"proxy/{NAMES[rows.slot[i]]}") for i in range(len(rows))]
 
 
+def _same_apart_from_wall_clock(data: bytes, want: pb.WrenchOut) -> bool:
+    """Whether protobuf reads ``data`` as ``want`` (server_time_ns aside, floats as their bits)."""
+    try:
+        got = pb.WrenchOut.FromString(data)
+    except Exception:  # noqa: BLE001 - protobuf refuses it: not the same
+        return False
+    got.server_time_ns = 0
+    return got.SerializeToString() == want.SerializeToString()
+
+
 @settings(max_examples=200, deadline=None)
 @given(st.lists(row, min_size=1, max_size=20), st.lists(st.integers(0, 2**63 - 1), min_size=20, max_size=20))
-def test_encoding_is_protobufs_and_the_recorded_wall_clock_is_passed_over(items, server_times):
+def test_the_core_s_messages_are_equal_whatever_their_wall_clock(items, server_times):
     rows = rows_of(items)
-    msgs = messages(rows)
-    assert encode_wrench_outs(rows, FIELDS) == [m.SerializeToString() for m in msgs]  # -0.0, NaN bits, 10-byte varints
     recorded = []
-    for m, t in zip(msgs, server_times):
+    for m, t in zip(messages(rows), server_times):  # -0.0, NaN bits, 10-byte varints
         m.server_time_ns = t
         recorded.append(m.SerializeToString())
     assert first_unequal(rows, recorded, FIELDS) == -1
 
 
-@settings(max_examples=100, deadline=None)
+@settings(max_examples=300, deadline=None)
 @given(st.lists(row, min_size=1, max_size=8), st.data())
-def test_any_changed_byte_is_found(items, data):
+def test_a_changed_byte_is_found_unless_protobuf_reads_the_same_message(items, data):
+    """Sound: the comparison says equal only where protobuf itself reads the recorded bytes as the
+    core's message (a flipped bit in the wall clock, say); anything else is found at its index."""
     rows = rows_of(items)
-    recorded = [m.SerializeToString() for m in messages(rows)]
+    msgs = messages(rows)
+    recorded = [m.SerializeToString() for m in msgs]
     i = data.draw(st.integers(0, len(recorded) - 1))
     k = data.draw(st.integers(0, len(recorded[i]) - 1))
     changed = bytearray(recorded[i])
     changed[k] ^= 1 << data.draw(st.integers(0, 7))
     recorded[i] = bytes(changed)
-    assert first_unequal(rows, recorded, FIELDS) == i
+    found = first_unequal(rows, recorded, FIELDS)
+    assert found in (i, -1)
+    if found == -1:
+        assert _same_apart_from_wall_clock(recorded[i], msgs[i])
 
 
-def test_extra_fields_truncation_and_other_field_orders_are_unequal():
+def test_unknown_fields_and_truncation_are_unequal_and_field_order_is_not():
     rows = rows_of([(0, 7, 0.007, 3, 1_700_000_000_000_000_000, 1, [1.0, -2.0, 0.0, -0.0, 5.0, 6.0], 33)] * 3)
     base = messages(rows)[0]
     base.server_time_ns = 99
     good = base.SerializeToString()
     unknown = good + b"\xa0\x06\x01"  # field 100, varint 1: an unknown field
     truncated = good[:-1]
-    # server_time_ns written last instead of in number order: equal as a message, not as bytes
+    # server_time_ns written last instead of in number order (another serializer): the same values
     moved = good.replace(b"\x40\x63", b"", 1) + b"\x40\x63"
     assert pb.WrenchOut.FromString(moved) == base
-    for bad in (unknown, truncated, moved):
+    for bad in (unknown, truncated):
         assert first_unequal(rows, [good, bad, good], FIELDS) == 1
+    assert first_unequal(rows, [good, moved, good], FIELDS) == -1
+    other_trainee = messages(rows)[0]
+    other_trainee.trainee = "trainee2"  # a string differs: found too
+    assert first_unequal(rows, [good, good, other_trainee.SerializeToString()], FIELDS) == 2
     with pytest.raises(ValueError, match="3 rows but 2"):
         first_unequal(rows, [good, good], FIELDS)
+
+
+def test_the_columns_come_from_the_descriptor():
+    from cocarry.recordings.wire_match import Columns, decode
+
+    columns = Columns.of(pb.SessionState.DESCRIPTOR, {"trainees": 2})
+    assert "trainees[1].handle.orientation.z" in columns.names and "trainees[2].role" not in columns.names
+    msg = pb.SessionState(tick=5)
+    for name in ("a", "b", "c"):  # one more trainee than the table takes: left to the slow path
+        msg.trainees.add(trainee=name)
+    _, values, ok = decode(columns, [msg.SerializeToString()])
+    assert not ok[0]
+    del msg.trainees[2]
+    msg.trainees[1].handle.orientation.z = -0.0
+    _, values, ok = decode(columns, [msg.SerializeToString()])
+    assert ok[0] and values[0, columns.index("trainees#count")] == 2 and values[0, columns.index("tick")] == 5
+    assert values[0, columns.index("trainees[1].handle.orientation.z")] == np.float64(-0.0).view(np.uint64)
+    with pytest.raises(ValueError, match="say how many elements"):
+        Columns.of(pb.SessionState.DESCRIPTOR)
 
 
 def test_saturation_masks_are_the_cores():
@@ -100,16 +138,12 @@ def test_saturation_masks_are_the_cores():
 def _run(rows: bool, deferred: bool = False, extra: list | None = None) -> tuple[dict[str, list[bytes]], ReplayCore]:
     """The batching script (stale, released, back, a kick, a pause) with WrenchOuts as messages or rows,
     and ``deferred``: SessionStates as rows and the physics deferred, the rows taken now and then."""
-    from cocarry.recordings.wire_match import encode_session_states, state_fields
-    from cocarry.server.session import ROLE_OF_CONFIG
-
     core = ReplayCore(default_config(2), S, PARAMS)
     if rows:
         core.collect_wrench_rows()
     if deferred:
         core.collect_state_rows()
         core.defer_physics()
-        fields = state_fields(SCHEMA_VERSION, S, NAMES, [ROLE_OF_CONFIG[s.role] for s in core.slots], core.model.flat_offsets)
     by_topic: dict[str, list[bytes]] = {}
     calls = [0]
 
@@ -125,7 +159,7 @@ def _run(rows: bool, deferred: bool = False, extra: list | None = None) -> tuple
                 by_topic.setdefault(core.wrench_keys[m.trainee], []).append(m.SerializeToString())
         states = core.take_state_rows() if deferred else None
         if states is not None:
-            by_topic.setdefault(core.state_key, []).extend(encode_session_states(states, fields))
+            by_topic.setdefault(core.state_key, []).extend(m.SerializeToString() for m in core.state_messages(states))
 
     drive(core, 37, collect, extra or [])
     collect([], last=True)
@@ -222,42 +256,6 @@ def test_a_dropped_wrench_is_counted_by_the_message_by_message_replay(recording:
     assert result.first_mismatch is None
 
 
-# ---- SessionStates ---------------------------------------------------------------------------
-def _rotations() -> st.SearchStrategy:
-    axis = st.tuples(*[st.floats(-1, 1)] * 3).filter(lambda a: sum(c * c for c in a) > 1e-6)
-    angle = st.one_of(st.floats(-1e-6, 1e-6), st.floats(-math.pi, math.pi), st.floats(math.pi - 1e-6, math.pi), st.just(math.pi))
-    return st.tuples(axis, angle)
-
-
-@settings(max_examples=300, deadline=None)
-@given(_rotations(), st.floats(-1e-9, 1e-9))
-def test_the_compiled_quaternion_is_the_python_one_bit_for_bit(axis_angle, noise):
-    import pinocchio as pin
-
-    from cocarry.protocol.frames import _quaternion_of_rows
-    from cocarry.recordings.wire_match import quaternion_of_matrix
-
-    axis, angle = axis_angle
-    a = np.array(axis) / np.linalg.norm(axis)
-    T = np.eye(4)
-    T[:3, :3] = pin.exp3(a * angle) + noise  # near identity and near pi, slightly off orthonormal
-    T[:3, 3] = [1.0, -2.0, 0.5]
-    compiled = quaternion_of_matrix(T)
-    assert compiled is not None
-    assert np.array(compiled).view(np.uint64).tolist() == np.array(_quaternion_of_rows(T.ravel().tolist(), 0)).view(np.uint64).tolist()
-
-
-def test_degenerate_rotations_are_left_to_the_slow_path():
-    from cocarry.recordings.wire_match import quaternion_of_matrix
-
-    huge = np.eye(4) * 1e308  # its trace overflows
-    with_inf = np.eye(4)
-    with_inf[0, 1] = np.inf
-    for bad in (np.full((4, 4), np.nan), huge, with_inf):
-        assert quaternion_of_matrix(bad) is None
-    assert quaternion_of_matrix(np.zeros((4, 4))) == (1.0, 0.0, 0.0, 0.0)  # as frames gives it: not degenerate there
-
-
 def _states(rows: bool) -> tuple[list, ReplayCore]:
     core = ReplayCore(default_config(2), S, PARAMS)
     if rows:
@@ -274,28 +272,50 @@ def _states(rows: bool) -> tuple[list, ReplayCore]:
     return out, core
 
 
-def test_state_rows_encode_to_the_session_states_the_core_sends():
-    from cocarry.recordings.wire_match import encode_session_states, state_fields, states_first_unequal
+def _state_fields(core: ReplayCore):  # noqa: ANN202
+    from cocarry.recordings.wire_match import state_fields
     from cocarry.server.session import ROLE_OF_CONFIG
+
+    return state_fields(SCHEMA_VERSION, S, NAMES, [ROLE_OF_CONFIG[s.role] for s in core.slots])
+
+
+def test_state_rows_are_the_session_states_the_core_sends_and_a_changed_value_is_found():
+    from cocarry.recordings.wire_match import states_first_unequal
 
     sent, _ = _states(rows=False)
     taken, core = _states(rows=True)
-    fields = state_fields(SCHEMA_VERSION, S, NAMES, [ROLE_OF_CONFIG[s.role] for s in core.slots], core.model.flat_offsets)
-    encoded = [e for rows in taken for e in encode_session_states(rows, fields)]
-    assert len(sent) == len(encoded) > 50
-    assert encoded == [m.SerializeToString() for m in sent]  # paused ones, stale and released trainees included
+    fields = _state_fields(core)
+    built = [m.SerializeToString() for rows in taken for m in core.state_messages(rows)]
+    assert len(sent) == len(built) > 50
+    assert built == [m.SerializeToString() for m in sent]  # paused ones, stale and released trainees included
     assert any(m.paused for m in sent) and {t.status for m in sent for t in m.trainees} >= {pb.TRAINEE_STATUS_STALE, pb.TRAINEE_STATUS_RELEASED}
     assert any(t.energy_to_payload_j > 0 and t.energy_from_hand_j != 0 for m in sent for t in m.trainees)  # the observer is published
+    start = 0
+    for rows in taken:  # every run of rows decides its recorded states equal, whatever their wall clock
+        recorded = []
+        for i in range(len(rows)):
+            m = pb.SessionState()
+            m.CopyFrom(sent[start + i])
+            m.server_time_ns = 1_765_000_000_000_000_000 + i
+            recorded.append(m.SerializeToString())
+        assert states_first_unequal(rows, recorded, fields) == -1
+        start += len(rows)
     rows = taken[3]
-    recorded = []
-    for i in range(len(rows)):
-        m = sent[sum(len(r) for r in taken[:3]) + i]
-        m.server_time_ns = 1_765_000_000_000_000_000 + i
-        recorded.append(m.SerializeToString())
-    assert states_first_unequal(rows, recorded, fields) == -1
-    changed = pb.SessionState.FromString(recorded[-1])
-    changed.trainees[1].handle.orientation.z = np.nextafter(changed.trainees[1].handle.orientation.z, 1.0)
-    assert states_first_unequal(rows, recorded[:-1] + [changed.SerializeToString()], fields) == len(rows) - 1
+    recorded = [m.SerializeToString() for m in core.state_messages(rows)]
+    changes = [
+        lambda m: setattr(m.trainees[1].handle.orientation, "z", np.nextafter(m.trainees[1].handle.orientation.z, 1.0)),
+        lambda m: setattr(m.payload_pose.position, "x", -m.payload_pose.position.x if m.payload_pose.position.x else -0.0),
+        lambda m: setattr(m.team_wrench.torque, "y", np.nextafter(m.team_wrench.torque.y, 1.0)),
+        lambda m: setattr(m.trainees[0], "status", m.trainees[0].status + 1),
+        lambda m: setattr(m.trainees[0], "trainee", "someone"),
+        lambda m: m.trainees.add(trainee="extra"),
+        lambda m: m.trainees.pop(),
+        lambda m: setattr(m, "recording", not m.recording),
+    ]
+    for change in changes:
+        changed = pb.SessionState.FromString(recorded[-1])
+        change(changed)
+        assert states_first_unequal(rows, recorded[:-1] + [changed.SerializeToString()], fields) == len(rows) - 1
 
 
 _FLAG = kernels.GENERATION_FLAG_W
@@ -312,42 +332,48 @@ def _state_rows_and_core() -> tuple[object, ReplayCore]:
 
 @settings(max_examples=100, deadline=None)
 @given(st.data())
-def test_energy_fields_encode_as_protobuf_does(data):
-    """The observer's five doubles (any bits: -0.0, NaN, subnormals) and the generating flag (either
-    side of the threshold) in the bulk encoding are protobuf's."""
-    from cocarry.recordings.wire_match import encode_session_states, state_fields
-    from cocarry.server.session import ROLE_OF_CONFIG
+def test_energy_fields_are_compared_bit_for_bit(data):
+    """The observer's five doubles (any bits: -0.0, NaN, subnormals) and the generating flag (either side
+    of the threshold): the core's messages of such rows are equal to them, and one flipped bit is not."""
+    from cocarry.recordings.wire_match import states_first_unequal
 
     rows, core = _state_rows_and_core()
-    fields = state_fields(SCHEMA_VERSION, S, NAMES, [ROLE_OF_CONFIG[s.role] for s in core.slots], core.model.flat_offsets)
+    fields = _state_fields(core)
     k = data.draw(st.integers(1, min(6, len(rows))))
     rows = rows.take(np.arange(k))
     n, e = len(NAMES), core.model.flat_offsets["energy"]
     flat = rows.flat.copy()
     flat[:, e : e + 5 * n] = np.array(data.draw(st.lists(energy_doubles, min_size=5 * n * k, max_size=5 * n * k))).reshape(k, 5 * n)
     rows = dataclasses.replace(rows, flat=flat)
-    want = [core._state_message(r) for r in rows.rows()]
-    assert encode_session_states(rows, fields) == [m.SerializeToString() for m in want]
+    want = core.state_messages(rows)
+    assert states_first_unequal(rows, [m.SerializeToString() for m in want], fields) == -1
+    i, t, c = data.draw(st.integers(0, k - 1)), data.draw(st.integers(0, n - 1)), data.draw(st.integers(0, 4))
+    name = ("energy_to_payload_j", "energy_from_payload_j", "energy_from_hand_j", "energy_stored_j", "energy_balance_rate_w")[c]
+    value = getattr(want[i].trainees[t], name)
+    flipped = struct.unpack("<d", struct.pack("<Q", struct.unpack("<Q", struct.pack("<d", value))[0] ^ 1))[0]
+    setattr(want[i].trainees[t], name, flipped)
+    assert states_first_unequal(rows, [m.SerializeToString() for m in want], fields) == i
 
 
-def test_a_generating_coupling_is_flagged_in_the_bulk_encoding():
-    from cocarry.recordings.wire_match import encode_session_states, state_fields
-    from cocarry.server.session import ROLE_OF_CONFIG
+def test_a_generating_coupling_is_flagged_and_compared():
+    from cocarry.recordings.wire_match import states_first_unequal
 
     rows, core = _state_rows_and_core()
-    fields = state_fields(SCHEMA_VERSION, S, NAMES, [ROLE_OF_CONFIG[s.role] for s in core.slots], core.model.flat_offsets)
+    fields = _state_fields(core)
     rows = rows.take(np.arange(2))
     e = core.model.flat_offsets["energy"]
     flat = rows.flat.copy()
     flat[0, e : e + 10] = [3.0, 1.0, 2.5, 0.5, -0.5, 1.0, 0.0, 1.0, 0.0, -_FLAG]  # trainee1 generates, trainee2 sits on the line
     flat[1, e : e + 10] = [0.0] * 10
     rows = dataclasses.replace(rows, flat=flat)
-    want = [core._state_message(r) for r in rows.rows()]
+    want = core.state_messages(rows)
     t1, t2 = want[0].trainees
     assert t1.generating_energy and t1.energy_balance_rate_w == -0.5 and t1.energy_to_payload_j == 3.0
     assert not t2.generating_energy and t2.energy_balance_rate_w == -_FLAG and t2.energy_from_payload_j == 0.0
     assert not any(t.ListFields()[-1][0].number >= 10 for t in want[1].trainees)  # zeros and False left out
-    assert encode_session_states(rows, fields) == [m.SerializeToString() for m in want]
+    assert states_first_unequal(rows, [m.SerializeToString() for m in want], fields) == -1
+    want[0].trainees[0].generating_energy = False
+    assert states_first_unequal(rows, [m.SerializeToString() for m in want], fields) == 0
 
 
 def test_state_rows_become_messages_when_the_model_leaves_the_compiled_path():
@@ -434,13 +460,10 @@ def test_replay_replays_without_deferring_when_the_physics_refuses(recording: Pa
     assert result.ok and not result.bulk and result.outputs_compared > 700
 
 
-def test_the_longest_names_fit_the_encoders_buffers(tmp_path: Path):
-    """Session and trainee names of 64 characters (the longest keys.check_name allows), eight trainees:
-    every output fits the bound its encoder sizes its buffer by, and the replay is decided in bulk."""
+def test_the_longest_names_and_eight_trainees_are_decided_in_bulk(tmp_path: Path):
+    """Session and trainee names of 64 characters (the longest keys.check_name allows), eight trainees."""
     from cocarry.commands.bench_replay import synthesize_recording
-    from cocarry.recordings.reader import Recording
-    from cocarry.recordings.wire_match import state_fields
-    from cocarry.server.session import ROLE_OF_CONFIG, default_session_toml
+    from cocarry.server.session import default_session_toml
 
     n, session = 8, "S" * 64
     names = [f"{i}" + "t" * 63 for i in range(n)]
@@ -449,14 +472,6 @@ def test_the_longest_names_fit_the_encoders_buffers(tmp_path: Path):
         toml = toml.replace(f'name = "trainee{i + 1}"', f'name = "{name}"', 1)
     path = tmp_path / "long.mcap"
     synthesize_recording(path, seconds=0.4, n_trainees=n, seed=1, session=session, config_toml=toml, checkpoint_interval_s=0.2)
-    sizes: dict[str, int] = {}
-    for m in Recording(path).messages(prefixes=["/out/"]):
-        kind = "state" if m.topic.endswith("/state") else "wrench" if m.topic.endswith("/wrench") else "other"
-        sizes[kind] = max(sizes.get(kind, 0), len(m.data))
-    core = ReplayCore.from_toml(toml, session)
-    wrench_bound = trainee_fields(SCHEMA_VERSION, session, names, core.proxy_frames).max_bytes
-    state_bound = state_fields(SCHEMA_VERSION, session, names, [ROLE_OF_CONFIG[s.role] for s in core.slots], core.model.flat_offsets).max_bytes(n)
-    assert sizes["wrench"] < wrench_bound and sizes["state"] < state_bound, (sizes, wrench_bound, state_bound)
     result = replay(path)
     assert result.ok and result.bulk and result.outputs_compared > 800
 
