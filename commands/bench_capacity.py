@@ -38,7 +38,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from .bench_latency import CpuWindow, _free_port, _statuses, native_finish, native_start, natives_ready, process_tree
+from .bench_latency import CpuWindow, _free_port, _statuses, native_finish, native_start, natives_ready, process_tree, snapshot, tick_figures
 
 # The plan's per-unit figures (docs/capacity.md, "Measured figures"). Bytes: `cocarry bench capacity --calibrate --json`
 # (2 sessions of 4 trainees, one server, one core and one edge router, 90 Hz poses); CPU: the server's and the
@@ -80,7 +80,7 @@ what each figure means (per size; predicted = from the plan's figures for that t
   router CPU                  all routers' CPU seconds per wall second
   total CPU                   servers + clients + routers (CPU s/s); more than the machine's cores: it does not fit
   machine busy                measured only: the whole machine's busy CPU (/proc/stat: other users' too)
-  real time / overruns        measured only: simulated ticks / (wall x 1 kHz x sessions); ticks dropped
+  real time / overruns        measured only: ticks / (ticks + overruns), as `cocarry bench latency`; ticks dropped
   server residence            measured only: the servers' mean time from receiving a pose to publishing its answer
                               (Status); the round trip itself is `cocarry bench latency --client native`'s figure
 """
@@ -227,7 +227,7 @@ def run_size(topo: dict[str, Any], args: argparse.Namespace, tmp: Path, tag: str
     import zenoh
 
     from ..server.config import default_config
-    from ..server.session import CoreParams, session_toml
+    from ..server.config import CoreParams, session_toml
 
     t_begin = time.monotonic()
     k = topo["sessions_of"]
@@ -284,9 +284,9 @@ def run_size(topo: dict[str, Any], args: argparse.Namespace, tmp: Path, tag: str
                          "routers": router_pids, "core": router_pids[:1]})  # fmt: skip
         b0 = tcp_bytes()
         cpu.start()
-        st0 = _statuses(z, names)
+        st0 = snapshot(z, names)
         time.sleep(max(0.1, end - time.monotonic()))
-        st1 = _statuses(z, names)
+        st1 = snapshot(z, names)
         cpu.stop()
         b1 = tcp_bytes()
         wall = cpu.t1 - cpu.t0
@@ -303,8 +303,6 @@ def run_size(topo: dict[str, Any], args: argparse.Namespace, tmp: Path, tag: str
                 f.close()
         for f in logs.values():
             f.close()
-    if any(st0[n] is None or st1[n] is None for n in names):
-        raise RuntimeError("a session did not answer its status query in the measured window")
     c = cpu.result()
     t = topo["trainees"]
     up, down = _delta(b1, b0, [p.pid for p in natives])
@@ -315,8 +313,8 @@ def run_size(topo: dict[str, Any], args: argparse.Namespace, tmp: Path, tag: str
     link_up, link_down = _delta(b1, b0, edges, peer=core_port)  # the edges' sockets to the core: their sent = uplink up
     router_bytes = sum(_delta(b1, b0, router_pids))
     server_sent, server_recv = _delta(b1, b0, cpu.groups["server"], peer=core_port)  # the servers' links to the core
-    ticks = sum(st1[n].tick - st0[n].tick for n in names)
-    residence = [tr.latency_ms for n in names for tr in st1[n].trainees if tr.latency_ms > 0]
+    ticks = tick_figures(st0, st1)
+    residence = [tr.latency_ms for n in names for tr in st1[n][0].trainees if tr.latency_ms > 0]
     e = max(1, len(edges))
     return {
         "up_B_per_s_per_trainee": up / wall / t,
@@ -338,11 +336,12 @@ def run_size(topo: dict[str, Any], args: argparse.Namespace, tmp: Path, tag: str
         "server_out_B_per_s": server_sent / wall,
         "server_in_B_per_s": server_recv / wall,
         "server_cpu_s_per_s": c["server_s_per_s"],
-        "real_time_fraction": ticks / (wall * 1000.0 * len(names)),
-        "tick_overruns": int(sum(st1[n].tick_overruns - st0[n].tick_overruns for n in names)),
+        "real_time_fraction": ticks["real_time_fraction"],
+        "tick_overruns": ticks["tick_overruns"],
         "server_residence_ms_mean": sum(residence) / len(residence) if residence else None,
         "window_s": wall,
-        "client_restarts": restarts,
+        "client_restarts": len(restarts),
+        "client_restart_reasons": restarts[:5],
         "start_up_s": t_ready - t_begin,
     }
 
@@ -374,6 +373,8 @@ def calibrate(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
             "server_cpu_per_trainee_incl_process": m["server_cpu_per_trainee"],
             "client_cpu_per_trainee": m["client_cpu_per_trainee"],
         },
+        "real_time_fraction": m["real_time_fraction"],  # below 0.99 the servers' streams were short of their rates
+        "valid": m["real_time_fraction"] >= 0.99,
         "shares": {  # the trainee's downlink split: its own WrenchOuts and its session's SessionState
             "wrench_B_per_s_per_trainee": w,
             "state_B_per_s_per_session": d - w,
@@ -392,6 +393,8 @@ def format_capacity(result: dict[str, Any]) -> str:
             lines.append(f"  {key:<40} {v:>12.4g}")
         for key, v in cal["shares"].items():
             lines.append(f"  ({key:<38} {v:>12.4g})")
+        lines.append(f"real time {cal['real_time_fraction']:.2f}" + ("" if cal["valid"] else
+                     ": the server was late (a loaded machine?), so the server's streams fell short; run it again"))
         return "\n".join(lines)
     head = f"{'figure':<28}" + "".join(f" {'S=' + str(sz['topology']['sessions']) + ' plan':>12} {'measured':>10}" for sz in result["sizes"])
     lines.append(head)

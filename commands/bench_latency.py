@@ -74,8 +74,11 @@ what each figure means (per trainee count; --json gives them all, under "runs"):
                         of the pooled p99)
   sessions              how many sessions the trainees were spread over (--sessions-of K: K each, the last
                         one may hold fewer), all served by one `cocarry serve` (and its --workers)
-  real time             simulated ticks / (wall seconds x 1000 x sessions) over the window: 1.00 = every
-                        session kept its 1 kHz clock
+  real time             simulated ticks / (ticks + overruns) over the window, summed over the sessions: the
+                        server's own account (a late session drops the ticks it is behind by beyond 50 as
+                        overruns); 1.00 = every session kept its 1 kHz clock. The JSON also has
+                        real_time_fraction_by_replies: ticks per second of the bench's clock between the
+                        arrivals of each session's two Status replies
   overruns              ticks the session clocks dropped in the window because the physics thread was late
   srv CPU               the server's CPU seconds (user + system, all threads, from /proc; with workers the
                         parent and every worker process) per wall second of the window: 1.00 = one core busy
@@ -334,19 +337,68 @@ def _native_latency(per: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def _statuses(z: Any, names: list[str], timeout: float = 2.0) -> dict[str, Any]:
-    """Every session's Status, the queries sent together (so the snapshots are of about one instant)."""
+    """Every session's Status (None where none came), the queries sent together (about one instant)."""
+    return {name: None if got is None else got[0] for name, got in _statuses_at(z, names, timeout).items()}
+
+
+def _statuses_at(z: Any, names: list[str], timeout: float = 2.0) -> dict[str, tuple[Any, float] | None]:
+    """Every session's Status and when its reply arrived (this process's monotonic clock), the queries sent together."""
     from ..protocol import cocarry_pb2 as pb
     from ..protocol import codec, keys
 
-    pending = {name: z.get(keys.status_key(name), timeout=timeout) for name in names}
-    out: dict[str, Any] = {}
-    for name, replies in pending.items():
-        out[name] = None
-        for reply in replies:
-            if reply.ok is not None and out[name] is None:
-                msg = codec.decode(pb.Status, reply.ok.payload.to_bytes(), max_bytes=codec.MAX_OUTPUT_BYTES)
-                out[name] = None if isinstance(msg, codec.Rejection) else msg
-    return out
+    out: dict[str, tuple[Any, float] | None] = {name: None for name in names}
+    lock = threading.Lock()
+    done = threading.Event()
+
+    def on_reply(name: str, reply: Any) -> None:
+        now = time.monotonic()
+        if reply.ok is None:
+            return
+        msg = codec.decode(pb.Status, reply.ok.payload.to_bytes(), max_bytes=codec.MAX_OUTPUT_BYTES)
+        with lock:
+            if out[name] is None and not isinstance(msg, codec.Rejection):
+                out[name] = (msg, now)
+            if all(v is not None for v in out.values()):
+                done.set()
+
+    for name in names:
+        z.get(keys.status_key(name), lambda reply, name=name: on_reply(name, reply), timeout=timeout)
+    done.wait(timeout + 0.2)
+    with lock:
+        return dict(out)
+
+
+def snapshot(z: Any, names: list[str], tries: int = 3, timeout: float = 3.0) -> dict[str, tuple[Any, float]]:
+    """Every session's Status with its arrival time, asking again (up to ``tries`` times) for those not answered."""
+    got: dict[str, tuple[Any, float]] = {}
+    for _ in range(tries):
+        missing = [n for n in names if n not in got]
+        if not missing:
+            break
+        got.update({n: v for n, v in _statuses_at(z, missing, timeout).items() if v is not None})
+    if len(got) < len(names):
+        raise RuntimeError(f"{len(names) - len(got)} session(s) did not answer a status query ({tries} tries of {timeout:g} s); "
+                           "is the machine overloaded?")  # fmt: skip
+    return got
+
+
+def tick_figures(before: dict[str, tuple[Any, float]], after: dict[str, tuple[Any, float]]) -> dict[str, float]:
+    """Ticks, overruns and real-time fractions between two snapshots.
+
+    ``real_time_fraction``: ticks / (ticks + overruns), the server's own account (a session's clock drops
+    the ticks it is late by beyond 50, as overruns, so ticks + overruns is its wall time in ms, to within
+    those 50); ``real_time_fraction_by_replies``: ticks per second of this process's clock between the
+    arrivals of each session's two Status replies (a reply delayed by a busy server moves it).
+    """
+    ticks = sum(after[n][0].tick - before[n][0].tick for n in before)
+    overruns = sum(after[n][0].tick_overruns - before[n][0].tick_overruns for n in before)
+    wall = sum(after[n][1] - before[n][1] for n in before)  # session-seconds
+    return {
+        "tick_overruns": int(overruns),
+        "ticks_per_s_per_session": ticks / wall,
+        "real_time_fraction": ticks / max(1, ticks + overruns),
+        "real_time_fraction_by_replies": ticks / (wall * 1000.0),
+    }
 
 
 def split_sessions(trainees: int, sessions_of: int) -> list[int]:
@@ -379,21 +431,21 @@ def process_tree(pid: int) -> list[int]:
 
 
 def natives_ready(z: Any, natives: list[subprocess.Popen], names: list[str], start: Any, deadline_s: float,
-                  finished_ok_restarts: bool = True) -> tuple[list[subprocess.Popen], dict[str, float], int]:  # fmt: skip
+                  finished_ok_restarts: bool = True) -> tuple[list[subprocess.Popen], dict[str, float], list[str]]:  # fmt: skip
     """Wait until every native client process (one per session of ``names``) has had a pose of each trainee accepted.
 
     A client that stopped first (on a loaded machine a Join can miss the client's 5 s) is started again with
     ``start(j)``, at most 3 times per session, and counted; so is one that already finished its run (its
-    window is lost). Returns the processes, when each session was first seen publishing, and the restarts.
+    window is lost). Returns the processes, when each session was first seen publishing, and why each restart.
     """
     ready: dict[str, float] = {}
     base: dict[str, dict[str, int]] = {n: {} for n in names}  # accepted counts when its client (re)started
-    restarts = 0
+    restarts: list[str] = []
     deadline = time.monotonic() + deadline_s
     while len(ready) < len(names):
         if time.monotonic() > deadline:
             raise RuntimeError(f"the native trainees of {len(names) - len(ready)} session(s) never had a pose accepted "
-                               f"({restarts} client restarts); is the machine overloaded?")  # fmt: skip
+                               f"({len(restarts)} client restarts); is the machine overloaded?")  # fmt: skip
         statuses = _statuses(z, names)
         for j, p in enumerate(natives):
             if p.poll() is None:
@@ -405,9 +457,9 @@ def natives_ready(z: Any, natives: list[subprocess.Popen], names: list[str], sta
                     raise RuntimeError(f"a native client {why}")
             except RuntimeError as exc:
                 why = str(exc)
-            if restarts >= 3 * len(names):
-                raise RuntimeError(f"the native clients kept stopping ({restarts} restarts): {why}")
-            restarts += 1
+            if len(restarts) >= 3 * len(names):
+                raise RuntimeError(f"the native clients kept stopping ({len(restarts)} restarts): {why}")
+            restarts.append(f"{names[j]}: {why}")
             st = statuses.get(names[j])
             base[names[j]] = {} if st is None else {t.trainee: t.accepted for t in st.trainees}
             ready.pop(names[j], None)
@@ -425,7 +477,7 @@ def _bench_one(n: int, args: argparse.Namespace, tmp: Path, client: str = "pytho
 
     from ..server.config import default_config
     from ..server.physics import SessionModel
-    from ..server.session import CoreParams, session_toml
+    from ..server.config import CoreParams, session_toml
 
     per = args.sessions_of or n
     counts = split_sessions(n, args.sessions_of)
@@ -489,10 +541,10 @@ def _bench_one(n: int, args: argparse.Namespace, tmp: Path, client: str = "pytho
             window_end = min(window_start + args.seconds, min(ready.values()) + args.warmup + native_s - 0.6)
             time.sleep(max(0.0, window_start - time.monotonic()))
             cpu.start()
-            before = _statuses(z, names)
+            before = snapshot(z, names)
             t0 = time.monotonic()
             time.sleep(max(0.1, window_end - time.monotonic()))
-            after = _statuses(z, names)
+            after = snapshot(z, names)
             wall = time.monotonic() - t0
             cpu.stop()
             outs = [native_finish(p, native_s + args.warmup + 60.0) for p in natives]
@@ -501,19 +553,19 @@ def _bench_one(n: int, args: argparse.Namespace, tmp: Path, client: str = "pytho
             sent_per_s = sum(int(t["sent"]) for t in trainees) / (args.warmup + native_s)
             echo_ms: dict[str, list[float]] = {"zenoh_floor_ms": [], "server_echo_ms": []}
         else:
-            restarts = 0
+            restarts: list[str] = []
             cpu = CpuWindow({"server": process_tree(proc.pid), "clients": [os.getpid()]})
             driver = _Driver(z, sessions, proxies, args.rate, server_id)
             thread = threading.Thread(target=driver.run, name="bench-driver", daemon=True)
             thread.start()
             time.sleep(args.warmup)
             cpu.start()
-            before = _statuses(z, names)
+            before = snapshot(z, names)
             driver.measuring = True
             t0 = time.monotonic()
             time.sleep(args.seconds)
             driver.measuring = False
-            after = _statuses(z, names)
+            after = snapshot(z, names)
             wall = time.monotonic() - t0
             cpu.stop()
             driver.stop.set()
@@ -521,11 +573,8 @@ def _bench_one(n: int, args: argparse.Namespace, tmp: Path, client: str = "pytho
             driver.close()
             latency, echo_ms = _percentiles(driver.latencies_ms), driver.echo_ms
             sent_per_s = driver.sent_count / (wall + args.warmup)
-        if any(after[s] is None or before[s] is None for s in names):
-            raise RuntimeError("the server did not answer a status query in the measured window")
-        overruns = sum(after[s].tick_overruns - before[s].tick_overruns for s in names)
-        ticks = sum(after[s].tick - before[s].tick for s in names)
-        residence = [t.latency_ms for s in names for t in after[s].trainees if t.latency_ms > 0]
+        ticks = tick_figures(before, after)
+        residence = [t.latency_ms for s in names for t in after[s][0].trainees if t.latency_ms > 0]
         return {
             "client": client,
             "trainees": n,
@@ -536,13 +585,12 @@ def _bench_one(n: int, args: argparse.Namespace, tmp: Path, client: str = "pytho
             "latency_ms": latency,
             "zenoh_floor_ms": _percentiles(echo_ms["zenoh_floor_ms"]),
             "server_echo_ms": _percentiles(echo_ms["server_echo_ms"]),
-            "tick_overruns": int(overruns),
-            "ticks_per_s_per_session": ticks / wall / len(names),
-            "real_time_fraction": ticks / (wall * 1000.0 * len(names)),
+            **ticks,
             "server_residence_ms_mean": float(np.mean(residence)) if residence else None,
             "cpu": cpu.result(),
             "server_processes": len(cpu.groups["server"]),
-            "client_restarts": restarts,
+            "client_restarts": len(restarts),
+            "client_restart_reasons": restarts[:5],
         }
     finally:
         for p in natives:
