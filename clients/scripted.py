@@ -347,7 +347,7 @@ def make_measured_wrench(session: str, trainee: str, seq: int, w6: np.ndarray) -
 def _limits_from_config(config_toml: str, trainee: str) -> tuple[np.ndarray | None, tuple[float, float] | None]:
     """(wrench limits [f, τ] of ``trainee``, (payload mass, smallest principal inertia)) from a JoinReply's TOML."""
     try:
-        from ..server.session import parse_session_toml
+        from ..server.config import parse_session_toml
 
         cfg, _params = parse_session_toml(config_toml)
     except Exception:  # noqa: BLE001 - a client must not depend on the server's exact config layout

@@ -153,7 +153,7 @@ def run_attack_bench(args: argparse.Namespace) -> dict[str, Any]:
     from .bench_latency import _Driver, _free_port, _percentiles
     from ..server.config import default_config
     from ..server.physics import SessionModel
-    from ..server.session import CoreParams, session_toml
+    from ..server.config import CoreParams, session_toml
 
     if args.fuzz < 0 or not args.seconds > 0 or not args.flood_factor >= 0:
         raise ValueError("--fuzz must be >= 0, --seconds > 0, --flood-factor >= 0")

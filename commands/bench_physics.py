@@ -55,7 +55,7 @@ PEER_METHOD = (
 
 def _session_config(n_trainees: int):
     """The default session config (server/session.py's TOML) with ``n_trainees`` trainees."""
-    from ..server.session import default_session_toml, parse_session_toml
+    from ..server.config import default_session_toml, parse_session_toml
 
     try:
         return parse_session_toml(default_session_toml(n_trainees))[0]

@@ -79,7 +79,8 @@ def synthesize_recording(
     ``server_time_ns`` = their log time + ``server_time_offset_ns`` (the
     runtime stamps both from one clock reading: offset 0).
     """
-    from ..server.session import SessionCore, default_session_toml
+    from ..server.session import SessionCore
+    from ..server.config import default_session_toml
 
     toml = config_toml if config_toml is not None else default_session_toml(n_trainees)
     core = SessionCore.from_toml(toml, session)

@@ -79,7 +79,8 @@ def simulate_team(
     and loss: ``cocarry grade`` grades it the same (the tests grade the shipped scenarios so)."""
     from ..clients.scripted import MotionSpec, make_motion, offset_pose
     from ..recordings.recorder import RecorderThread, SessionRecorder
-    from ..server.session import SessionCore, session_task
+    from ..server.session import SessionCore
+    from ..server.config import session_task
 
     text = (Path(scenario) if scenario is not None and Path(scenario).exists() else scenario_path(str(scenario or DEFAULT_SCENARIO))).read_text()
     core = SessionCore.from_toml(text, session)

@@ -251,7 +251,7 @@ def search(cfg: SessionConfig, targets: Targets = Targets(), budget: int = 100, 
 
 def config_toml(cfg: SessionConfig, gains: dict[str, float], params=None) -> str:
     """The session TOML (physics config + [runtime] table) of ``cfg`` with the sensor gains set."""
-    from ..server.session import CoreParams, session_toml
+    from ..server.config import CoreParams, session_toml
 
     return session_toml(with_gains(cfg, gains), params if params is not None else CoreParams())
 
@@ -397,7 +397,7 @@ def run(args: argparse.Namespace) -> int:
     params = None
     base = None
     if args.config is not None:
-        from ..server.session import parse_session_toml
+        from ..server.config import parse_session_toml
 
         try:
             base, params = parse_session_toml(args.config.read_text())

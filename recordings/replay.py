@@ -211,7 +211,7 @@ def parse_overrides(items: list[str] | None) -> dict[str, Any]:
 def make_core(config_toml: str, session: str, overrides: dict[str, Any] | None = None) -> Any:  # replay_core.ReplayCore (imported when needed: the physics is heavy)
     """Replay's session core for a recording's config, optionally with overrides
     (``runtime.*`` keys go to the core parameters, the rest to the physics config)."""
-    from ..server.session import parse_session_toml
+    from ..server.config import parse_session_toml
     from .replay_core import ReplayCore
 
     cfg, params = parse_session_toml(config_toml)

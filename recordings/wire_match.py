@@ -445,7 +445,8 @@ def warm_up() -> None:
     """Compile (or load from numba's cache) the bulk comparison, as replay calls it (set-up calls this,
     so no first replay pays for compilation): a few ticks of a default session, compared with themselves."""
     from . import compiled_inputs, reader
-    from ..server.session import ROLE_OF_CONFIG, default_session_toml
+    from ..server.session import ROLE_OF_CONFIG
+    from ..server.config import default_session_toml
     from .replay_core import ReplayCore
 
     compiled_inputs.drop_stale_caches()
@@ -468,7 +469,8 @@ def warm_up() -> None:
 def _measure(seconds: float = 10.0) -> dict[str, float]:
     """µs per recorded message: protobuf's own parser and field reads against :func:`decode` (the
     figures in this module's docstring; ``python -m cocarry.recordings.wire_match``)."""
-    from ..server.session import ROLE_OF_CONFIG, default_session_toml
+    from ..server.session import ROLE_OF_CONFIG
+    from ..server.config import default_session_toml
     from .replay_core import ReplayCore
 
     core = ReplayCore.from_toml(default_session_toml(2), "measure")

@@ -99,7 +99,8 @@ from google.protobuf.message import Message
 from ..protocol import codec, keys
 from ..protocol import cocarry_pb2 as pb
 from .config import default_config
-from .session import CoreParams, SessionCore, parse_session_toml
+from .session import SessionCore
+from .config import CoreParams, parse_session_toml
 
 log = logging.getLogger("cocarry.runtime")
 
@@ -138,7 +139,7 @@ class SessionSpec:
 
     def task(self) -> dict[str, Any]:
         """The config's ``[task]`` table (grading: target ...), recorded with the session; {} if none."""
-        from .session import session_task
+        from .config import session_task
 
         try:
             text = self.config_toml if self.config_toml is not None else Path(self.config_path).read_text() if self.config_path else ""
@@ -1158,7 +1159,7 @@ class TrainingServer:
         core = srt.core
         if cfg is not core.cfg or params is not core.params:  # (frozen: a change replaces them)
             cfg, params = core.cfg, core.params
-            from .session import session_toml
+            from .config import session_toml
 
             text = session_toml(cfg, params)
             data = pb.JoinReply(schema_version=keys.SCHEMA_VERSION, accepted=True, config_toml=text).SerializeToString()

@@ -136,7 +136,7 @@ def input_rate_limits(session: str, cfg: Any, params: Any = None) -> dict[str, f
     """Each input key of ``session`` (handle of a VR trainee, measured_wrench of a real robot) -> the most
     messages a second Zenoh lets through (:data:`INPUT_DOWNSAMPLE_FACTOR` × the session's limit)."""
     if params is None:
-        from .session import CoreParams
+        from .config import CoreParams
 
         params = CoreParams()
     out: dict[str, float] = {}

@@ -65,7 +65,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import tomllib
 from collections import Counter, deque
 from dataclasses import dataclass, field
 from collections.abc import Callable
@@ -77,7 +76,7 @@ from google.protobuf.message import Message
 
 from ..protocol import codec, frames, keys
 from ..protocol import cocarry_pb2 as pb
-from .config import SessionConfig, check_runtime_values
+from .config import RUNTIME_TABLE, CoreParams, SessionConfig, parse_session_toml, session_toml
 from .layout import COMMANDS, STATE
 from .spatial import RotationVectorBetween, TransInv
 
@@ -90,148 +89,6 @@ _ZERO6 = np.zeros(6)
 _ZERO6.setflags(write=False)
 PHYSICS_ERRORS = (ValueError, ArithmeticError, np.linalg.LinAlgError)
 """What a refused physics step raises (the session pauses and reports it, never crashes)."""
-RUNTIME_TABLE = "runtime"
-"""Name of the TOML table holding :class:`CoreParams` next to a SessionConfig."""
-TASK_TABLE = "task"
-"""Name of a session TOML's table describing its task for grading (target ...): recorded with the session, not physics."""
-
-
-def session_task(text: str) -> dict:
-    """The ``[task]`` table of a session TOML ({} if none; the TOML's errors are parse_session_toml's)."""
-    try:
-        task = tomllib.loads(text).get(TASK_TABLE, {})
-    except tomllib.TOMLDecodeError:
-        return {}
-    return task if isinstance(task, dict) else {}
-
-
-@dataclass(frozen=True)
-class CoreParams:
-    """Server-side session behaviour that is not physics (rates, timeouts, limits).
-
-    Stored in the ``[runtime]`` table of a session TOML (see
-    :func:`parse_session_toml`), so a recording's config reproduces it.
-    """
-
-    wrench_every_ticks: int = 4  # WrenchOut period in ticks (4 x 1 ms = 250 Hz)
-    state_rate_hz: float = 60.0  # SessionState rate (tick-based schedule)
-    answer_promptly: bool = True  # also send a WrenchOut on the tick after a new input
-    max_extrapolation_s: float = 0.05  # extrapolate a pose at most this far, then hold it
-    max_extrapolation_speed: float = 2.0  # m/s cap on the extrapolation velocity
-    max_extrapolation_rate: float = 6.0  # rad/s cap on the extrapolation angular velocity
-    stale_after_s: float = 0.03  # ACTIVE -> STALE after this silence (~3 VR frames)
-    release_timeout_s: float = 0.5  # STALE -> RELEASED (zero wrench) after this silence
-    max_jump_m: float = 0.5  # largest handle displacement between two accepted samples
-    # Largest handle rotation between two accepted samples. A hand turning a held handle fast
-    # (~10 rad/s, more than a wrist does while carrying) turns it 0.33 rad between two samples at
-    # 30 Hz, 0.11 rad at 90 Hz; a tracking flip (an axis swapped or mirrored, a controller
-    # mistaken for the other) turns it by 90° (1.57 rad) or 180° in one sample. 1 rad lies well
-    # between. Like max_jump_m it compares with the last accepted pose, however old (a pose after
-    # a tracking gap included); a trainee refused for it is re-anchored after release_timeout_s.
-    max_rotation_jump_rad: float = 1.0
-    nominal_rate_hz: float = 90.0  # expected VR pose rate
-    real_nominal_rate_hz: float = 250.0  # expected real-robot measured-wrench rate
-    rate_limit_factor: float = 3.0  # sustained rate above factor x nominal is rejected
-    burst: float = 30.0  # token-bucket depth (messages): absorbs network bunching
-    error_interval_s: float = 0.1  # min spacing of Error broadcasts per (trainee, reason)
-    reanchor: bool = True  # map the first pose after WAITING/RELEASED/reset onto the held pose
-    recording: bool = False  # initial value of SessionState.recording (runtime sets it)
-
-    def __post_init__(self) -> None:
-        if not (isinstance(self.wrench_every_ticks, int) and self.wrench_every_ticks >= 1):
-            raise ValueError(f"runtime.wrench_every_ticks must be an integer >= 1, got {self.wrench_every_ticks!r}")
-        positive = (
-            "state_rate_hz",
-            "stale_after_s",
-            "release_timeout_s",
-            "max_jump_m",
-            "nominal_rate_hz",
-            "real_nominal_rate_hz",
-            "rate_limit_factor",
-            "error_interval_s",
-        )
-        for name in positive:
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                raise ValueError(f"runtime.{name} must be a positive finite number, got {value!r}")
-        for name in ("max_extrapolation_s", "max_extrapolation_speed", "max_extrapolation_rate"):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
-                raise ValueError(f"runtime.{name} must be >= 0, got {value!r}")
-        if not (math.isfinite(self.burst) and self.burst >= 1):
-            raise ValueError(f"runtime.burst must be >= 1 message, got {self.burst!r}")
-        value = self.max_rotation_jump_rad
-        if not (isinstance(value, (int, float)) and math.isfinite(value) and 0 < value <= math.pi):
-            raise ValueError(f"runtime.max_rotation_jump_rad must be a finite angle in (0, π] rad, got {value!r}")
-        if self.stale_after_s > self.release_timeout_s:
-            raise ValueError("runtime.stale_after_s must not exceed runtime.release_timeout_s")
-        check_runtime_values(dataclasses.asdict(self))  # the ranges, with the config's (server/config.py)
-
-    def with_value(self, name: str, value: Any) -> "CoreParams":
-        """A copy with one field replaced (``ValueError`` on an unknown name or bad value)."""
-        known = {f.name: f for f in dataclasses.fields(self)}
-        if name not in known:
-            raise ValueError(f"unknown config key 'runtime.{name}'; known: {sorted(known)}")
-        old = getattr(self, name)
-        if isinstance(old, bool):
-            if value not in (0, 1):  # (True, False, 0, 1, 0.0, 1.0)
-                raise ValueError(f"runtime.{name} is a flag: 0 (false) or 1 (true), got {value!r}")
-            value = bool(value)
-        elif isinstance(old, int):
-            if not (math.isfinite(float(value)) and float(value) == int(value)):
-                raise ValueError(f"runtime.{name} must be an integer, got {value!r}")
-            value = int(value)
-        else:
-            value = float(value)
-        return dataclasses.replace(self, **{name: value})
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "CoreParams":
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(data) - known
-        if unknown:
-            raise ValueError(f"unknown config key(s) {sorted('runtime.' + k for k in unknown)}")
-        return cls(**data)
-
-
-def parse_session_toml(text: str) -> tuple[SessionConfig, CoreParams]:
-    """Split a session TOML into the physics config and the ``[runtime]`` table.
-
-    >>> cfg, params = parse_session_toml(session_toml(*parse_session_toml(default_session_toml())))
-    >>> params.wrench_every_ticks
-    4
-    """
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"session config is not valid TOML: {exc}") from exc
-    runtime = data.pop(RUNTIME_TABLE, {})
-    if not isinstance(runtime, dict):
-        raise ValueError("[runtime] must be a table")
-    if not isinstance(data.pop(TASK_TABLE, {}), dict):  # (see session_task)
-        raise ValueError("[task] must be a table")
-    return SessionConfig.from_dict(data), CoreParams.from_dict(runtime)
-
-
-def session_toml(cfg: SessionConfig, params: CoreParams) -> str:
-    """The TOML of a session: the physics config plus a ``[runtime]`` table."""
-    import tomli_w
-
-    data = cfg.to_dict()
-    data[RUNTIME_TABLE] = params.to_dict()
-    return tomli_w.dumps(data)
-
-
-def default_session_toml(n_trainees: int = 2) -> str:
-    """TOML of ``default_config(n_trainees)`` with default runtime parameters."""
-    from .config import default_config
-
-    return session_toml(default_config(n_trainees=n_trainees), CoreParams())
-
-
 def _rejection_name(code: int) -> str:
     return pb.ErrorCode.Name(code)
 

@@ -19,7 +19,7 @@ mujoco = pytest.importorskip("mujoco")
 from cocarry.commands.cli import main  # noqa: E402
 from cocarry.commands.peer_mujoco import build_scene, scene_xml  # noqa: E402
 from cocarry.server.config import default_config  # noqa: E402
-from cocarry.server.session import default_session_toml, parse_session_toml  # noqa: E402
+from cocarry.server.config import default_session_toml, parse_session_toml
 
 COCARRY = [sys.executable, "-m", "cocarry.commands.cli"]
 

@@ -13,7 +13,8 @@ import pytest
 from cocarry.protocol import cocarry_pb2 as pb
 from cocarry.protocol import frames, keys
 from cocarry.server.config import default_config
-from cocarry.server.session import CoreParams, SessionCore
+from cocarry.server.session import SessionCore
+from cocarry.server.config import CoreParams
 
 S = "fz"
 

@@ -258,7 +258,7 @@ def test_spec_states_the_numbers_the_code_uses() -> None:
     """protocol/SPEC.md quotes limits and timeouts; fail when the code moves and the SPEC does not."""
     from pathlib import Path
 
-    from cocarry.server.session import CoreParams
+    from cocarry.server.config import CoreParams
 
     spec = Path(codec.__file__).with_name("SPEC.md").read_text(encoding="utf-8")
     p = CoreParams()

@@ -22,7 +22,8 @@ from cocarry.protocol import frames, keys
 from cocarry.recordings import compiled_inputs as ci
 from cocarry.server.config import default_config
 from cocarry.recordings.replay_core import ReplayCore
-from cocarry.server.session import ROLE_OF_CONFIG, SCHEMA_VERSION, CoreParams, SessionCore
+from cocarry.server.session import ROLE_OF_CONFIG, SCHEMA_VERSION, SessionCore
+from cocarry.server.config import CoreParams
 
 S = "ci"
 NAMES = ("trainee1", "trainee2")

@@ -29,7 +29,7 @@ from cocarry.protocol import keys
 from cocarry.server.config import SessionConfig, default_config
 from cocarry.recordings.recorder import open_recorder
 from cocarry.server.runtime import ServerConfig, SessionSpec, TrainingServer
-from cocarry.server.session import default_session_toml, parse_session_toml
+from cocarry.server.config import default_session_toml, parse_session_toml
 from cocarry.web.dashboard import (
     _History, FORCE_ARROW_M_AT_LIMIT, SATURATED_RGB, TRAINEE_PALETTE, Dashboard, SessionInfo, energy_text, saturation_text,
 )  # fmt: skip

@@ -283,7 +283,7 @@ def poor_team(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_every_shipped_scenario_carries_a_task_with_a_target() -> None:
     from cocarry.commands.demo import scenario_path
-    from cocarry.server.session import parse_session_toml, session_task
+    from cocarry.server.config import parse_session_toml, session_task
 
     names = sorted(p.stem for p in scenario_path().parent.glob("*.toml"))
     assert {"carry", "antagonism", "single", "team4", "real_robot"} <= set(names)

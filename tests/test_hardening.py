@@ -23,7 +23,8 @@ from cocarry.protocol import cocarry_pb2 as pb
 from cocarry.protocol import frames, keys
 from cocarry.server.config import default_config
 from cocarry.server.runtime import ServerConfig, SessionSpec, TrainingServer
-from cocarry.server.session import CoreParams, SessionCore, session_toml
+from cocarry.server.session import SessionCore
+from cocarry.server.config import CoreParams, session_toml
 from test_runtime import (
     COCARRY,
     PoseSender,
@@ -184,7 +185,7 @@ def test_refusals_name_the_bound():
 
 
 def test_a_toml_meets_the_same_bounds_as_a_command():
-    from cocarry.server.session import parse_session_toml
+    from cocarry.server.config import parse_session_toml
 
     text = session_toml(default_config(2), CoreParams())
     with pytest.raises(ValueError, match=r"runtime.state_rate_hz must be in \[0.1, 1e\+09\] Hz"):

@@ -295,7 +295,8 @@ def test_checkpoints_are_made_on_the_recorder_thread_and_one_that_fails_is_count
     import threading
 
     from cocarry.recordings.recorder import RecorderThread
-    from cocarry.server.session import SessionCore, default_session_toml
+    from cocarry.server.session import SessionCore
+    from cocarry.server.config import default_session_toml
 
     core = SessionCore.from_toml(default_session_toml(2), "lazy")
     made_on: list[str] = []

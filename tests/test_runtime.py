@@ -25,7 +25,7 @@ from cocarry.protocol import codec, frames, keys
 from cocarry.server.config import default_config
 from cocarry.recordings.recorder import open_recorder
 from cocarry.server.runtime import ServerConfig, SessionConflictError, SessionSpec, TrainingServer
-from cocarry.server.session import CoreParams, parse_session_toml, session_toml
+from cocarry.server.config import CoreParams, parse_session_toml, session_toml
 
 REPO = Path(__file__).resolve().parents[1]
 COCARRY = [sys.executable, "-m", "cocarry.commands.cli"]

@@ -8,7 +8,8 @@ import numpy as np
 from cocarry.protocol import cocarry_pb2 as pb
 from cocarry.protocol import frames, keys
 from cocarry.server.config import default_config
-from cocarry.server.session import CoreParams, SessionCore
+from cocarry.server.session import SessionCore
+from cocarry.server.config import CoreParams
 
 S = "batch"
 PARAMS = CoreParams(release_timeout_s=0.08, stale_after_s=0.03, error_interval_s=0.05)

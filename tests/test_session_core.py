@@ -11,7 +11,8 @@ import pytest
 from cocarry.protocol import cocarry_pb2 as pb
 from cocarry.protocol import frames, keys
 from cocarry.server.config import TraineeConfig, default_config
-from cocarry.server.session import CoreParams, SessionCore, parse_session_toml, session_toml
+from cocarry.server.session import SessionCore
+from cocarry.server.config import CoreParams, parse_session_toml, session_toml
 from cocarry.server.spatial import TransInv
 
 S = "unit"

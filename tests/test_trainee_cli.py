@@ -13,7 +13,7 @@ from cocarry.clients.scripted import MotionSpec, load_csv_motion, make_motion, o
 from cocarry.protocol import cocarry_pb2 as pb
 from cocarry.server.config import default_config
 from cocarry.server.runtime import SessionSpec
-from cocarry.server.session import CoreParams, session_toml
+from cocarry.server.config import CoreParams, session_toml
 from test_runtime import COCARRY, endpoint, fast_session_toml, free_port, initial_proxy, make_server, trainee_report, wait_until
 
 

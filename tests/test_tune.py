@@ -61,7 +61,7 @@ def test_the_chosen_gains_load_as_a_session_config(tuned):
 
 
 def test_the_measured_figures_are_measured_again_the_same(tuned):
-    from cocarry.server.session import parse_session_toml
+    from cocarry.server.config import parse_session_toml
 
     result, out, _ = tuned
     cfg, _ = parse_session_toml(out.read_text())

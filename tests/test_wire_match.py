@@ -191,7 +191,7 @@ def test_rows_are_the_wrench_outs_the_core_sends():
 
 
 def test_rows_need_every_trainee_virtual():
-    from cocarry.server.session import default_session_toml
+    from cocarry.server.config import default_session_toml
 
     text = default_session_toml(2).replace('role = "vr"', 'role = "real"', 1)
     core = ReplayCore.from_toml(text, S)
@@ -463,7 +463,7 @@ def test_replay_replays_without_deferring_when_the_physics_refuses(recording: Pa
 def test_the_longest_names_and_eight_trainees_are_decided_in_bulk(tmp_path: Path):
     """Session and trainee names of 64 characters (the longest keys.check_name allows), eight trainees."""
     from cocarry.commands.bench_replay import synthesize_recording
-    from cocarry.server.session import default_session_toml
+    from cocarry.server.config import default_session_toml
 
     n, session = 8, "S" * 64
     names = [f"{i}" + "t" * 63 for i in range(n)]

@@ -56,7 +56,7 @@ from viser._messages import GuiUpdateMessage
 from ..clients.sdk import config_endpoints, load_zenoh_config
 from ..protocol import cocarry_pb2 as pb
 from ..protocol import keys
-from ..server.session import default_session_toml, parse_session_toml
+from ..server.config import default_session_toml, parse_session_toml
 from .access import TOKEN_QUERY, AccessPolicy, hooked_viser_server, new_token
 
 DEFAULT_CONNECT = ("tcp/127.0.0.1:7447",)
