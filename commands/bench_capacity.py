@@ -1,6 +1,7 @@
 """``cocarry bench capacity``: the capacity plan of docs/capacity.md, simulated on loopback, its predictions beside the measures.
 
-For each size (default 4 and 8 sessions of 4 trainees) the bench starts, on free loopback ports:
+For each size (default 2 and 4 sessions of 4 trainees; ``--sizes 4 8 --sessions-per-server 2
+--sessions-per-router 2`` for a larger run) the bench starts, on free loopback ports:
 
 * one core router (``cocarry router``) that the servers connect to,
 * one edge router per room (``cocarry router --connect <core>``), a room holding
@@ -40,23 +41,23 @@ from typing import Any
 
 from .bench_latency import CpuWindow, _free_port, _statuses, native_finish, native_start, natives_ready, process_tree, snapshot, tick_figures
 
-# The plan's per-unit figures (docs/capacity.md, "Measured figures"). Bytes: `cocarry bench capacity --calibrate --json`
-# (2 sessions of 4 trainees, one server, one core and one edge router, 90 Hz poses); CPU: the server's and the
-# native clients' CPU of `cocarry bench latency --trainees 8 64 --sessions-of 4 --client native --json`, a straight
-# line through its 8- and 64-trainee points (one server process each). Measured 2026-12-21 on this 2-core machine.
+# The plan's per-unit figures (docs/capacity.md, "Measured figures"), 2026-12-21 on this 2-core machine. Bytes:
+# `cocarry bench capacity --calibrate --json` (2 sessions of 4 trainees, one server, one core and one edge router,
+# 90 Hz poses; a run at real time 1.00). Server CPU: `cocarry bench latency --trainees 4 8 --sessions-of 4
+# --workers 1 --client native --json` (1 and 2 sessions in one process, both at real time 1.00): a straight line.
 PLAN: dict[str, float] = {
     # TCP bytes per second per trainee, by hop (sessions of 4 trainees, each session's trainees in one room)
-    "trainee_up_B_per_s": 8_000.0,  # trainee -> edge router: HandlePose at 90 Hz, Zenoh framing
-    "trainee_down_B_per_s": 89_000.0,  # edge router -> trainee: its WrenchOuts + its session's SessionState
-    "link_up_B_per_s_per_trainee": 12_000.0,  # edge -> core router, per trainee of the room
-    "link_down_B_per_s_per_trainee": 48_000.0,  # core -> edge router, per trainee of the room (state: once per session)
-    "server_in_B_per_s_per_trainee": 12_000.0,  # core router -> server
-    "server_out_B_per_s_per_trainee": 60_000.0,  # server -> core router
+    "trainee_up_B_per_s": 7_400.0,  # trainee -> edge router: HandlePose at 90 Hz, Zenoh framing
+    "trainee_down_B_per_s": 147_000.0,  # edge router -> trainee: its WrenchOuts (~43 kB/s) + its session's SessionState (~104 kB/s)
+    "link_up_B_per_s_per_trainee": 11_300.0,  # edge -> core router, per trainee of the room
+    "link_down_B_per_s_per_trainee": 78_000.0,  # core -> edge router, per trainee of the room (the state once per session)
+    "server_in_B_per_s_per_trainee": 11_300.0,  # core router -> server
+    "server_out_B_per_s_per_trainee": 69_000.0,  # server -> core router
     # CPU seconds per wall second
-    "server_cpu_per_process": 0.10,  # a server process, beyond what its trainees cost
-    "server_cpu_per_trainee": 0.010,  # per trainee, in sessions of 4
-    "client_cpu_per_trainee": 0.004,  # native client, per trainee
-    "router_cpu_s_per_MB": 0.010,  # a router's CPU seconds per megabyte it receives + sends
+    "server_cpu_per_process": 0.15,  # a server process, beyond its sessions
+    "server_cpu_per_trainee": 0.070,  # per trainee in sessions of 4 (0.28 per session: its 1 kHz clock and I/O)
+    "client_cpu_per_trainee": 0.020,  # native client, per trainee (the headset's, not the centre's)
+    "router_cpu_s_per_MB": 0.084,  # a router's CPU seconds per megabyte it receives + sends
 }
 
 _SS_BYTES = re.compile(r"bytes_(sent|received):(\d+)")
@@ -84,10 +85,10 @@ what each figure means (per size; predicted = from the plan's figures for that t
   server residence            measured only: the servers' mean time from receiving a pose to publishing its answer
                               (Status); the round trip itself is `cocarry bench latency --client native`'s figure
 """
-    p.add_argument("--sizes", type=int, nargs="+", default=[4, 8], metavar="S", help="numbers of sessions to simulate (default 4 8)")
+    p.add_argument("--sizes", type=int, nargs="+", default=[2, 4], metavar="S", help="numbers of sessions to simulate (default 2 4)")
     p.add_argument("--sessions-of", type=int, default=4, metavar="K", help="trainees per session (default 4)")
-    p.add_argument("--sessions-per-server", type=int, default=2, metavar="N", help="sessions each `cocarry serve` owns (default 2)")
-    p.add_argument("--sessions-per-router", type=int, default=2, metavar="N", help="sessions per room, i.e. per edge router (default 2)")
+    p.add_argument("--sessions-per-server", type=int, default=1, metavar="N", help="sessions each `cocarry serve` owns (default 1)")
+    p.add_argument("--sessions-per-router", type=int, default=1, metavar="N", help="sessions per room, i.e. per edge router (default 1)")
     p.add_argument("--server-workers", type=int, default=1, metavar="W",
                    help="cocarry serve --workers of each server (default 1: each server stands for one machine's core)")
     p.add_argument("--seconds", type=float, default=4.0, help="measured seconds per size (default 4)")
@@ -115,9 +116,10 @@ def topology(sessions: int, per_session: int, per_server: int, per_router: int) 
     }
 
 
-def predict(topo: dict[str, Any], plan: dict[str, float] = PLAN) -> dict[str, float]:
+def predict(topo: dict[str, Any], plan: dict[str, float] = PLAN, cores: int | None = None) -> dict[str, Any]:
     """The plan's figures for one topology (bytes/s, CPU s/s): linear in the trainees of each hop (docs/capacity.md)."""
     t, e = topo["trainees"], topo["edge_routers"]
+    cores = cores or os.cpu_count() or 1
     room = t / e  # mean trainees per room (edge router)
     a_up, a_down = plan["trainee_up_B_per_s"], plan["trainee_down_B_per_s"]
     l_up, l_down = plan["link_up_B_per_s_per_trainee"], plan["link_down_B_per_s_per_trainee"]
@@ -142,6 +144,8 @@ def predict(topo: dict[str, Any], plan: dict[str, float] = PLAN) -> dict[str, fl
         "client_cpu_per_trainee": client_cpu / t,
         "router_cpu_s_per_s": router_cpu,
         "total_cpu_s_per_s": server_cpu + client_cpu + router_cpu,
+        "fits_cores": cores,  # the plan holds real time only while total_cpu_s_per_s stays below the cores
+        "fits": server_cpu + client_cpu + router_cpu <= 0.9 * cores,
     }
 
 
@@ -346,7 +350,8 @@ def run_size(topo: dict[str, Any], args: argparse.Namespace, tmp: Path, tag: str
     }
 
 
-_ROWS = ("up_B_per_s_per_trainee", "down_B_per_s_per_trainee", "core_in_B_per_s", "core_out_B_per_s", "edge_uplink_up_B_per_s",
+# the figures both predicted and measured, in the printed table's order
+FIGURES = ("up_B_per_s_per_trainee", "down_B_per_s_per_trainee", "core_in_B_per_s", "core_out_B_per_s", "edge_uplink_up_B_per_s",
          "edge_uplink_down_B_per_s", "edge_in_B_per_s", "edge_out_B_per_s", "edge_fan_out", "server_cpu_per_trainee",
          "client_cpu_per_trainee", "router_cpu_s_per_s", "total_cpu_s_per_s")  # fmt: skip
 
@@ -398,7 +403,7 @@ def format_capacity(result: dict[str, Any]) -> str:
         return "\n".join(lines)
     head = f"{'figure':<28}" + "".join(f" {'S=' + str(sz['topology']['sessions']) + ' plan':>12} {'measured':>10}" for sz in result["sizes"])
     lines.append(head)
-    for key in _ROWS:
+    for key in FIGURES:
         cells = ""
         for sz in result["sizes"]:
             p, v = sz["predicted"].get(key), sz["measured"].get(key)
@@ -410,7 +415,8 @@ def format_capacity(result: dict[str, Any]) -> str:
         lines.append(
             f"S={t['sessions']}: {t['trainees']} trainees, {t['servers']} servers, {t['routers']} routers; machine busy "
             f"{me['machine_busy_s_per_s']:.2f} of {m['cpus']} CPUs; real time {me['real_time_fraction']:.2f}, "
-            f"{me['tick_overruns']} overruns, server residence {res if res is None else round(res, 2)} ms, {me['client_restarts']} client restarts"
+            f"{me['tick_overruns']} overruns (plan: {'fits' if sz['predicted']['fits'] else 'does not fit'} {sz['predicted']['fits_cores']} CPUs "
+            f"at {sz['predicted']['total_cpu_s_per_s']:.2f} CPU), server residence {res if res is None else round(res, 2)} ms, {me['client_restarts']} client restarts"
         )
     if len(result["sizes"]) >= 2:
         a, b = result["sizes"][0], result["sizes"][-1]

@@ -30,7 +30,9 @@ import dataclasses
 import logging
 import os
 import sys
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from ..recordings.recorder import open_recorder
 from ..server.runtime import (
@@ -43,6 +45,21 @@ from ..server.runtime import (
     default_server_id,
     install_signal_handlers,
 )
+
+BENCH_PREFIX = "cocarry/v1/@bench"  # (cocarry serve --echo; not a session key: no session is named @bench)
+
+
+def bench_echo(server_id: str) -> Callable[[Any], list[Any]]:
+    """``--echo``: what ``cocarry bench latency`` measures the server's I/O floor with: a put on
+    ``cocarry/v1/@bench/<server_id>/ping`` echoed on ``.../pong`` from the server's Zenoh callback (so the
+    echo waits for the GIL as the server's inputs do). For ``TrainingServer(on_open=...)``."""
+
+    def declare(z: Any) -> list[Any]:
+        pong = z.declare_publisher(f"{BENCH_PREFIX}/{server_id}/pong", express=True)
+        return [pong, z.declare_subscriber(f"{BENCH_PREFIX}/{server_id}/ping", lambda s: pong.put(s.payload.to_bytes()))]
+
+    return declare
+
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
@@ -143,7 +160,6 @@ def build_server_config(args: argparse.Namespace) -> ServerConfig:
         rotate_duration_s=args.rotate_s,
         batch_ms=args.batch_ms,
         report_unknown_sessions=not args.no_unknown_session_reports,
-        echo=args.echo,
         trust_claims=args.trust_server_claims,
         downsample_inputs=args.downsample_inputs,
     )
@@ -227,7 +243,7 @@ def run(args: argparse.Namespace) -> int:
               file=sys.stderr)  # fmt: skip
         supervisor = workers.Supervisor(args, config, n_workers, _worker_args(args), restart_limit=args.worker_restarts)
         return supervisor.run(duration=args.duration)
-    server = TrainingServer(config, open_recorder=open_recorder)
+    server = TrainingServer(config, open_recorder=open_recorder, on_open=bench_echo(config.server_id) if args.echo else None)
     install_signal_handlers(server)
     try:
         server.start()

@@ -114,8 +114,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         wanted = [keys.status_key(s) for s in args.sessions] or [f"{keys.PREFIX}/*/status"]
         for key in wanted:
-            # servers reply on the query's key (the wildcard): Zenoh's default consolidation kept one reply per key,
-            # so behind a router only one server's sessions were listed (issue 18: sessions over worker processes)
+            # every reply kept: servers reply on each session's own key, but one that replies on the query's key (the
+            # wildcard; cocarry before 2026-12-21) would otherwise be cut to one reply per key by Zenoh's consolidation
             for reply in z.get(key, timeout=args.timeout, consolidation=zenoh.ConsolidationMode.NONE):
                 if reply.ok is None:
                     continue

@@ -51,7 +51,7 @@ import zenoh
 
 from ..protocol import codec, keys
 from ..protocol import cocarry_pb2 as pb
-from ..server.runtime import BENCH_PREFIX, DEFAULT_LISTEN, ServerConfig
+from ..server.runtime import DEFAULT_LISTEN, ServerConfig
 
 log = logging.getLogger("cocarry.workers")
 
@@ -249,10 +249,10 @@ class Supervisor:
                                    "`cocarry demo` running there?); stop it, or choose another port with "
                                    "--listen tcp/127.0.0.1:<port>")  # fmt: skip
             raise RuntimeError(f"cannot open the Zenoh router on {where} ({text}); check the --listen/--connect endpoints")
-        if self.config.echo:  # bench latency's I/O floor, under the parent's id (each worker echoes under its own)
-            pong = self.z.declare_publisher(f"{BENCH_PREFIX}/{self.config.server_id}/pong", express=True)
-            self._echo = (pong, self.z.declare_subscriber(f"{BENCH_PREFIX}/{self.config.server_id}/ping",
-                                                         lambda s: pong.put(s.payload.to_bytes())))  # fmt: skip
+        if self.args.echo:  # bench latency's I/O floor, under the parent's id (each worker echoes under its own)
+            from .serve_cli import bench_echo
+
+            self._echo = bench_echo(self.config.server_id)(self.z)
         log.info("router for %d worker(s) listening on %s%s; workers connect on %s", len(self.workers),
                  ", ".join(listen) or "(no endpoint of its own)",
                  f", connected to {', '.join(self.config.connect)}" if self.config.connect else "", self.worker_endpoint)  # fmt: skip

@@ -106,7 +106,6 @@ log = logging.getLogger("cocarry.runtime")
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 DEFAULT_RECORD_DIR = Path("out/recordings")
-BENCH_PREFIX = "cocarry/v1/@bench"
 DROP = zenoh.CongestionControl.DROP
 
 
@@ -207,7 +206,6 @@ class ServerConfig:
     # (a minimum interval per key), uncounted; off by default so that every malformed input is counted once.
     downsample_inputs: bool = False
     gil_switch_interval_s: float | None = 0.0005  # callbacks get the GIL within ~0.5 ms of a physics burst
-    echo: bool = False  # bench: echo cocarry/v1/@bench/<server_id>/ping on .../pong from the callback
     recorder_queue: int = 50000
     checkpoint_interval_s: float = 1.0  # a recording gets a SessionCore checkpoint this often (and at its start)
     rotate_bytes: int | None = None  # recordings split into parts of about this size (each begins with a checkpoint)
@@ -372,9 +370,16 @@ class TrainingServer:
     ``stop()`` (thread-safe, also from a signal handler) ends ``serve_forever``.
     """
 
-    def __init__(self, config: ServerConfig | None = None, open_recorder: OpenRecorder | None = None) -> None:
+    def __init__(
+        self, config: ServerConfig | None = None, open_recorder: OpenRecorder | None = None,
+        on_open: Callable[[zenoh.Session], list[Any]] | None = None,
+    ) -> None:  # fmt: skip
+        """``open_recorder``: starts a session's recording (:data:`OpenRecorder`; None: no recording).
+        ``on_open``: declarations a command adds to the server's Zenoh session once it is open (``cocarry
+        serve --echo``: bench latency's echo); they are undeclared with the server's own."""
         self.config = config or ServerConfig()
         self._open_recorder = open_recorder
+        self._on_open = on_open
         self._sessions: dict[str, _SessionRuntime] = {}
         for spec in self.config.sessions:
             cfg, params = spec.load()
@@ -395,7 +400,7 @@ class TrainingServer:
         self._input_buckets = _Buckets()
         self.queries_limited = 0
         self._commands: collections.deque[tuple[str, _SessionRuntime, Any, int]] = collections.deque(maxlen=1024)
-        self._replies: "queue.SimpleQueue[tuple[list[Any], bytes] | None]" = queue.SimpleQueue()
+        self._replies: "queue.SimpleQueue[tuple[list[Any], str, bytes] | None]" = queue.SimpleQueue()  # (queries, reply key, data)
         self._reply_thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._stopped = threading.Event()
@@ -544,14 +549,8 @@ class TrainingServer:
             for srt in self._sessions.values():
                 srt.declared.append(z.declare_subscriber(keys.all_handles(srt.name), self._on_input))
                 srt.declared.append(z.declare_subscriber(keys.all_measured_wrenches(srt.name), self._on_input))
-        if self.config.echo:
-            pong = z.declare_publisher(f"{BENCH_PREFIX}/{self.config.server_id}/pong", express=True)
-            self._declared.append(pong)
-            self._declared.append(
-                z.declare_subscriber(
-                    f"{BENCH_PREFIX}/{self.config.server_id}/ping", lambda s: pong.put(s.payload.to_bytes())
-                )
-            )
+        if self._on_open is not None:
+            self._declared.extend(self._on_open(z))
 
     def _wait_for_peers(self, z: zenoh.Session) -> None:
         """Give the links to routers/peers a moment, so the token check sees the network."""
@@ -1145,7 +1144,7 @@ class TrainingServer:
         if kind == "status":
             srt.status_waiting.append(query)
         elif kind == "config":
-            self._replies.put(([query], self._config_reply(srt)))
+            self._replies.put(([query], keys.config_key(srt.name), self._config_reply(srt)))
         elif len(self._commands) == self._commands.maxlen:
             self.queries_limited += 1
             query.reply_err(b"server busy: too many commands and joins waiting")
@@ -1172,10 +1171,12 @@ class TrainingServer:
             job = self._replies.get()
             if job is None:
                 return
-            queries, data = job
+            queries, key, data = job
             for query in queries:
                 try:
-                    query.reply(query.key_expr, data)
+                    # on the session's own key, not the query's (a wildcard status query through a router
+                    # would otherwise keep one reply for all servers: Zenoh consolidates by key)
+                    query.reply(key, data)
                 except zenoh.ZError:
                     pass
                 except Exception:  # noqa: BLE001 - a bad query must not stop the replies
@@ -1203,7 +1204,7 @@ class TrainingServer:
         except Exception:  # noqa: BLE001
             log.exception("session %s: status failed", srt.name)
             data = b""
-        self._replies.put((queries, data))
+        self._replies.put((queries, keys.status_key(srt.name), data))
 
     def _serve_commands(self) -> None:
         """Physics thread: apply the commands and joins the callbacks queued (they change the core)."""

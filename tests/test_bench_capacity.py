@@ -69,8 +69,9 @@ def test_bench_capacity_smallest_size_prints_predicted_and_measured() -> None:
     size = result["sizes"][0]
     assert size["topology"]["trainees"] == 2 and size["topology"]["routers"] == 2 and size["topology"]["servers"] == 1
     predicted, measured = size["predicted"], size["measured"]
-    assert set(predicted) <= set(measured)
-    for key in predicted:
+    assert set(bc.FIGURES) <= set(predicted) & set(measured)
+    assert isinstance(predicted["fits"], bool)
+    for key in bc.FIGURES:
         for name, figure in (("predicted", predicted[key]), ("measured", measured[key])):
             assert isinstance(figure, (int, float)) and math.isfinite(figure) and figure > 0, (name, key, figure)
     assert measured["real_time_fraction"] > 0 and measured["window_s"] > 0
