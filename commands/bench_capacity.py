@@ -276,9 +276,8 @@ def run_size(topo: dict[str, Any], args: argparse.Namespace, tmp: Path, tag: str
                 raise RuntimeError("the servers never answered their status queries through the routers")
             time.sleep(0.2)
         native_s = 3600.0  # the clients run until stopped after the window (their own figures are not needed here)
-        natives = [native_start(edge_eps[topo["edge_of"][j]], n, trainees, native_s, args, tmp) for j, n in enumerate(names)]
         start_native = lambda j: native_start(edge_eps[topo["edge_of"][j]], names[j], trainees, native_s, args, tmp)  # noqa: E731
-        natives, ready, restarts = natives_ready(z, natives, names, start_native, 60.0 + 5.0 * len(names))
+        natives, ready, restarts = natives_ready(z, names, start_native, 60.0 + 5.0 * len(names))
         t_ready = max(ready.values())
         start = t_ready + args.warmup
         end = start + args.seconds

@@ -71,7 +71,8 @@ what each figure means (per trainee count; --json gives them all, under "runs"):
   p50 / p99 / max ms    pose -> wrench round trip: put of a HandlePose to the arrival of the first WrenchOut
                         answering it. python: pooled over every pose of every trainee. native: p50 is the
                         median of the trainees' own p50, p99 / max the worst trainee's (p99: an upper bound
-                        of the pooled p99)
+                        of the pooled p99), each client counting from its warm-up's end to its own end (the
+                        clients start one session after another, so a little more than the window)
   sessions              how many sessions the trainees were spread over (--sessions-of K: K each, the last
                         one may hold fewer), all served by one `cocarry serve` (and its --workers)
   real time             simulated ticks / (ticks + overruns) over the window, summed over the sessions: the
@@ -430,31 +431,39 @@ def process_tree(pid: int) -> list[int]:
     return out
 
 
-def natives_ready(z: Any, natives: list[subprocess.Popen], names: list[str], start: Any, deadline_s: float,
-                  finished_ok_restarts: bool = True) -> tuple[list[subprocess.Popen], dict[str, float], list[str]]:  # fmt: skip
-    """Wait until every native client process (one per session of ``names``) has had a pose of each trainee accepted.
+STAGGER_S = 2.0  # native clients start one session after another: the next when the last is publishing, or after this
 
-    A client that stopped first (on a loaded machine a Join can miss the client's 5 s) is started again with
-    ``start(j)``, at most 3 times per session, and counted; so is one that already finished its run (its
-    window is lost). Returns the processes, when each session was first seen publishing, and why each restart.
+
+def natives_ready(z: Any, names: list[str], start: Any, deadline_s: float) -> tuple[list[subprocess.Popen], dict[str, float], list[str]]:
+    """Start one native client process per session of ``names`` (``start(j)``) and wait until each trainee has had a pose accepted.
+
+    The sessions start one after another (the next once the last is publishing, or ``STAGGER_S`` after it
+    started), so the server is not asked for every Join at once. A client that stopped first (on a loaded
+    machine a Join can miss the client's 5 s) is started again, at most 3 times per session in all, and
+    counted; so is one that finished its run before the others were publishing. Returns the processes,
+    when each session was first seen publishing, and why each restart.
     """
+    natives: list[subprocess.Popen] = []
+    started: list[float] = []
     ready: dict[str, float] = {}
     base: dict[str, dict[str, int]] = {n: {} for n in names}  # accepted counts when its client (re)started
     restarts: list[str] = []
     deadline = time.monotonic() + deadline_s
     while len(ready) < len(names):
-        if time.monotonic() > deadline:
+        now = time.monotonic()
+        if now > deadline:
             raise RuntimeError(f"the native trainees of {len(names) - len(ready)} session(s) never had a pose accepted "
                                f"({len(restarts)} client restarts); is the machine overloaded?")  # fmt: skip
-        statuses = _statuses(z, names)
+        if len(natives) < len(names) and (not natives or names[len(natives) - 1] in ready or now - started[-1] >= STAGGER_S):
+            natives.append(start(len(natives)))
+            started.append(now)
+        statuses = _statuses(z, names[: len(natives)])
         for j, p in enumerate(natives):
             if p.poll() is None:
                 continue
             try:
                 native_finish(p, 1.0)
                 why = "finished its run before every session was publishing"
-                if not finished_ok_restarts:
-                    raise RuntimeError(f"a native client {why}")
             except RuntimeError as exc:
                 why = str(exc)
             if len(restarts) >= 3 * len(names):
@@ -468,7 +477,7 @@ def natives_ready(z: Any, natives: list[subprocess.Popen], names: list[str], sta
         for n, st in statuses.items():
             if n not in ready and st is not None and st.trainees and all(t.accepted > base[n].get(t.trainee, 0) for t in st.trainees):
                 ready[n] = now
-        time.sleep(0.25)
+        time.sleep(0.1)
     return natives, ready, restarts
 
 
@@ -532,13 +541,14 @@ def _bench_one(n: int, args: argparse.Namespace, tmp: Path, client: str = "pytho
                 raise RuntimeError("bench server never answered its status queries")
             time.sleep(0.1)
         if client == "native":
-            native_s = args.seconds + NATIVE_TAIL_S
-            start = lambda j: native_start(ep, names[j], sessions[names[j]], native_s, args, tmp)  # noqa: E731
-            natives = [start(j) for j in range(len(names))]
-            natives, ready, restarts = natives_ready(z, natives, names, start, 30.0 + 5.0 * len(names))
+            # each client runs on past the window by NATIVE_TAIL_S, and by the later sessions' start (STAGGER_S each at most)
+            durations = [args.seconds + NATIVE_TAIL_S + STAGGER_S * (len(names) - 1 - j) for j in range(len(names))]
+            start = lambda j: native_start(ep, names[j], sessions[names[j]], durations[j], args, tmp)  # noqa: E731
+            natives, ready, restarts = natives_ready(z, names, start, 30.0 + 5.0 * len(names))
             cpu = CpuWindow({"server": process_tree(proc.pid), "clients": [p.pid for p in natives]})
             window_start = max(ready.values()) + args.warmup
-            window_end = min(window_start + args.seconds, min(ready.values()) + args.warmup + native_s - 0.6)
+            # (a client was seen publishing at ready[...], so it stops before ready + warmup + its duration)
+            window_end = min([window_start + args.seconds] + [ready[n] + args.warmup + d - 0.6 for n, d in zip(names, durations)])
             time.sleep(max(0.0, window_start - time.monotonic()))
             cpu.start()
             before = snapshot(z, names)
@@ -547,10 +557,10 @@ def _bench_one(n: int, args: argparse.Namespace, tmp: Path, client: str = "pytho
             after = snapshot(z, names)
             wall = time.monotonic() - t0
             cpu.stop()
-            outs = [native_finish(p, native_s + args.warmup + 60.0) for p in natives]
+            outs = [native_finish(p, d + args.warmup + 60.0) for p, d in zip(natives, durations)]
             trainees = [t for o in outs for t in o["per_trainee"]]
             latency = _native_latency(trainees)
-            sent_per_s = sum(int(t["sent"]) for t in trainees) / (args.warmup + native_s)
+            sent_per_s = sum(int(t["sent"]) / (args.warmup + d) for o, d in zip(outs, durations) for t in o["per_trainee"])
             echo_ms: dict[str, list[float]] = {"zenoh_floor_ms": [], "server_echo_ms": []}
         else:
             restarts: list[str] = []
