@@ -54,7 +54,7 @@ PEER_METHOD = (
 
 
 def _session_config(n_trainees: int):
-    """The default session config (server/session.py's TOML) with ``n_trainees`` trainees."""
+    """The default session config (server/config.py's default_session_toml) with ``n_trainees`` trainees."""
     from ..server.config import default_session_toml, parse_session_toml
 
     try:
