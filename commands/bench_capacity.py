@@ -277,7 +277,11 @@ def run_size(topo: dict[str, Any], args: argparse.Namespace, tmp: Path, tag: str
             time.sleep(0.2)
         native_s = 3600.0  # the clients run until stopped after the window (their own figures are not needed here)
         start_native = lambda j: native_start(edge_eps[topo["edge_of"][j]], names[j], trainees, native_s, args, tmp)  # noqa: E731
-        natives, ready, restarts = natives_ready(z, names, start_native, 60.0 + 5.0 * len(names))
+        by_session, ready, restarts, gave_up = natives_ready(z, names, start_native, 60.0 + 5.0 * len(names))
+        natives = list(by_session.values())
+        if gave_up:
+            raise RuntimeError(f"the trainees of {len(gave_up)} session(s) never got to publish (their Joins kept timing out: "
+                               f"{restarts[-1] if restarts else ''}); is the machine overloaded?")  # fmt: skip
         t_ready = max(ready.values())
         start = t_ready + args.warmup
         end = start + args.seconds

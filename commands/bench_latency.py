@@ -90,6 +90,8 @@ what each figure means (per trainee count; --json gives them all, under "runs"):
   floor p99             python only: put/echo round trip through a bare Zenoh peer in its own process
   srv echo p99          python only: put/echo round trip through the server's own Zenoh callback
 The window: after --warmup (and, for native, after every trainee's first pose was accepted), --seconds long.
+native: a client whose Join misses its 5 s is started again (client_restarts), up to 3 times per session; a session
+still not publishing is given up and named (sessions_given_up, trainees_publishing): a target is then not met.
 """
 
 
@@ -434,31 +436,40 @@ def process_tree(pid: int) -> list[int]:
 STAGGER_S = 2.0  # native clients start one session after another: the next when the last is publishing, or after this
 
 
-def natives_ready(z: Any, names: list[str], start: Any, deadline_s: float) -> tuple[list[subprocess.Popen], dict[str, float], list[str]]:
+def natives_ready(z: Any, names: list[str], start: Any, deadline_s: float) -> tuple[dict[str, subprocess.Popen], dict[str, float], list[str], list[str]]:
     """Start one native client process per session of ``names`` (``start(j)``) and wait until each trainee has had a pose accepted.
 
     The sessions start one after another (the next once the last is publishing, or ``STAGGER_S`` after it
     started), so the server is not asked for every Join at once. A client that stopped first (on a loaded
-    machine a Join can miss the client's 5 s) is started again, at most 3 times per session in all, and
-    counted; so is one that finished its run before the others were publishing. Returns the processes,
-    when each session was first seen publishing, and why each restart.
+    machine a Join can miss the client's 5 s) is started again, up to 3 times per session, and counted; so
+    is one that finished its run before the others were publishing. A session still not publishing after
+    that, or at the deadline, is given up (its client stopped) and named. Returns the publishing sessions'
+    processes, when each was first seen publishing, why each restart, and the sessions given up.
     """
-    natives: list[subprocess.Popen] = []
-    started: list[float] = []
+    natives: dict[str, subprocess.Popen] = {}
+    started: dict[str, float] = {}
+    tries: dict[str, int] = {n: 0 for n in names}
     ready: dict[str, float] = {}
+    gave_up: list[str] = []
     base: dict[str, dict[str, int]] = {n: {} for n in names}  # accepted counts when its client (re)started
     restarts: list[str] = []
     deadline = time.monotonic() + deadline_s
-    while len(ready) < len(names):
+    order = list(names)
+    while len(ready) + len(gave_up) < len(names):
         now = time.monotonic()
         if now > deadline:
-            raise RuntimeError(f"the native trainees of {len(names) - len(ready)} session(s) never had a pose accepted "
-                               f"({len(restarts)} client restarts); is the machine overloaded?")  # fmt: skip
-        if len(natives) < len(names) and (not natives or names[len(natives) - 1] in ready or now - started[-1] >= STAGGER_S):
-            natives.append(start(len(natives)))
-            started.append(now)
-        statuses = _statuses(z, names[: len(natives)])
-        for j, p in enumerate(natives):
+            for n in names:
+                if n not in ready and n not in gave_up:
+                    gave_up.append(n)
+            break
+        todo = [n for n in order if n not in started]
+        last = max(started, key=started.get) if started else None
+        if todo and (last is None or last in ready or last in gave_up or now - started[last] >= STAGGER_S):
+            natives[todo[0]], started[todo[0]] = start(names.index(todo[0])), now
+        live = [n for n in natives if n not in gave_up]
+        statuses = _statuses(z, live)
+        for n in live:
+            p = natives[n]
             if p.poll() is None:
                 continue
             try:
@@ -466,19 +477,32 @@ def natives_ready(z: Any, names: list[str], start: Any, deadline_s: float) -> tu
                 why = "finished its run before every session was publishing"
             except RuntimeError as exc:
                 why = str(exc)
-            if len(restarts) >= 3 * len(names):
-                raise RuntimeError(f"the native clients kept stopping ({len(restarts)} restarts): {why}")
-            restarts.append(f"{names[j]}: {why}")
-            st = statuses.get(names[j])
-            base[names[j]] = {} if st is None else {t.trainee: t.accepted for t in st.trainees}
-            ready.pop(names[j], None)
-            natives[j] = start(j)
+            restarts.append(f"{n}: {why}")
+            ready.pop(n, None)
+            tries[n] += 1
+            if tries[n] > 3:
+                gave_up.append(n)
+                continue
+            st = statuses.get(n)
+            base[n] = {} if st is None else {t.trainee: t.accepted for t in st.trainees}
+            natives[n], started[n] = start(names.index(n)), time.monotonic()
         now = time.monotonic()
         for n, st in statuses.items():
-            if n not in ready and st is not None and st.trainees and all(t.accepted > base[n].get(t.trainee, 0) for t in st.trainees):
+            if n not in ready and n not in gave_up and st is not None and st.trainees and all(t.accepted > base[n].get(t.trainee, 0) for t in st.trainees):
                 ready[n] = now
         time.sleep(0.1)
-    return natives, ready, restarts
+    for n in gave_up:
+        p = natives.pop(n, None)
+        if p is not None and p.poll() is None:
+            p.kill()
+            p.wait()
+        if p is not None:
+            for f in (p.out_file, p.err_file):  # type: ignore[attr-defined]
+                f.close()
+    if not ready:
+        raise RuntimeError(f"no session's native trainees had a pose accepted ({len(restarts)} client restarts: "
+                           f"{restarts[-1] if restarts else 'none stopped'}); is the machine overloaded?")  # fmt: skip
+    return natives, ready, restarts, gave_up
 
 
 def _bench_one(n: int, args: argparse.Namespace, tmp: Path, client: str = "python") -> dict[str, Any]:
@@ -542,13 +566,14 @@ def _bench_one(n: int, args: argparse.Namespace, tmp: Path, client: str = "pytho
             time.sleep(0.1)
         if client == "native":
             # each client runs on past the window by NATIVE_TAIL_S, and by the later sessions' start (STAGGER_S each at most)
-            durations = [args.seconds + NATIVE_TAIL_S + STAGGER_S * (len(names) - 1 - j) for j in range(len(names))]
-            start = lambda j: native_start(ep, names[j], sessions[names[j]], durations[j], args, tmp)  # noqa: E731
-            natives, ready, restarts = natives_ready(z, names, start, 30.0 + 5.0 * len(names))
+            durations = {n: args.seconds + NATIVE_TAIL_S + STAGGER_S * (len(names) - 1 - j) for j, n in enumerate(names)}
+            start = lambda j: native_start(ep, names[j], sessions[names[j]], durations[names[j]], args, tmp)  # noqa: E731
+            by_session, ready, restarts, gave_up = natives_ready(z, names, start, 30.0 + 5.0 * len(names))
+            natives = list(by_session.values())
             cpu = CpuWindow({"server": process_tree(proc.pid), "clients": [p.pid for p in natives]})
             window_start = max(ready.values()) + args.warmup
             # (a client was seen publishing at ready[...], so it stops before ready + warmup + its duration)
-            window_end = min([window_start + args.seconds] + [ready[n] + args.warmup + d - 0.6 for n, d in zip(names, durations)])
+            window_end = min([window_start + args.seconds] + [ready[n] + args.warmup + durations[n] - 0.6 for n in ready])
             time.sleep(max(0.0, window_start - time.monotonic()))
             cpu.start()
             before = snapshot(z, names)
@@ -557,13 +582,13 @@ def _bench_one(n: int, args: argparse.Namespace, tmp: Path, client: str = "pytho
             after = snapshot(z, names)
             wall = time.monotonic() - t0
             cpu.stop()
-            outs = [native_finish(p, d + args.warmup + 60.0) for p, d in zip(natives, durations)]
+            outs = [native_finish(p, durations[n] + args.warmup + 60.0) for n, p in by_session.items()]
             trainees = [t for o in outs for t in o["per_trainee"]]
             latency = _native_latency(trainees)
-            sent_per_s = sum(int(t["sent"]) / (args.warmup + d) for o, d in zip(outs, durations) for t in o["per_trainee"])
+            sent_per_s = sum(int(t["sent"]) / (args.warmup + durations[n]) for n, o in zip(by_session, outs) for t in o["per_trainee"])
             echo_ms: dict[str, list[float]] = {"zenoh_floor_ms": [], "server_echo_ms": []}
         else:
-            restarts: list[str] = []
+            restarts, gave_up = [], []
             cpu = CpuWindow({"server": process_tree(proc.pid), "clients": [os.getpid()]})
             driver = _Driver(z, sessions, proxies, args.rate, server_id)
             thread = threading.Thread(target=driver.run, name="bench-driver", daemon=True)
@@ -601,6 +626,9 @@ def _bench_one(n: int, args: argparse.Namespace, tmp: Path, client: str = "pytho
             "server_processes": len(cpu.groups["server"]),
             "client_restarts": len(restarts),
             "client_restart_reasons": restarts[:5],
+            # sessions whose trainees never got to publish (their Joins kept timing out): they ran, empty, in the window
+            "sessions_given_up": gave_up,
+            "trainees_publishing": n - sum(len(sessions[g]) for g in gave_up),
         }
     finally:
         for p in natives:
@@ -639,6 +667,10 @@ def format_latency(result: dict[str, Any]) -> str:
             f"{fmt(srv['p99']):>12} {r['tick_overruns']:>9} {r['real_time_fraction']:>9.2f} {cpu['server_s_per_s']:>8.2f} "
             f"{cpu['clients_s_per_s']:>8.2f} {cpu['machine_s_per_s']:>8.2f}"
         )
+    for r in result["runs"]:
+        if r["sessions_given_up"]:
+            lines.append(f"{r['client']} {r['trainees']}: only {r['trainees_publishing']} trainees publishing; sessions given up (Joins kept "
+                         f"timing out): {', '.join(r['sessions_given_up'])}")
     for t in result["targets"]:
         bar = f"p99 <= {t['p99_ms']} ms" + (f", real time >= {t['real_time_fraction']}" if t["real_time_fraction"] else "")
         state = "not run" if t["met"] is None else ("met" if t["met"] else "NOT met")
@@ -654,7 +686,8 @@ def _targets(runs: list[dict[str, Any]], client: str) -> list[dict[str, Any]]:
         met = None
         if run is not None:
             p99 = run["latency_ms"]["p99"]
-            met = p99 is not None and p99 <= p99_ms and (rt is None or run["real_time_fraction"] >= rt)
+            met = (p99 is not None and p99 <= p99_ms and (rt is None or run["real_time_fraction"] >= rt)
+                   and run["trainees_publishing"] == run["trainees"])  # fmt: skip
         out.append({"client": client, "trainees": trainees, "p99_ms": p99_ms, "real_time_fraction": rt, "met": met,
                     "sessions_of": None if run is None else run["trainees_per_session"]})  # fmt: skip
     return out

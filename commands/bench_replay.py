@@ -79,6 +79,7 @@ def synthesize_recording(
     ``server_time_ns`` = their log time + ``server_time_offset_ns`` (the
     runtime stamps both from one clock reading: offset 0).
     """
+    from ..server.messages import SessionMessages
     from ..server.session import SessionCore
     from ..server.config import default_session_toml
 
@@ -106,8 +107,10 @@ def synthesize_recording(
     rt = RecorderThread(rec, max_queue=max_queue).start()
     t0 = time.perf_counter()
 
+    make = SessionMessages.of(core)
+
     def publish(outs: list) -> None:
-        for key, msg in outs:
+        for key, msg in make.messages(outs):
             stamp = WALL_BASE_NS + int(core.tick * core.cfg.dt * 1e9)
             if "server_time_ns" in msg.DESCRIPTOR.fields_by_name:
                 msg.server_time_ns = stamp + server_time_offset_ns  # wall time: replay must ignore it
@@ -241,7 +244,10 @@ def measure_replay_costs(path: str | Path, repeats: int = 3) -> dict[str, float]
             spent += time.perf_counter() - t0
         submit = min(submit, spent)
     n = 200
-    session_state = _best_of(repeats, lambda: [core.session_state() for _ in range(n)]) / n
+    from ..server.messages import SessionMessages
+
+    make = SessionMessages.of(core)
+    session_state = _best_of(repeats, lambda: [make.session_state(core.state_row()) for _ in range(n)]) / n
     return {
         "read": read / max(1, len(messages)) * 1e6,
         "compare": compare / max(1, len(outputs)) * 1e6,

@@ -35,6 +35,7 @@ from typing import Any
 from ..protocol import cocarry_pb2 as pb
 from ..protocol import frames
 from ..recordings.recorder import open_recorder
+from ..server.messages import SessionMessages
 from ..server.runtime import DEFAULT_LISTEN, DEFAULT_RECORD_DIR, ServerConfig, SessionConflictError, SessionSpec, TrainingServer
 
 SESSION = "demo"
@@ -79,12 +80,13 @@ def simulate_team(
     and loss: ``cocarry grade`` grades it the same (the tests grade the shipped scenarios so)."""
     from ..clients.scripted import MotionSpec, make_motion, offset_pose
     from ..recordings.recorder import RecorderThread, SessionRecorder
-    from ..server.session import SessionCore
     from ..server.config import session_task
+    from ..server.session import SessionCore
 
     text = (Path(scenario) if scenario is not None and Path(scenario).exists() else scenario_path(str(scenario or DEFAULT_SCENARIO))).read_text()
     core = SessionCore.from_toml(text, session)
-    state = core.session_state()
+    make = SessionMessages.of(core)
+    state = make.session_state(core.state_row())
     base = {t.trainee: frames.pose_to_matrix(t.proxy) for t in state.trainees}
     motions = {m.trainee: make_motion(MotionSpec(kind="antagonist", target=m.offset, ramp_s=m.ramp_s)) for m in team}
     task = session_task(text)
@@ -109,7 +111,7 @@ def simulate_team(
                                      pose=frames.matrix_to_pose(offset_pose(base[name], motion(core.tick * dt))),
                                      tracking_valid=True)  # fmt: skip
                 recorder.put_input(core.submit(f"cocarry/v1/{session}/{name}/handle", pose.SerializeToString(), now_ns))
-        for key, msg in core.advance(1):
+        for key, msg in make.messages(core.advance(1)):
             stamp = t0_ns + int(round(core.tick * dt * 1e9))
             if "server_time_ns" in msg.DESCRIPTOR.fields_by_name:
                 msg.server_time_ns = stamp
@@ -191,7 +193,7 @@ def _start_dashboard(args: argparse.Namespace) -> Any:
 def summarize(server: TrainingServer) -> dict[str, Any]:
     """What the session did: payload pose, each trainee's wrench and saturation, status counters."""
     core = server.core(SESSION)
-    state = core.session_state()
+    state = SessionMessages.of(core).session_state(core.state_row())
     status = server.status(SESSION)
     out: dict[str, Any] = {
         "session": SESSION,

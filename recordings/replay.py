@@ -641,6 +641,7 @@ def _replay_segment_once(
     fresh_core: Any,
     bulk: bool,
 ) -> ReplayResult:
+    from ..server.messages import SessionMessages
     from ..server.session import SCHEMA_VERSION
     from .replay_core import ReplayCore
 
@@ -674,6 +675,7 @@ def _replay_segment_once(
     t_start = time.perf_counter()
     first_tick = core.tick
     bulk = bulk and all(s.role == "vr" for s in core.slots)
+    make = SessionMessages.of(core)  # the messages of the core's output rows
     comparator = _Comparator(streams.next_output, result, keep_going, out_before, bulk=bulk)
     if bulk:
         from .wire_match import state_fields, trainee_fields
@@ -709,7 +711,7 @@ def _replay_segment_once(
             t0 = time.perf_counter()
             outs = core.advance(n)
             physics_s += time.perf_counter() - t0
-            for key, msg in outs:
+            for key, msg in make.messages(outs):
                 if not comparator.feed(key, msg, core.tick):
                     return False
             if bulk and core.wrench_rows_pending >= BULK_ROWS:  # (SessionStates come ~10 times fewer)
@@ -1196,7 +1198,10 @@ def resimulate_to_recording(
     result to ``out_path`` (inputs as re-judged by the new core, its outputs)."""
     recording = Recording(path)
     config_toml, session = recording.config_toml, recording.session
+    from ..server.messages import SessionMessages
+
     core = make_core(config_toml, session, overrides)
+    make = SessionMessages.of(core)
     new_toml = core.config_toml() if hasattr(core, "config_toml") else config_toml
     first_ns = next((m.log_time_ns for m in recording.messages()), 0)
     dt_ns = core.cfg.dt * 1e9
@@ -1212,7 +1217,7 @@ def resimulate_to_recording(
             while core.tick < tick:
                 outs = core.advance(min(250, tick - core.tick))
                 t_ns = int(first_ns + core.tick * dt_ns)
-                for key, msg in outs:
+                for key, msg in make.messages(outs):
                     rec.write_output(key, msg, t_ns)
                 if progress is not None:
                     progress(core.tick, last_out_tick)

@@ -33,9 +33,9 @@ from ..protocol import cocarry_pb2 as pb
 from ..server import layout
 from ..server.layout import COMMANDS
 from ..server.physics import pack_commands
-from ..server.session import (
-    PHYSICS_ERRORS, SATURATION_BITS, SessionCore, _keep_last_second, _TraineeSlot, wrench_out_message,
-)  # fmt: skip
+from ..server.messages import SessionMessages, wrench_out_message
+from ..server.outputs import SATURATION_BITS, StateRow
+from ..server.session import PHYSICS_ERRORS, SessionCore, _keep_last_second, _TraineeSlot
 from . import compiled_inputs as ci
 
 _SATURATION_BIT_ARRAY = np.array(SATURATION_BITS, dtype=np.int64)
@@ -149,6 +149,7 @@ class ReplayCore(SessionCore):
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
+        self._messages = SessionMessages.of(self)  # (SessionStates the compiled path cannot make rows of)
         self.inputs_compiled = 0  # inputs take_recorded applied on the compiled path (not core state)
         self._wrench_blocks: list[tuple[np.ndarray, ...]] = []  # runs of rows as columns, before the tuples
         self._wrench_traces: list[tuple[np.ndarray, np.ndarray]] = []  # (wrenches, saturated) the rows index
@@ -195,7 +196,7 @@ class ReplayCore(SessionCore):
             slots = tuple((s.status, s.last_seq or 0) for s in self.slots)
             rows.append((self.tick, self._physics_tick * self.model.dt, self.paused, self.recording, self._flat, self.model.wrench_to_lc, slots))
         else:
-            rows.append(self.session_state())
+            rows.append(self._messages.session_state(self.state_row()))
 
     # ---- deferred physics ------------------------------------------------------------
     def defer_physics(self) -> None:
@@ -530,8 +531,7 @@ class ReplayCore(SessionCore):
 
     def _state_message(self, row: tuple) -> pb.SessionState:
         """A collected row as its SessionState message."""
-        tick, sim_time, paused, recording, flat, wrench_to_lc, slots = row
-        return self._session_state_of(tick, sim_time, paused, recording, flat, wrench_to_lc, slots)
+        return self._messages.session_state(StateRow(*row))
 
     def state_messages(self, rows: StateRows) -> list[pb.SessionState]:
         """The SessionStates of ``rows``, as the live core builds them (server_time_ns 0)."""

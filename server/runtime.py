@@ -98,9 +98,9 @@ from google.protobuf.message import Message
 
 from ..protocol import codec, keys
 from ..protocol import cocarry_pb2 as pb
-from .config import default_config
-from .session import SessionCore
-from .config import CoreParams, parse_session_toml
+from .config import CoreParams, default_config, parse_session_toml
+from .messages import SessionMessages
+from .session import Outputs, SessionCore
 
 log = logging.getLogger("cocarry.runtime")
 
@@ -332,6 +332,7 @@ class _SessionRuntime:
     def __init__(self, server: "TrainingServer", core: SessionCore) -> None:
         self.server = server
         self.core = core
+        self.messages = SessionMessages.of(core)  # its output rows' messages
         self.name = core.session
         self.dt_ns = int(round(core.cfg.dt * 1e9))
         self.batch_ticks = max(1, round(server.config.batch_ms * 1e6 / self.dt_ns))
@@ -1245,13 +1246,15 @@ class TrainingServer:
         query.reply(query.key_expr, reply.SerializeToString())
         log.info("session %s: join %s -> %s %s", srt.name, key.split("/")[-2], reply.accepted, reply.reason)
 
-    def _publish(self, srt: _SessionRuntime, outputs: list[tuple[str, Message]]) -> None:
+    def _publish(self, srt: _SessionRuntime, outputs: Outputs) -> None:
         if not outputs:
             return
         now_ns = time.time_ns()
         core = srt.core
         alpha = self.config.status_latency_alpha
-        for key, msg in outputs:
+        make = srt.messages
+        for key, row in outputs:
+            msg = make.message(row)  # the core speaks rows; the wire, messages
             if not self._finite_output(msg):  # (the core's guard stops these first: this is the belt to its braces)
                 self._session_failed(srt, f"a non-finite {type(msg).__name__} for {key}")
                 return

@@ -72,16 +72,18 @@ from typing import Any
 
 import numpy as np
 import pinocchio as pin
-from google.protobuf.message import Message
 
 from ..protocol import codec, frames, keys
 from ..protocol import cocarry_pb2 as pb
 from .config import RUNTIME_TABLE, CoreParams, SessionConfig, parse_session_toml, session_toml
+from .outputs import StateRow, WrenchRow, saturation_mask
+
+Outputs = list[tuple[str, "WrenchRow | StateRow | pb.Error"]]
+"""What :meth:`SessionCore.advance` returns: (key, row) pairs in publication order."""
 from .layout import COMMANDS, STATE
 from .spatial import RotationVectorBetween, TransInv
 
 ROLE_OF_CONFIG = {"vr": pb.ROLE_VR_HANDLE, "real": pb.ROLE_REAL_ROBOT}
-SATURATION_BITS = (1, 2, 4, 8, 16, 32)  # SaturationBit values in wrench order [fx fy fz tx ty tz]
 SCHEMA_VERSION = keys.SCHEMA_VERSION
 _ACTIVE = pb.TRAINEE_STATUS_ACTIVE
 _STALE = pb.TRAINEE_STATUS_STALE
@@ -112,24 +114,6 @@ def _checkpoint_text(capture: dict[str, Any]) -> str:
     data["error_pending"] = [[n, c, e.SerializeToString().hex()] for (n, c), e in capture["error_pending"].items()]
     data["physics"] = {k: v.tolist() for k, v in capture["physics"].to_arrays().items()}
     return json.dumps(data, separators=(",", ":"))
-
-
-def wrench_out_message(
-    session: str, trainee: str, frame: str, tick: int, sim_time: float, answers_seq: int, answers_client_time_ns: int,
-    saturation: int, status: int, wrench: list[float],
-) -> pb.WrenchOut:  # fmt: skip
-    """A WrenchOut (server_time_ns 0, no proxy_command) from its fields; ``wrench`` = [f, τ].
-
-    >>> wrench_out_message("s", "a", "proxy/a", 7, 0.007, 3, 0, 0, 1, [1.0, 0, 0, 0, 0, 0]).wrench.force.x
-    1.0
-    """
-    msg = pb.WrenchOut(
-        schema_version=SCHEMA_VERSION, session=session, trainee=trainee, tick=tick, sim_time=sim_time, answers_seq=answers_seq,
-        answers_client_time_ns=answers_client_time_ns, frame=frame, saturation=saturation, status=status,
-    )  # fmt: skip
-    f, t = msg.wrench.force, msg.wrench.torque
-    f.x, f.y, f.z, t.x, t.y, t.z = wrench
-    return msg
 
 
 def _keep_last_second(times: deque) -> None:
@@ -849,18 +833,19 @@ class SessionCore:
         kick = self._kick if self.tick < self._kick_until else _ZERO6
         return self._inputs_cls(handle_T=handle_T, handle_active=active, measured_wrench=measured, kick_wrench=kick)
 
-    def advance(self, n_ticks: int) -> list[tuple[str, Message]]:
-        """Run ``n_ticks`` physics ticks; return the outputs produced, in order.
+    def advance(self, n_ticks: int) -> Outputs:
+        """Run ``n_ticks`` physics ticks; return the outputs produced, in order, as (key, row) pairs
+        (:mod:`cocarry.server.outputs`; ``server.messages.SessionMessages`` makes their messages).
 
-        Pending Errors come first, then per tick: WrenchOut(s) and, on its
-        schedule, the SessionState. While paused the physics does not step but
+        Pending Errors come first, then per tick: WrenchRow(s) and, on its
+        schedule, the StateRow. While paused the physics does not step but
         ticks, timeouts and outputs go on.
 
         The compiled path runs every quiet stretch (no status change, SessionState or
         Error flush due before its last tick) in one call; its outputs are the same, tick
         for tick, as stepping one tick at a time (``tests/test_session_batching.py``).
         """
-        out: list[tuple[str, Message]] = []
+        out: Outputs = []
         if self._errors:
             self._flush_errors(out, force_due=False)
         remaining = int(n_ticks)
@@ -875,7 +860,7 @@ class SessionCore:
             self._scheduled_outputs(out)
         return out
 
-    def _advance_one(self, out: list[tuple[str, Message]]) -> None:
+    def _advance_one(self, out: Outputs) -> None:
         """One tick through :meth:`SessionModel.step` (and none while paused)."""
         if not self.paused:
             try:
@@ -890,7 +875,7 @@ class SessionCore:
         sim_time = float(st.time)
         self._wrench_stretch(out, self.tick, st.wrench[None], st.saturated[None], lambda _j: sim_time)
 
-    def _physics_refused(self, out: list[tuple[str, Message]], what: str) -> None:
+    def _physics_refused(self, out: Outputs, what: str) -> None:
         """The physics refused to step (a bug or an impossible state): keep the last good state,
         pause, and say so; the instructor can reset."""
         self.paused = True
@@ -934,7 +919,7 @@ class SessionCore:
             return f"the payload turns at {spin:.4g} rad/s (envelope {env['spin_rad_s']:g} rad/s)"
         return None
 
-    def _advance_compiled(self, k: int, out: list[tuple[str, Message]]) -> int:
+    def _advance_compiled(self, k: int, out: Outputs) -> int:
         """``k`` quiet ticks in one :meth:`SessionModel.advance_flat` call, WrenchOuts from its traces;
         returns the ticks done (1 if the physics refused them: the session pauses, as in :meth:`_advance_one`)."""
         try:
@@ -953,7 +938,7 @@ class SessionCore:
         return k
 
     def _wrench_stretch(
-        self, out: list[tuple[str, Message]], tick0: int, wrenches: np.ndarray, saturated: np.ndarray,
+        self, out: Outputs, tick0: int, wrenches: np.ndarray, saturated: np.ndarray,
         sim_time_of: Callable[[int], float],
     ) -> None:  # fmt: skip
         """The ticks ``tick0 + 1 ..`` of a stretch whose per-tick wrenches and flags are ``wrenches`` /
@@ -985,13 +970,13 @@ class SessionCore:
             s.answer_pending = False
         return due
 
-    def _wrench_outputs(self, out: list[tuple[str, Message]], wrench: list, saturated: list, sim_time: float) -> None:
+    def _wrench_outputs(self, out: Outputs, wrench: list, saturated: list, sim_time: float) -> None:
         """The WrenchOuts due at the current tick, from that tick's wrenches and flags (per trainee, as lists)."""
         for s in self._due_wrench_slots():
-            out.append((self.wrench_keys[s.name], self._wrench_out(s, wrench[s.index], saturated[s.index], sim_time)))
+            out.append((self.wrench_keys[s.name], self._wrench_row(s, wrench[s.index], saturated[s.index], sim_time)))
 
 
-    def _scheduled_outputs(self, out: list[tuple[str, Message]]) -> None:
+    def _scheduled_outputs(self, out: Outputs) -> None:
         """The SessionState and throttled Errors due at the current tick."""
         slot_no = self._state_slot_at(self.tick)
         if slot_no > self._state_slot:
@@ -1000,9 +985,9 @@ class SessionCore:
         if self._error_pending and self.tick % self._error_ticks == 0:
             self._flush_errors(out, force_due=True)
 
-    def _state_due(self, out: list[tuple[str, Message]]) -> None:
+    def _state_due(self, out: Outputs) -> None:
         """The SessionState of the current tick, due on the schedule (replay's core keeps it as a row)."""
-        out.append((self.state_key, self.session_state()))
+        out.append((self.state_key, self.state_row()))
 
     def _states_end_stretches(self) -> bool:
         """Whether a compiled stretch stops at each SessionState due (replay's core, deferring its physics,
@@ -1089,7 +1074,7 @@ class SessionCore:
             c = self._commands = dataclasses.replace(c, max_extrapolation_s=self.params.max_extrapolation_s, kick=self._kick.copy(), kick_until=self._kick_until)
         return c
 
-    def _flush_errors(self, out: list[tuple[str, Message]], force_due: bool) -> None:
+    def _flush_errors(self, out: Outputs, force_due: bool) -> None:
         for err in self._errors:
             out.append((self.error_key, err))
         self._errors.clear()
@@ -1100,90 +1085,23 @@ class SessionCore:
                     del self._error_pending[throttle_key]
                     out.append((self.error_key, err))
 
-    # ---- output messages ----------------------------------------------------------
-    # Built field by field from Python floats (frames.fill_*_unchecked) rather than
-    # through the checked frames.* functions: a 2-trainee session builds ~700 of
-    # these per simulated second, and the bytes are the same (tests/test_frames.py, tests/test_session_core.py).
-    @staticmethod
-    def _saturation_mask(saturated: list) -> int:
-        """SATURATION_BITS of one trainee's six flags."""
-        mask = 0
-        for bit, flag in zip(SATURATION_BITS, saturated):
-            if flag:
-                mask |= bit
-        return mask
-
-    def _wrench_out(self, s: _TraineeSlot, wrench: list, saturated: list, sim_time: float) -> pb.WrenchOut:
+    # ---- outputs, as rows (server/outputs.py; server/messages.py makes the messages) ------------------
+    def _wrench_row(self, s: _TraineeSlot, wrench: list, saturated: list, sim_time: float) -> WrenchRow:
         """The trainee's WrenchOut at the current tick, from its wrench [f, τ] and saturation flags then."""
-        msg = wrench_out_message(
-            self.session, s.name, self.proxy_frames[s.index], self.tick, sim_time, s.last_seq or 0, s.last_client_time_ns,
-            self._saturation_mask(saturated) if any(saturated) else 0, s.status, wrench,
+        return WrenchRow(
+            s.index, self.tick, sim_time, s.last_seq or 0, s.last_client_time_ns, saturation_mask(saturated), s.status, wrench,
+            self.state.proxy_T[s.index].copy() if s.role == "real" else None,
         )  # fmt: skip
-        if s.role == "real":
-            frames.fill_pose_unchecked(msg.proxy_command, self.state.proxy_T[s.index])
-        return msg
 
-    def session_state(self) -> pb.SessionState:
-        """The SessionState of the current tick (server_time_ns 0)."""
+    def state_row(self) -> StateRow:
+        """The SessionState of the current tick, as a row."""
         self._run_late_physics()
         if self.model.fused:
             flat, sim_time = self._flat, self._physics_tick * self.model.dt
         else:
             flat, sim_time = self.model.flatten(self.state), float(self.state.time)
         slots = tuple((s.status, s.last_seq or 0) for s in self.slots)
-        return self._session_state_of(self.tick, sim_time, self.paused, self.recording, flat, self.model.wrench_to_lc, slots)
-
-    def _session_state_of(
-        self, tick: int, sim_time: float, paused: bool, recording: bool, flat: np.ndarray, wrench_to_lc: np.ndarray,
-        slots: tuple[tuple[int, int], ...],
-    ) -> pb.SessionState:  # fmt: skip
-        """A SessionState from a flat physics state (:data:`layout.STATE`) and each trainee's (status, last_seq)."""
-        from .kernels import GENERATION_FLAG_W
-        from .physics import team_and_internal_wrench
-
-        n = len(self.slots)
-        state = STATE.views(flat, n=n)
-        msg = pb.SessionState(
-            schema_version=SCHEMA_VERSION,
-            session=self.session,
-            tick=tick,
-            sim_time=sim_time,
-            paused=paused,
-            recording=recording,
-        )
-        team, internal = team_and_internal_wrench(wrench_to_lc, state.wrench)
-        # every pose's quaternion in one call (payload, then proxies, end effectors, handles), and its position
-        poses = np.concatenate([state.payload_T[None], state.proxy_T, state.ee_T, state.handle_T])
-        quaternions = frames.quaternions_of_rotations(poses[:, :3, :3]).tolist()
-        positions = poses[:, :3, 3].tolist()
-        frames.fill_pose_parts_unchecked(msg.payload_pose, positions[0], quaternions[0])
-        frames.fill_twist_unchecked(msg.payload_twist, state.payload_V)
-        frames.fill_wrench_unchecked(msg.team_wrench, team)
-        frames.fill_wrench_unchecked(msg.internal_wrench, internal)
-        wrenches, saturated, energies = state.wrench.tolist(), state.saturated.tolist(), state.energy.tolist()
-        for s, (status, last_seq) in zip(self.slots, slots):
-            i = s.index
-            # the coupling's passivity observer (kernels.ENERGY_*, in column order)
-            to_payload, from_payload, from_hand, stored, balance_rate = energies[i]
-            trainee = msg.trainees.add(
-                trainee=s.name,
-                role=ROLE_OF_CONFIG[s.role],
-                status=status,
-                saturation=self._saturation_mask(saturated[i]),
-                last_seq=last_seq,
-                energy_to_payload_j=to_payload,
-                energy_from_payload_j=from_payload,
-                energy_from_hand_j=from_hand,
-                energy_stored_j=stored,
-                energy_balance_rate_w=balance_rate,
-                generating_energy=balance_rate < -GENERATION_FLAG_W,
-            )
-            frames.fill_pose_parts_unchecked(trainee.proxy, positions[1 + i], quaternions[1 + i])
-            frames.fill_pose_parts_unchecked(trainee.end_effector, positions[1 + n + i], quaternions[1 + n + i])
-            frames.fill_pose_parts_unchecked(trainee.handle, positions[1 + 2 * n + i], quaternions[1 + 2 * n + i])
-            w = trainee.wrench
-            w.force.x, w.force.y, w.force.z, w.torque.x, w.torque.y, w.torque.z = wrenches[i]
-        return msg
+        return StateRow(self.tick, sim_time, self.paused, self.recording, flat, self.model.wrench_to_lc, slots)
 
     def status(self) -> pb.Status:
         """The Status fields the core knows (the runtime adds server_id, overruns, rates, latency)."""

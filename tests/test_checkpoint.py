@@ -11,6 +11,7 @@ from cocarry.protocol import cocarry_pb2 as pb
 from cocarry.protocol import keys
 from cocarry.server.config import default_config
 from cocarry.server.session import SessionCore
+from core_messages import advance
 from test_session_batching import PARAMS, S, _script
 
 SET_DT1 = pb.Command(schema_version=1, session=S)
@@ -41,11 +42,11 @@ def _run(core: SessionCore, events: list[tuple[int, str, bytes]], split: int | N
     taken = None
     for tick, key, payload in events:
         if split is not None and taken is None and tick >= split:
-            out += [k.encode() + m.SerializeToString() for k, m in core.advance(split - core.tick)]
+            out += [k.encode() + m.SerializeToString() for k, m in advance(core, split - core.tick)]
             taken = core.checkpoint_json()
             core = SessionCore.from_checkpoint(core.config_toml(), S, taken)
         if core.tick < tick:
-            out += [k.encode() + m.SerializeToString() for k, m in core.advance(tick - core.tick)]
+            out += [k.encode() + m.SerializeToString() for k, m in advance(core, tick - core.tick)]
         _apply(core, key, payload, tick)
     return out, taken, core
 
@@ -86,10 +87,10 @@ def test_checkpoint_round_trips_and_names_live_changes():
 def test_a_checkpoint_differs_when_the_state_does():
     a = SessionCore(default_config(2), S, PARAMS)
     b = SessionCore(default_config(2), S, PARAMS)
-    a.advance(10)
-    b.advance(10)
+    advance(a, 10)
+    advance(b, 10)
     assert a.checkpoint_json() == b.checkpoint_json()
-    b.advance(1)
+    advance(b, 1)
     assert a.checkpoint_json() != b.checkpoint_json()
 
 
@@ -108,7 +109,7 @@ def test_the_per_tick_path_restores_too():
                 m = pb.MeasuredWrench(schema_version=1, session="lab", trainee="robot1", seq=tick + 1,
                                       wrench=frames.wrench_to_msg([5.0 * (tick % 9), 0, 1, 0, 0.1, 0]))  # fmt: skip
                 core.submit(keys.measured_wrench_key("lab", "robot1"), m.SerializeToString(), tick * 1_000_000)
-            out += [k.encode() + m.SerializeToString() for k, m in core.advance(1)]
+            out += [k.encode() + m.SerializeToString() for k, m in advance(core, 1)]
         return out
 
     straight = SessionCore.from_toml(toml, "lab")

@@ -15,6 +15,7 @@ from cocarry.protocol import frames, keys
 from cocarry.server.config import default_config
 from cocarry.server.session import SessionCore
 from cocarry.server.config import CoreParams
+from core_messages import advance
 
 S = "fz"
 
@@ -102,12 +103,12 @@ def _drive(core, events, split=None, chunk=None):
         if split is not None and not restored and tick >= split:
             while core.tick < split:
                 n = split - core.tick if chunk is None else min(chunk, split - core.tick)
-                out += [k.encode() + m.SerializeToString() for k, m in core.advance(n)]
+                out += [k.encode() + m.SerializeToString() for k, m in advance(core, n)]
             core = SessionCore.from_checkpoint(core.config_toml(), S, core.checkpoint_json())
             restored = True
         while core.tick < tick:
             n = tick - core.tick if chunk is None else min(chunk, tick - core.tick)
-            out += [k.encode() + m.SerializeToString() for k, m in core.advance(n)]
+            out += [k.encode() + m.SerializeToString() for k, m in advance(core, n)]
         _apply(core, key, payload, tick)
     return out, core
 

@@ -24,6 +24,7 @@ from cocarry.server.config import default_config
 from cocarry.recordings.replay_core import ReplayCore
 from cocarry.server.session import ROLE_OF_CONFIG, SCHEMA_VERSION, SessionCore
 from cocarry.server.config import CoreParams
+from core_messages import advance
 
 S = "ci"
 NAMES = ("trainee1", "trainee2")
@@ -160,7 +161,7 @@ def record(
         command(2500, reset=True)
     recs = []
     for tick, receive, key, payload in sorted(events, key=lambda e: (e[0], e[1])):
-        core.advance(tick - core.tick)
+        advance(core, tick - core.tick)
         if key.endswith("/control"):
             recs.append(core.command(payload, receive)[1])
         else:
@@ -203,7 +204,7 @@ def compare(recs: list[pb.RecordedInput], params: CoreParams, run: int = 97, max
         chunk = recs[k : k + run]
         out_one: list = []
         for rec in chunk:
-            out_one += one.advance(rec.apply_tick - one.tick)
+            out_one += advance(one, rec.apply_tick - one.tick)
             one.apply_recorded(rec)
         out_runs: list = []
         batch = runs.input_batch(chunk)
@@ -219,14 +220,14 @@ def compare(recs: list[pb.RecordedInput], params: CoreParams, run: int = 97, max
                 early += 1
                 i = j
                 continue
-            out_runs += runs.advance(chunk[j].apply_tick - runs.tick)
+            out_runs += advance(runs, chunk[j].apply_tick - runs.tick)
             runs.apply_recorded(chunk[j])
             i = j + 1
         assert runs.tick == one.tick
         assert runs.checkpoint_json() == one.checkpoint_json(), f"core state differs after input {k + len(chunk)}"
         assert _outputs(runs, out_runs) == _outputs(one, out_one), f"outputs differ before input {k + len(chunk)}"
     end = recs[-1].apply_tick + 300  # and on past the last input: timeouts, the schedule
-    assert _outputs(runs, runs.advance(end - runs.tick)) == _outputs(one, one.advance(end - one.tick))
+    assert _outputs(runs, advance(runs, end - runs.tick)) == _outputs(one, advance(one, end - one.tick))
     assert runs.checkpoint_json() == one.checkpoint_json()
     assert max_ticks is None or early > 0
     return compiled / len(recs)
@@ -281,7 +282,7 @@ def test_silences_and_let_go_trainees_run_compiled_and_in_pieces_of_max_ticks():
     core = _deferred_core(params)
     share = compare(recs, params, run=300, max_ticks=150)
     for rec in recs:  # (what the statuses went through, from the Python path)
-        core.advance(rec.apply_tick - core.tick)
+        advance(core, rec.apply_tick - core.tick)
         core.apply_recorded(rec)
         rows = core.take_wrench_rows()
         statuses |= set(rows.status.tolist()) if rows is not None else set()
@@ -301,7 +302,7 @@ def test_a_turn_at_the_rotation_limit_is_left_to_python():
     recs = []
     for k in range(1, 16):
         tick = 11 * k
-        live.advance(tick - live.tick)
+        advance(live, tick - live.tick)
         msg = _pose_msg(live, 0, k, tick)
         last = live.slots[0].raw_quat
         msg.pose.orientation.CopyFrom(_turned(last, params.max_rotation_jump_rad + turns[k], _axis(rng)) if k in turns
@@ -315,7 +316,7 @@ def test_a_turn_at_the_rotation_limit_is_left_to_python():
         i = core.take_recorded(batch, i)
         if i < len(recs):
             python.append(i)
-            core.advance(recs[i].apply_tick - core.tick)
+            advance(core, recs[i].apply_tick - core.tick)
             core.apply_recorded(recs[i])
             i += 1
     # the grab, the refusal (and, while its Error is pending, what follows), the hair below the limit
@@ -339,7 +340,7 @@ def test_inputs_out_of_order_are_refused_before_anything_is_applied():
     while i < 20:  # (the first poses anchor: Python's)
         i = core.take_recorded(first, i)
         if i < 20:
-            core.advance(recs[i].apply_tick - core.tick)
+            advance(core, recs[i].apply_tick - core.tick)
             core.apply_recorded(recs[i])
             i += 1
     assert core.inputs_compiled > 10
@@ -474,7 +475,7 @@ def test_state_rows_of_compiled_runs_become_messages_when_the_model_leaves_the_c
         while i < len(recs):
             i = core.take_recorded(batch, i) if compiled else i
             if i < len(recs):
-                core.advance(recs[i].apply_tick - core.tick)
+                advance(core, recs[i].apply_tick - core.tick)
                 core.apply_recorded(recs[i])
                 i += 1
         assert (core.inputs_compiled > 0) == compiled
@@ -483,7 +484,7 @@ def test_state_rows_of_compiled_runs_become_messages_when_the_model_leaves_the_c
         core.cfg, core.model = cfg, core.model.with_config(cfg)
         assert not core.model.fused
         core.state = state
-        core.advance(40)
+        advance(core, 40)
         taken = core.take_state_rows()
         assert isinstance(taken, list)
         return [m.SerializeToString() for m in taken]
@@ -500,24 +501,24 @@ def test_a_run_cut_by_max_ticks_at_a_status_change_is_where_python_would_be(what
     core = ReplayCore(default_config(2), S, params)
     recs = []
     for k, tick in enumerate([10, 20, 30, 40, 50, 400], 1):
-        core.advance(tick - core.tick)
+        advance(core, tick - core.tick)
         for i in range(2):
             recs.append(core.submit(keys.handle_key(S, NAMES[i]), _pose_msg(core, i, k, tick).SerializeToString(), tick * 10**6))
     change = 50 + (21 if what == "stale" else 81)  # the first tick whose age is past the limit
     compiled, python = _deferred_core(params), _deferred_core(params)
     for core in (compiled, python):
-        core.advance(10)
+        advance(core, 10)
         core.apply_recorded(recs[0])
         core.apply_recorded(recs[1])
     batch = compiled.input_batch(recs)
     i = compiled.take_recorded(batch, 2, max_ticks=change - compiled.tick)
     assert compiled.tick == change and recs[i].apply_tick == 400
     for rec in recs[2:i]:
-        python.advance(rec.apply_tick - python.tick)
+        advance(python, rec.apply_tick - python.tick)
         python.apply_recorded(rec)
-    python.advance(change - python.tick)
+    advance(python, change - python.tick)
     assert compiled.checkpoint_json() == python.checkpoint_json()
     j = compiled.take_recorded(batch, i, max_ticks=1)  # and on from there: the update, one tick
-    python.advance(1)
+    advance(python, 1)
     assert j == i and compiled.checkpoint_json() == python.checkpoint_json()
     assert compiled.slots[0].status == (pb.TRAINEE_STATUS_STALE if what == "stale" else pb.TRAINEE_STATUS_RELEASED)

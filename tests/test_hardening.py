@@ -25,6 +25,7 @@ from cocarry.server.config import default_config
 from cocarry.server.runtime import ServerConfig, SessionSpec, TrainingServer
 from cocarry.server.session import SessionCore
 from cocarry.server.config import CoreParams, session_toml
+from core_messages import advance
 from test_runtime import (
     COCARRY,
     PoseSender,
@@ -113,7 +114,7 @@ class MovingTrainees:
                 msg = pb.HandlePose(schema_version=keys.SCHEMA_VERSION, session=S, trainee=name, seq=self.seq[i],
                                     client_time_ns=now, pose=frames.matrix_to_pose(T), tracking_valid=True)
                 core.submit(keys.handle_key(S, name), msg.SerializeToString(), now)
-            out += core.advance(min(11, end - core.tick))
+            out += advance(core, min(11, end - core.tick))
         return out
 
 

@@ -13,6 +13,7 @@ from cocarry.commands.bench_replay import synthesize_recording
 from cocarry.recordings.reader import Recording, RecordedMessage
 from cocarry.recordings.recorder import CHECKPOINT_TOPIC, SessionRecorder
 from cocarry.recordings.replay import checkpoints, replay
+from core_messages import advance
 from test_replay import edit_output, rewrite
 
 SECONDS = 3.0
@@ -310,7 +311,7 @@ def test_checkpoints_are_made_on_the_recorder_thread_and_one_that_fails_is_count
     def broken() -> pb.Checkpoint:
         raise RuntimeError("a bug")
 
-    core.advance(50)  # the capture is of the state when it was taken, not when it is made
+    advance(core, 50)  # the capture is of the state when it was taken, not when it is made
     rec = SessionRecorder(tmp_path / "lazy.mcap", "lazy", core.config_toml())
     rt = RecorderThread(rec, name="rec-thread").start()
     assert rt.put_checkpoint(make, 1) and rt.put_checkpoint(broken, 2) and rt.put_checkpoint(core.checkpoint_later(), 3)

@@ -10,6 +10,7 @@ from cocarry.protocol import frames, keys
 from cocarry.server.config import default_config
 from cocarry.server.session import SessionCore
 from cocarry.server.config import CoreParams
+from core_messages import advance
 
 S = "batch"
 PARAMS = CoreParams(release_timeout_s=0.08, stale_after_s=0.03, error_interval_s=0.05)
@@ -50,7 +51,7 @@ def _run(chunked: bool) -> tuple[list[bytes], SessionCore]:
     for tick, key, payload in _script() + [(1000, "", b"")]:
         while core.tick < tick:
             n = tick - core.tick if chunked else 1
-            out += [k.encode() + m.SerializeToString() for k, m in core.advance(n)]
+            out += [k.encode() + m.SerializeToString() for k, m in advance(core, n)]
         if key.endswith("/control"):
             core.command(payload, tick * 1_000_000)
         elif key:
@@ -75,8 +76,8 @@ def test_the_state_schedule_is_the_same_in_chunks_at_an_awkward_rate():
     slot boundary where two roundings of the product differ)."""
     params = CoreParams(state_rate_hz=182.9268292652439)
     one, many = SessionCore(default_config(2), S, params), SessionCore(default_config(2), S, params)
-    ticks_one = [m.tick for _ in range(400) for _k, m in one.advance(1) if isinstance(m, pb.SessionState)]
-    ticks_many = [m.tick for _k, m in many.advance(400) if isinstance(m, pb.SessionState)]
+    ticks_one = [m.tick for _ in range(400) for _k, m in advance(one, 1) if isinstance(m, pb.SessionState)]
+    ticks_many = [m.tick for _k, m in advance(many, 400) if isinstance(m, pb.SessionState)]
     assert len(ticks_one) == 73 and ticks_one == ticks_many
 
 

@@ -14,6 +14,7 @@ from cocarry.server.config import TraineeConfig, default_config
 from cocarry.server.session import SessionCore
 from cocarry.server.config import CoreParams, parse_session_toml, session_toml
 from cocarry.server.spatial import TransInv
+from core_messages import advance, session_state
 
 S = "unit"
 FAST = CoreParams(release_timeout_s=0.1, stale_after_s=0.03)
@@ -72,7 +73,7 @@ def scripted_session(core: SessionCore) -> list[bytes]:
             core.submit(keys.handle_key(S, "trainee1"), b"\x01\x02garbage", core.tick * 1_000_000)
         if k == 20:
             core.command(pb.Command(schema_version=1, session=S, kick=pb.Kick(wrench=frames.wrench_to_msg([50, 0, 0, 0, 0, 0]), duration=0.02)).SerializeToString(), core.tick * 1_000_000)
-        out += [m.SerializeToString() for _k, m in core.advance(11)]
+        out += [m.SerializeToString() for _k, m in advance(core, 11)]
     return out
 
 
@@ -95,13 +96,13 @@ def test_apply_recorded_replays_bit_for_bit():
         if k == 5:
             _reply, rec = live.command(pb.Command(schema_version=1, set_parameter=pb.SetParameter(key="trainees.0.force_limit", value=300.0)).SerializeToString(), 7)
             recorded.append(rec)
-        outputs += [m.SerializeToString() for _k, m in live.advance(9)]
+        outputs += [m.SerializeToString() for _k, m in advance(live, 9)]
     replay = make_core()
     replayed: list[bytes] = []
     for rec in recorded:
-        replayed += [m.SerializeToString() for _k, m in replay.advance(rec.apply_tick - replay.tick)]
+        replayed += [m.SerializeToString() for _k, m in advance(replay, rec.apply_tick - replay.tick)]
         replay.apply_recorded(rec)
-    replayed += [m.SerializeToString() for _k, m in replay.advance(live.tick - replay.tick)]
+    replayed += [m.SerializeToString() for _k, m in advance(replay, live.tick - replay.tick)]
     assert replayed == outputs
     assert replay.cfg.trainees[0].force_limit == 300.0
 
@@ -142,7 +143,7 @@ def test_outputs_carry_exactly_the_checked_frame_conversions():
             submit_pose(core, "trainee1", k + 1, moved(base, dx=0.004 * k / 3, dz=-0.003 * k / 3))
             measured = pb.MeasuredWrench(schema_version=1, seq=k + 1, wrench=frames.wrench_to_msg([90.0, -13.0 * k, 5.0, 0, 1.0, -2.0]))
             core.submit(keys.measured_wrench_key(S, "trainee2"), measured.SerializeToString(), core.tick * 1_000_000)
-        for _key, m in core.advance(1):  # one tick: every output describes the state after it
+        for _key, m in advance(core, 1):  # one tick: every output describes the state after it
             check_built_with_checked_frames(core, m)
             checked.append(m)
     assert sum(isinstance(m, pb.SessionState) for m in checked) >= 7
@@ -151,7 +152,7 @@ def test_outputs_carry_exactly_the_checked_frame_conversions():
 
 def test_output_schedule_250hz_wrench_60hz_state():
     core = make_core()
-    out = core.advance(1000)
+    out = advance(core, 1000)
     for name in core.trainee_names:
         assert len(wrenches(out, name)) == 250
     states = [m for _k, m in out if isinstance(m, pb.SessionState)]
@@ -162,9 +163,9 @@ def test_output_schedule_250hz_wrench_60hz_state():
 
 def test_prompt_answer_on_the_tick_after_a_pose():
     core = make_core()
-    core.advance(1)  # tick 1: not a wrench tick
+    advance(core, 1)  # tick 1: not a wrench tick
     submit_pose(core, "trainee1", 1, proxy(core, 0))
-    out = core.advance(1)
+    out = advance(core, 1)
     w = wrenches(out, "trainee1")
     assert [m.tick for m in w] == [2] and w[0].answers_seq == 1
     assert wrenches(out, "trainee2") == []  # the other trainee keeps the 250 Hz schedule
@@ -175,16 +176,16 @@ def test_silent_trainee_is_released_with_zero_wrench():
     base = proxy(core, 0)
     for k in range(20):  # pull trainee 1 well away: a real wrench
         submit_pose(core, "trainee1", k + 1, moved(base, dx=-0.01 * k))
-        core.advance(11)
-    held = wrenches(core.advance(4), "trainee1")[-1]
+        advance(core, 11)
+    held = wrenches(advance(core, 4), "trainee1")[-1]
     assert held.status in (pb.TRAINEE_STATUS_ACTIVE, pb.TRAINEE_STATUS_STALE)
     assert abs(held.wrench.force.x) > 10.0
-    out = core.advance(150)  # silent for 0.15 s > the 0.1 s timeout
+    out = advance(core, 150)  # silent for 0.15 s > the 0.1 s timeout
     statuses = [m.status for m in wrenches(out, "trainee1")]
     assert pb.TRAINEE_STATUS_STALE in statuses and statuses[-1] == pb.TRAINEE_STATUS_RELEASED
     assert frames.msg_to_wrench(wrenches(out, "trainee1")[-1].wrench).tolist() == [0.0] * 6
     assert core.status().trainees[0].status == pb.TRAINEE_STATUS_RELEASED
-    assert core.session_state().trainees[0].status == pb.TRAINEE_STATUS_RELEASED
+    assert session_state(core).trainees[0].status == pb.TRAINEE_STATUS_RELEASED
 
 
 def resume_far_away(reanchor: bool) -> tuple[SessionCore, float]:
@@ -193,14 +194,14 @@ def resume_far_away(reanchor: bool) -> tuple[SessionCore, float]:
     base = proxy(core, 0)
     for k in range(10):
         submit_pose(core, "trainee1", k + 1, base)
-        core.advance(11)
-    core.advance(150)
+        advance(core, 11)
+    advance(core, 150)
     assert core.slots[0].status == pb.TRAINEE_STATUS_RELEASED
     far = moved(base, dx=1.5)
     out = []
     for k in range(1, 11):
         assert submit_pose(core, "trainee1", k, far).accepted  # no jump / stale-seq rejection after a release
-        out += core.advance(11)
+        out += advance(core, 11)
     resumed = wrenches(out, "trainee1")
     assert resumed[-1].status == pb.TRAINEE_STATUS_ACTIVE
     return core, max(float(np.abs(frames.msg_to_wrench(m.wrench)).max()) for m in resumed)
@@ -219,13 +220,13 @@ def test_extrapolation_is_bounded_then_held():
     base = proxy(core, 0)
     for k in range(5):  # 0.9 m/s along y, 10 ms apart (client times)
         submit_pose(core, "trainee1", k + 1, moved(base, dy=0.009 * k), t_ns=k * 10_000_000)
-        core.advance(10)
+        advance(core, 10)
     last_y = base[1, 3] + 0.009 * 4
-    core.advance(20)  # 30 ms after the last sample: still extrapolating
+    advance(core, 20)  # 30 ms after the last sample: still extrapolating
     y30 = core.state.handle_T[0][1, 3]
-    core.advance(60)  # 90 ms after: capped at 50 ms of extrapolation
+    advance(core, 60)  # 90 ms after: capped at 50 ms of extrapolation
     y90 = core.state.handle_T[0][1, 3]
-    core.advance(50)
+    advance(core, 50)
     slot = core.slots[0]
     grip_shift = (slot.raw_T[:3, :3] @ slot.grip[:3, 3])[1]  # command = raw @ grip: the grasp offset, in the station frame
     assert y30 - grip_shift == pytest.approx(last_y + 0.9 * 0.029, abs=1e-6)
@@ -243,7 +244,7 @@ def test_stale_and_out_of_order_sequence_rejected_and_counted():
     assert (older.accepted, older.rejection) == (False, pb.ERROR_STALE_SEQUENCE)
     assert submit_pose(core, "trainee1", 6, T).accepted
     assert core.rejected_count("trainee1", pb.ERROR_STALE_SEQUENCE) == 2
-    errs = errors(core.advance(200))
+    errs = errors(advance(core, 200))
     assert errs and errs[-1].code == pb.ERROR_STALE_SEQUENCE and errs[-1].count == 2 and errs[-1].trainee == "trainee1"
     report = core.status().trainees[0]
     assert {r.reason: r.count for r in report.rejected} == {"ERROR_STALE_SEQUENCE": 2}
@@ -254,7 +255,7 @@ def test_pose_jump_rejected_and_pose_held():
     core = make_core()
     T = proxy(core, 0)
     assert submit_pose(core, "trainee1", 1, T).accepted
-    core.advance(5)
+    advance(core, 5)
     jump = submit_pose(core, "trainee1", 2, moved(T, dz=0.6))
     assert jump.rejection == pb.ERROR_POSE_JUMP
     small = submit_pose(core, "trainee1", 3, moved(T, dz=0.4))
@@ -304,11 +305,11 @@ def test_the_grasp_is_fixed_in_the_hands_frame(relative: str):
     def command(seq: int, hand: np.ndarray) -> np.ndarray:
         assert submit_pose(core, "trainee1", seq, hand).accepted
         cmd = slot.command_at(core.tick, dt, core.params)  # the tick of the pose: no extrapolation
-        core.advance(1)
+        advance(core, 1)
         np.testing.assert_allclose(core.state.handle_T[0], cmd, rtol=0, atol=1e-12)  # 5.
         hand_used = frames.pose_to_matrix(frames.matrix_to_pose(hand))  # (as the wire carries it)
         np.testing.assert_allclose(TransInv(hand_used) @ cmd, slot.grip, rtol=0, atol=1e-12)  # the grasp offset
-        core.advance(10)
+        advance(core, 10)
         return cmd
 
     c0 = command(1, hand0)
@@ -345,7 +346,7 @@ def test_a_rotation_flip_is_rejected_and_normal_turning_is_not():
         for _ in range(n):
             seq += 1
             assert submit_pose(core, "trainee1", seq, hand).accepted, (rate_hz, seq)
-            core.advance(ticks)
+            advance(core, ticks)
             hand = rotated(hand, axis * 3.0 * ticks * core.cfg.dt)
     held = core.slots[0].raw_T.copy()
     flip = submit_pose(core, "trainee1", seq + 1, rotated(held, [np.pi / 2, 0.0, 0.0]))  # 90° from the last accepted
@@ -355,7 +356,7 @@ def test_a_rotation_flip_is_rejected_and_normal_turning_is_not():
     both = submit_pose(core, "trainee1", seq + 2, moved(rotated(hand, [0.0, np.pi / 2, 0.0]), dz=0.6))
     assert both.rejection == pb.ERROR_POSE_JUMP
     assert submit_pose(core, "trainee1", seq + 3, hand).accepted  # from the last accepted: 0.1 rad on
-    errs = [e for e in errors(core.advance(200)) if e.code == pb.ERROR_ROTATION_JUMP]
+    errs = [e for e in errors(advance(core, 200)) if e.code == pb.ERROR_ROTATION_JUMP]
     assert len(errs) == 1 and errs[0].count == 1 and errs[0].trainee == "trainee1"
     assert "turned 90" in errs[0].message and "limit 57.3°" in errs[0].message and "re-anchored" in errs[0].message
     report = core.status().trainees[0]
@@ -396,7 +397,7 @@ def test_unknown_trainee_wrong_role_and_session_mismatch():
     assert payload_says_other.rejection == pb.ERROR_UNKNOWN_SESSION
     assert core.rejected_count("trainee1", pb.ERROR_WRONG_ROLE) == 1
     assert core.rejected_count("trainee2", pb.ERROR_WRONG_ROLE) == 1
-    codes = {e.code for e in errors(core.advance(4))}
+    codes = {e.code for e in errors(advance(core, 4))}
     assert {pb.ERROR_UNKNOWN_TRAINEE, pb.ERROR_WRONG_ROLE, pb.ERROR_UNKNOWN_SESSION} <= codes
 
 
@@ -404,7 +405,7 @@ def test_real_robot_measured_wrench_drives_payload_and_gets_proxy_command():
     core = make_core(real=True)
     msg = pb.MeasuredWrench(schema_version=1, seq=1, wrench=frames.wrench_to_msg([100.0, 0, 0, 0, 0, 0]))
     assert core.submit(keys.measured_wrench_key(S, "trainee2"), msg.SerializeToString(), 0).accepted
-    out = core.advance(40)
+    out = advance(core, 40)
     w = wrenches(out, "trainee2")[-1]
     assert w.wrench.force.x == pytest.approx(100.0)
     assert w.HasField("proxy_command") and not wrenches(out, "trainee1")[-1].HasField("proxy_command")
@@ -422,7 +423,7 @@ def test_flood_is_rate_limited_per_trainee_and_errors_are_throttled():
             accepted += submit_pose(core, "trainee1", seq, T, t_ns=tick * 1_000_000).accepted
         if tick % 100 == 0:
             submit_pose(core, "trainee2", tick + 1, proxy(core, 1))
-        core.advance(1)
+        advance(core, 1)
     limited = core.rejected_count("trainee1", pb.ERROR_RATE_LIMITED)
     # allowance: burst 30 + 3 x 90 Hz x 0.5 s = 165 messages
     assert 150 <= accepted <= 170
@@ -430,7 +431,7 @@ def test_flood_is_rate_limited_per_trainee_and_errors_are_throttled():
     assert core.rejected_count("trainee2", pb.ERROR_RATE_LIMITED) == 0
     assert core.status().trainees[1].accepted == 5
     # without throttling there would be ~4300 Errors; at most one per 0.1 s per (trainee, reason)
-    out = core.advance(200)
+    out = advance(core, 200)
     flood_errors = [e for e in errors(out) if e.code == pb.ERROR_RATE_LIMITED]
     assert flood_errors and flood_errors[-1].count == limited
 
@@ -441,7 +442,7 @@ def test_honest_rate_not_limited_when_the_server_runs_behind():
     T = proxy(core, 0)
     for k in range(300):  # 90 Hz of wall time, but only 2 ticks simulated per sample (server 5x slower)
         assert submit_pose(core, "trainee1", k + 1, T, t_ns=int(k * 1e9 / 90)).accepted
-        core.advance(2)
+        advance(core, 2)
 
 
 def test_commands_pause_resume_reset_parameter_kick_recording():
@@ -453,15 +454,15 @@ def test_commands_pause_resume_reset_parameter_kick_recording():
         return reply
 
     assert cmd(kick=pb.Kick(wrench=frames.wrench_to_msg([400.0, 0, 0, 0, 0, 0]), duration=0.05)).ok
-    core.advance(60)
+    advance(core, 60)
     assert core.state.payload_V[0] > 0.0
     assert cmd(pause=True).ok
     t_paused, tick_paused = core.state.time, core.tick
-    out = core.advance(20)
+    out = advance(core, 20)
     assert core.tick == tick_paused + 20 and core.state.time == t_paused  # ticks go on, physics frozen
     assert wrenches(out, "trainee1")  # outputs continue while paused
     assert cmd(resume=True).ok
-    core.advance(1)
+    advance(core, 1)
     assert core.state.time > t_paused
     reply = cmd(set_parameter=pb.SetParameter(key="sensor.dt1", value=0.04))
     assert reply.ok and core.cfg.sensor.dt1 == 0.04
@@ -473,8 +474,8 @@ def test_commands_pause_resume_reset_parameter_kick_recording():
     assert core.params.release_timeout_s == 0.2
     assert cmd(reset=True).ok
     assert np.array_equal(core.state.payload_T, core.model.initial_state().payload_T)
-    assert cmd(start_recording=True).ok and core.session_state().recording
-    assert cmd(stop_recording=True).ok and not core.session_state().recording
+    assert cmd(start_recording=True).ok and session_state(core).recording
+    assert cmd(stop_recording=True).ok and not session_state(core).recording
     empty = cmd()
     assert not empty.ok and "no action" in empty.message
     reply, rec = core.command(b"\xff\xfe", 0)
@@ -501,8 +502,8 @@ def test_team_and_internal_wrench_in_state():
     for k in range(8):  # squeeze: both push toward the payload centre
         submit_pose(core, "trainee1", k + 1, moved(base[0], dx=0.004 * k))
         submit_pose(core, "trainee2", k + 1, moved(base[1], dx=-0.004 * k))
-        core.advance(11)
-    state = core.session_state()
+        advance(core, 11)
+    state = session_state(core)
     mapped = [core.model.team_wrench(core.state), core.model.internal_wrench(core.state)]
     assert frames.msg_to_wrench(state.team_wrench).tolist() == mapped[0].tolist()
     internal = frames.msg_to_wrench(state.internal_wrench)
@@ -516,7 +517,7 @@ def test_session_toml_round_trip_with_runtime_table():
     cfg2, params2 = parse_session_toml(session_toml(cfg, params))
     assert params2 == params and cfg2.trainee_names == cfg.trainee_names
     core = SessionCore.from_toml(session_toml(cfg, params), S)
-    assert len(wrenches(core.advance(10), "trainee1")) == 5
+    assert len(wrenches(advance(core, 10), "trainee1")) == 5
     with pytest.raises(ValueError, match="runtime.extra"):
         parse_session_toml(session_toml(cfg, params) + "\n[runtime.extra]\n")  # a table is not a parameter
     with pytest.raises(ValueError, match="runtime"):
@@ -534,7 +535,7 @@ def test_shipped_scenarios_load_and_run(name):
     from cocarry.commands.demo import scenario_path
 
     core = SessionCore.from_toml(scenario_path(name).read_text(), S)
-    out = core.advance(8)
+    out = advance(core, 8)
     assert len([m for _k, m in out if isinstance(m, pb.WrenchOut)]) == 2 * len(core.trainee_names)
 
 
@@ -543,13 +544,13 @@ def test_hands_moved_during_a_pause_are_regrabbed_on_resume():
     base = proxy(core, 0)
     for k in range(5):
         submit_pose(core, "trainee1", k + 1, base)
-        core.advance(11)
+        advance(core, 11)
     core.command(pb.Command(schema_version=1, pause=True).SerializeToString(), 0)
     for k in range(5, 10):  # the trainee walks 0.3 m away while paused
         assert submit_pose(core, "trainee1", k + 1, moved(base, dx=0.06 * (k - 4))).accepted
-        core.advance(11)
+        advance(core, 11)
     core.command(pb.Command(schema_version=1, resume=True).SerializeToString(), 0)
-    out = core.advance(20)
+    out = advance(core, 20)
     peak = max(float(np.abs(frames.msg_to_wrench(m.wrench)).max()) for m in wrenches(out, "trainee1"))
     assert peak < 5.0, peak
 
@@ -587,5 +588,5 @@ def test_the_bucket_refills_on_one_clock_so_jitter_does_not_add_up():
     for k in range(4500):  # 9 kHz of wall time
         accepted += submit_pose(core, "trainee1", k + 1, T, t_ns=1_000_000_000 + int(k * 1e9 / 9000)).accepted
         if k % 45 == 44:
-            core.advance(5)  # the physics catches up 5 ms at a time
+            advance(core, 5)  # the physics catches up 5 ms at a time
     assert 150 <= accepted <= 166, accepted  # 30 + 270 x 0.5 = 165 (+1 for the first)

@@ -14,6 +14,7 @@ from cocarry.protocol import cocarry_pb2 as pb
 from cocarry.server.config import default_config
 from cocarry.server.runtime import SessionSpec
 from cocarry.server.config import CoreParams, session_toml
+from core_messages import session_state
 from test_runtime import COCARRY, endpoint, fast_session_toml, free_port, initial_proxy, make_server, trainee_report, wait_until
 
 
@@ -64,7 +65,7 @@ def test_csv_motion_moves_the_handle(tmp_path):
     with make_server(port, SessionSpec("tc", config_toml=fast_session_toml(release_timeout_s=30.0))) as server:
         out = trainee_cli(port, "--trainee", "trainee2", "--motion", "csv", "--csv", str(path), "--duration", "1.0")
         assert out.returncode == 0, out.stderr
-        state = server.core("tc").session_state()
+        state = session_state(server.core("tc"))
     handle = next(t.handle for t in state.trainees if t.trainee == "trainee2")
     start = initial_proxy(2, 1)[:3, 3]
     # re-anchored on the first sample (offset 0 at t=0): the command moved by the file's last offset
@@ -97,7 +98,7 @@ def test_simulated_real_robot_pushes_the_payload():
         assert out.returncode == 0, out.stderr
         summary = json.loads(out.stdout)
         core = srv.core("tc")
-        state = core.session_state()
+        state = session_state(core)
     assert summary["wrenches"] > 100
     assert trainee_report(srv.status("tc"), "trainee2").accepted > 150
     # pulled 5 cm toward +x through a critically damped grip: moved that way, without blowing up

@@ -22,6 +22,8 @@ from cocarry.server import kernels
 from cocarry.server.config import default_config
 from cocarry.recordings.replay_core import ReplayCore, WrenchRows, saturation_masks
 from cocarry.server.session import SCHEMA_VERSION, SessionCore
+from core_messages import advance
+from cocarry.server.outputs import saturation_mask
 
 from test_replay import edit_output, rewrite
 from test_session_batching import PARAMS, S, _script
@@ -132,7 +134,7 @@ def test_the_columns_come_from_the_descriptor():
 
 def test_saturation_masks_are_the_cores():
     flags = np.random.default_rng(0).random((50, 6)) < 0.4
-    assert saturation_masks(flags).tolist() == [SessionCore._saturation_mask(f.tolist()) for f in flags]
+    assert saturation_masks(flags).tolist() == [saturation_mask(f.tolist()) for f in flags]
 
 
 def _run(rows: bool, deferred: bool = False, extra: list | None = None) -> tuple[dict[str, list[bytes]], ReplayCore]:
@@ -171,7 +173,7 @@ def drive(core: ReplayCore, chunk: int, collect, extra: list | tuple = ()) -> No
     ``collect(outputs)`` after each."""
     for tick, key, payload in sorted(_script() + list(extra), key=lambda e: e[0]) + [(1000, "", b"")]:
         while core.tick < tick:
-            collect(core.advance(min(tick - core.tick, chunk)))
+            collect(advance(core, min(tick - core.tick, chunk)))
         if key.endswith("/control"):
             core.command(payload, tick * 1_000_000)
         elif key:
@@ -385,12 +387,12 @@ def test_state_rows_become_messages_when_the_model_leaves_the_compiled_path():
         core = ReplayCore(default_config(2), S, PARAMS)
         if rows:
             core.collect_state_rows()
-        out = [m for _k, m in core.advance(40) if isinstance(m, pb.SessionState)]
+        out = [m for _k, m in advance(core, 40) if isinstance(m, pb.SessionState)]
         cfg = dataclasses.replace(core.cfg, robot=dataclasses.replace(core.cfg.robot, wrist_offsets=((0.0, 0.0, 0.01), (0, 0, 0), (0, 0, 0))))
         core.cfg, core.model = cfg, core.model.with_config(cfg)
         assert not core.model.fused
         core.state = core.state  # the flat state goes with the compiled path
-        out += [m for _k, m in core.advance(40) if isinstance(m, pb.SessionState)]
+        out += [m for _k, m in advance(core, 40) if isinstance(m, pb.SessionState)]
         taken = core.take_state_rows() if rows else None
         if taken is not None:
             assert isinstance(taken, list)
@@ -437,7 +439,7 @@ def test_a_step_refused_while_deferred_is_raised_where_the_state_is_next_needed(
     core.collect_wrench_rows()
     core.collect_state_rows()
     core.defer_physics()
-    core.advance(30)
+    advance(core, 30)
 
     def refuse(*args, **kwargs):  # noqa: ANN002, ANN003
         raise FloatingPointError("the step diverged")
