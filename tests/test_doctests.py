@@ -10,7 +10,8 @@ import pytest
 MODULES = [
     "cocarry.server.spatial", "cocarry.server.chain", "cocarry.server.robot", "cocarry.server.physics", "cocarry.server.kernels",
     "cocarry.server.layout", "cocarry.server.session", "cocarry.server.config", "cocarry.recordings.wire_match",
-    "cocarry.recordings.replay_core", "cocarry.protocol.frames", "cocarry.protocol.zenoh_text",
+    "cocarry.recordings.replay_core", "cocarry.protocol.frames", "cocarry.protocol.zenoh_text", "cocarry.server.outputs",
+    "cocarry.server.messages",
 ]
 
 
