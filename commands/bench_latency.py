@@ -437,6 +437,27 @@ STAGGER_S = 2.0  # native clients start one session after another: the next when
 
 
 def natives_ready(z: Any, names: list[str], start: Any, deadline_s: float) -> tuple[dict[str, subprocess.Popen], dict[str, float], list[str], list[str]]:
+    """See ``_natives_ready``; every client it started is stopped if it fails."""
+    started: dict[str, subprocess.Popen] = {}
+
+    def tracked(j: int) -> subprocess.Popen:
+        proc = start(j)
+        started[f"{j}-{proc.pid}"] = proc
+        return proc
+
+    try:
+        return _natives_ready(z, names, tracked, deadline_s)
+    except BaseException:
+        for proc in started.values():
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+            for f in (proc.out_file, proc.err_file):  # type: ignore[attr-defined]
+                f.close()
+        raise
+
+
+def _natives_ready(z: Any, names: list[str], start: Any, deadline_s: float) -> tuple[dict[str, subprocess.Popen], dict[str, float], list[str], list[str]]:
     """Start one native client process per session of ``names`` (``start(j)``) and wait until each trainee has had a pose accepted.
 
     The sessions start one after another (the next once the last is publishing, or ``STAGGER_S`` after it

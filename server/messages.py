@@ -6,7 +6,8 @@
 through the checked ``frames`` functions: a 2-trainee session makes ~700 a simulated second, and the
 bytes are the same (tests/test_frames.py, tests/test_session_core.py).
 
->>> from cocarry.server.session import SessionCore, default_session_toml
+>>> from cocarry.server.config import default_session_toml
+>>> from cocarry.server.session import SessionCore
 >>> core = SessionCore.from_toml(default_session_toml(2), "demo")
 >>> make = SessionMessages.of(core)
 >>> [type(make.message(row)).__name__ for _key, row in core.advance(17)][-1]
