@@ -80,10 +80,12 @@ what each figure means (per size; predicted = from the plan's figures for that t
   client CPU per trainee      the same for the native client processes
   router CPU                  all routers' CPU seconds per wall second
   total CPU                   servers + clients + routers (CPU s/s); more than the machine's cores: it does not fit
-  machine busy                measured only: the whole machine's busy CPU (/proc/stat: other users' too)
+  machine busy                measured only: the whole machine's busy CPU (/proc/stat: other users' too); "others":
+                              that less our total, what other jobs took (rough: /proc/stat is tick-sampled)
   real time / overruns        measured only: ticks / (ticks + overruns), as `cocarry bench latency`; ticks dropped
   server residence            measured only: the servers' mean time from receiving a pose to publishing its answer
                               (Status); the round trip itself is `cocarry bench latency --client native`'s figure
+Judge a size's figures only where its real time is 1.00: a late server's streams shrink with it.
 """
     p.add_argument("--sizes", type=int, nargs="+", default=[2, 4], metavar="S", help="numbers of sessions to simulate (default 2 4)")
     p.add_argument("--sessions-of", type=int, default=4, metavar="K", help="trainees per session (default 4)")
@@ -338,6 +340,8 @@ def run_size(topo: dict[str, Any], args: argparse.Namespace, tmp: Path, tag: str
         "router_cpu_s_per_s": c["routers_s_per_s"],
         "total_cpu_s_per_s": c["server_s_per_s"] + c["clients_s_per_s"] + c["routers_s_per_s"],
         "machine_busy_s_per_s": c["machine_s_per_s"],
+        # what else ran (other users): the machine's busy CPU less ours (/proc/stat is tick-sampled: rough, may read < 0)
+        "others_cpu_s_per_s": c["machine_s_per_s"] - (c["server_s_per_s"] + c["clients_s_per_s"] + c["routers_s_per_s"]),
         "router_cpu_s_per_MB": c["routers_s_per_s"] / (router_bytes / wall / 1e6) if router_bytes else None,
         "core_cpu_s_per_s": c["core_s_per_s"],
         "server_out_B_per_s": server_sent / wall,
@@ -417,7 +421,7 @@ def format_capacity(result: dict[str, Any]) -> str:
         res = me["server_residence_ms_mean"]
         lines.append(
             f"S={t['sessions']}: {t['trainees']} trainees, {t['servers']} servers, {t['routers']} routers; machine busy "
-            f"{me['machine_busy_s_per_s']:.2f} of {m['cpus']} CPUs; real time {me['real_time_fraction']:.2f}, "
+            f"{me['machine_busy_s_per_s']:.2f} of {m['cpus']} CPUs (others ~{max(0.0, me['others_cpu_s_per_s']):.2f}); real time {me['real_time_fraction']:.2f}, "
             f"{me['tick_overruns']} overruns (plan: {'fits' if sz['predicted']['fits'] else 'does not fit'} {sz['predicted']['fits_cores']} CPUs "
             f"at {sz['predicted']['total_cpu_s_per_s']:.2f} CPU), server residence {res if res is None else round(res, 2)} ms, {me['client_restarts']} client restarts"
         )
