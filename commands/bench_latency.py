@@ -474,6 +474,7 @@ def _natives_ready(z: Any, names: list[str], start: Any, deadline_s: float) -> t
     gave_up: list[str] = []
     base: dict[str, dict[str, int]] = {n: {} for n in names}  # accepted counts when its client (re)started
     restarts: list[str] = []
+    latest: dict[str, Any] = {}  # each session's latest Status
     deadline = time.monotonic() + deadline_s
     order = list(names)
     while len(ready) + len(gave_up) < len(names):
@@ -488,7 +489,8 @@ def _natives_ready(z: Any, names: list[str], start: Any, deadline_s: float) -> t
         if todo and (last is None or last in ready or last in gave_up or now - started[last] >= STAGGER_S):
             natives[todo[0]], started[todo[0]] = start(names.index(todo[0])), now
         live = [n for n in natives if n not in gave_up]
-        statuses = _statuses(z, live)
+        statuses = _statuses(z, [n for n in live if n not in ready])  # (publishing sessions are not asked again: less load)
+        latest.update({n: st for n, st in statuses.items() if st is not None})
         for n in live:
             p = natives[n]
             if p.poll() is None:
@@ -504,7 +506,7 @@ def _natives_ready(z: Any, names: list[str], start: Any, deadline_s: float) -> t
             if tries[n] > 3:
                 gave_up.append(n)
                 continue
-            st = statuses.get(n)
+            st = latest.get(n)
             base[n] = {} if st is None else {t.trainee: t.accepted for t in st.trainees}
             natives[n], started[n] = start(names.index(n)), time.monotonic()
         now = time.monotonic()
