@@ -678,17 +678,17 @@ def _replay_segment_once(
     make = SessionMessages.of(core)  # the messages of the core's output rows
     comparator = _Comparator(streams.next_output, result, keep_going, out_before, bulk=bulk)
     if bulk:
-        from .wire_match import state_fields, trainee_fields
+        from .wire_match import state_fields, wrench_fields
         from ..server.session import ROLE_OF_CONFIG
 
         core.collect_wrench_rows()
         names = [s.name for s in core.slots]
         wrench_topics = [output_topic(core.wrench_keys[name]) for name in names]
-        wrench_fields = trainee_fields(SCHEMA_VERSION, session, names, core.proxy_frames)
+        wrench_expected = wrench_fields(session, names, core.proxy_frames)
         if core.model.fused:
             core.collect_state_rows()
             core.defer_physics()
-            state_fields_ = state_fields(SCHEMA_VERSION, session, names, [ROLE_OF_CONFIG[s.role] for s in core.slots], core.model.flat_offsets)
+            state_expected = state_fields(session, names, [ROLE_OF_CONFIG[s.role] for s in core.slots])
         result.bulk = True
     apply = _input_applier(core)
     physics_s = 0.0
@@ -699,10 +699,10 @@ def _replay_segment_once(
         if bulk:
             rows = core.take_wrench_rows()
             if rows is not None:
-                comparator.feed_wrench_rows(rows, wrench_topics, wrench_fields)
+                comparator.feed_wrench_rows(rows, wrench_topics, wrench_expected)
             states = core.take_state_rows()
             if states is not None:
-                comparator.feed_state_rows(states, core.state_key, state_fields_)
+                comparator.feed_state_rows(states, core.state_key, state_expected)
 
     def run_to(tick: int) -> bool:
         nonlocal physics_s

@@ -314,10 +314,9 @@ def _candidates(names: list[str]) -> tuple[np.ndarray, np.ndarray]:
 _WRENCH_OUT = Columns.of(pb.WrenchOut.DESCRIPTOR)
 
 
-def trainee_fields(schema_version: int, session: str, trainees: list[str], frames: list[str]) -> Expected:
+def wrench_fields(session: str, trainees: list[str], frames: list[str]) -> Expected:
     """What a session's VR WrenchOuts carry besides their rows: its name, the trainees' names and frames."""
     strings = {"session": _candidates([session]), "trainee": _candidates(trainees), "frame": _candidates(frames)}
-    del schema_version  # (SCHEMA_VERSION: the core's own, checked in wrench_columns)
     return Expected(_WRENCH_OUT, strings, frozenset({"server_time_ns"}))
 
 
@@ -342,7 +341,7 @@ def first_unequal(rows: WrenchRows, recorded: list[bytes], fields: Expected) -> 
     """Index of the first row whose recorded WrenchOut decodes to other values (its server_time_ns
     aside), or that the decoder leaves to the slow path; -1 if none.
 
-    >>> f = trainee_fields(SCHEMA_VERSION, "s", ["a"], ["proxy/a"])
+    >>> f = wrench_fields("s", ["a"], ["proxy/a"])
     >>> r = WrenchRows(np.array([0]), np.array([5], np.uint64), np.array([0.005]), np.array([3], np.uint64),
     ...                np.array([0]), np.array([1]), np.zeros((1, 6)), np.array([0]))
     >>> m = r.message(0, "s", "a", "proxy/a"); m.server_time_ns = 1_700_000_000_000_000_000
@@ -367,68 +366,65 @@ _TWIST = (".linear.x", ".linear.y", ".linear.z", ".angular.x", ".angular.y", ".a
 
 @dataclass(frozen=True)
 class StateFields:
-    """What a session's SessionStates carry besides their rows (the :class:`Expected` of its size, roles)."""
+    """What a session's SessionStates carry besides their rows (the :class:`Expected` of its size, the
+    trainees' roles), and where each block of values goes: ``blocks[name]``, column indices shaped as
+    the values they take (so one assignment fills a block for every row)."""
 
     expected: Expected
     roles: tuple[int, ...]
+    blocks: dict[str, np.ndarray]
 
     @property
     def columns(self) -> Columns:
         return self.expected.columns
 
 
-def state_fields(schema_version: int, session: str, trainees: list[str], roles: list[int], flat_offsets: Any = None) -> StateFields:
+def state_fields(session: str, trainees: list[str], roles: list[int]) -> StateFields:
     """The session's name and trainees' names and roles, and its SessionState columns (``len(trainees)`` of them)."""
-    del schema_version, flat_offsets  # (the core's SCHEMA_VERSION; the flat state is read by name, layout.STATE)
     n = len(trainees)
     columns = Columns.of(pb.SessionState.DESCRIPTOR, {"trainees": n})
+    c = columns.index
     strings = {"session": _candidates([session]), **{f"trainees[{t}].trainee": _candidates([trainees[t]]) for t in range(n)}}
-    return StateFields(Expected(columns, strings, frozenset({"server_time_ns"})), tuple(roles))
+    trainee = [f"trainees[{t}]." for t in range(n)]
+    pose_paths = ["payload_pose"] + [p + name for name, _ in _POSES for p in trainee]  # in quaternions_of_rotations order
+    blocks = {
+        "scalars": np.array([c(name) for name in ("tick", "sim_time", "paused", "recording")]),
+        "position": np.array([[c(f"{path}.position.{a}") for a in "xyz"] for path in pose_paths]),
+        "orientation": np.array([[c(f"{path}.orientation.{a}") for a in "wxyz"] for path in pose_paths]),
+        "payload_twist": np.array([c("payload_twist" + s) for s in _TWIST]),
+        "team_wrench": np.array([c("team_wrench" + s) for s in _SIX]),
+        "internal_wrench": np.array([c("internal_wrench" + s) for s in _SIX]),
+        "wrench": np.array([[c(p + "wrench" + s) for s in _SIX] for p in trainee]),
+        "energy": np.array([[c(p + name) for name in _ENERGY] for p in trainee]),
+        **{key: np.array([c(p + key) for p in trainee]) for key in ("role", "status", "last_seq", "saturation", "generating_energy")},
+    }
+    return StateFields(Expected(columns, strings, frozenset({"server_time_ns"})), tuple(roles), blocks)
 
 
 def state_columns(rows: StateRows, fields: StateFields) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """The decoded columns the SessionStates of ``rows`` must give."""
-    c = fields.columns
+    c, b = fields.columns, fields.blocks
     m, n = len(rows), len(fields.roles)
     e = np.zeros((m, len(c)), dtype=np.uint64)
     s = STATE.views(np.ascontiguousarray(rows.flat, dtype=np.float64), n=n)  # fields (m, ...) by name
     e[:, c.index("schema_version")] = SCHEMA_VERSION
-    e[:, c.index("tick")] = rows.tick
-    e[:, c.index("sim_time")] = _bits(rows.sim_time)
-    e[:, c.index("paused")] = rows.paused
-    e[:, c.index("recording")] = rows.recording
     e[:, c.index("trainees#count")] = n
+    e[:, b["scalars"]] = np.stack([rows.tick.astype(np.uint64), _bits(rows.sim_time), rows.paused, rows.recording], axis=1)
     # every pose as the live server converts it: one quaternions_of_rotations call
     poses = np.concatenate([s.payload_T[:, None], s.proxy_T, s.ee_T, s.handle_T], axis=1)  # (m, 1 + 3n, 4, 4)
-    quaternions = quaternions_of_rotations(poses[..., :3, :3])
-
-    def pose(path: str, k: int) -> None:
-        for a, axis in enumerate("xyz"):
-            e[:, c.index(f"{path}.position.{axis}")] = _bits(poses[:, k, a, 3])
-        for a, axis in enumerate("wxyz"):
-            e[:, c.index(f"{path}.orientation.{axis}")] = _bits(quaternions[:, k, a])
-
-    pose("payload_pose", 0)
-    for k, suffix in enumerate(_TWIST):
-        e[:, c.index("payload_twist" + suffix)] = _bits(s.payload_V[:, k])
+    e[:, b["position"]] = _bits(poses[:, :, :3, 3])
+    e[:, b["orientation"]] = _bits(quaternions_of_rotations(poses[..., :3, :3]))
+    e[:, b["payload_twist"]] = _bits(s.payload_V)
     team, internal = team_and_internal_wrenches(rows.wrench_to_lc, s.wrench)
-    for k, suffix in enumerate(_SIX):
-        e[:, c.index("team_wrench" + suffix)] = _bits(team[:, k])
-        e[:, c.index("internal_wrench" + suffix)] = _bits(internal[:, k])
-    masks = ((s.saturated != 0.0) * (1 << np.arange(6))).sum(axis=-1)  # SATURATION_BITS, in wrench order
-    for t in range(n):
-        p = f"trainees[{t}]."
-        e[:, c.index(p + "role")] = fields.roles[t]
-        e[:, c.index(p + "status")] = rows.status[:, t]
-        e[:, c.index(p + "last_seq")] = rows.last_seq[:, t]
-        e[:, c.index(p + "saturation")] = masks[:, t]
-        for j, (name, _) in enumerate(_POSES):
-            pose(p + name, 1 + j * n + t)
-        for k, suffix in enumerate(_SIX):
-            e[:, c.index(p + "wrench" + suffix)] = _bits(s.wrench[:, t, k])
-        for k, name in enumerate(_ENERGY):
-            e[:, c.index(p + name)] = _bits(s.energy[:, t, k])
-        e[:, c.index(p + "generating_energy")] = s.energy[:, t, 4] < -GENERATION_FLAG_W
+    e[:, b["team_wrench"]] = _bits(team)
+    e[:, b["internal_wrench"]] = _bits(internal)
+    e[:, b["wrench"]] = _bits(s.wrench)
+    e[:, b["energy"]] = _bits(s.energy)
+    e[:, b["role"]] = np.array(fields.roles, dtype=np.uint64)
+    e[:, b["status"]] = rows.status
+    e[:, b["last_seq"]] = rows.last_seq
+    e[:, b["saturation"]] = ((s.saturated != 0.0) * (1 << np.arange(6))).sum(axis=-1)  # SATURATION_BITS, in wrench order
+    e[:, b["generating_energy"]] = s.energy[:, :, 4] < -GENERATION_FLAG_W
     zeros = np.zeros(m, dtype=np.int64)
     return e, {"session": zeros, **{f"trainees[{t}].trainee": zeros for t in range(n)}}
 
@@ -456,11 +452,11 @@ def warm_up() -> None:
     core.defer_physics()
     core.advance(20)
     names = [s.name for s in core.slots]
-    wrench_fields = trainee_fields(SCHEMA_VERSION, core.session, names, core.proxy_frames)
-    fields = state_fields(SCHEMA_VERSION, core.session, names, [ROLE_OF_CONFIG[s.role] for s in core.slots])
+    wrench_expected = wrench_fields(core.session, names, core.proxy_frames)
+    fields = state_fields(core.session, names, [ROLE_OF_CONFIG[s.role] for s in core.slots])
     rows, states = core.take_wrench_rows(), core.take_state_rows()
     wrench_outs = [rows.message(i, core.session, names[rows.slot[i]], core.proxy_frames[rows.slot[i]]).SerializeToString() for i in range(len(rows))]
-    assert first_unequal(rows, wrench_outs, wrench_fields) == -1
+    assert first_unequal(rows, wrench_outs, wrench_expected) == -1
     session_states = [m.SerializeToString() for m in core.state_messages(states)]
     assert states_first_unequal(states, session_states, fields) == -1
     reader.preload_compiled()
@@ -481,8 +477,8 @@ def _measure(seconds: float = 10.0) -> dict[str, float]:
     rows, states = core.take_wrench_rows(), core.take_state_rows()
     wrench_outs = [rows.message(i, core.session, names[rows.slot[i]], core.proxy_frames[rows.slot[i]]).SerializeToString() for i in range(len(rows))]
     session_states = [m.SerializeToString() for m in core.state_messages(states)]
-    w_fields = trainee_fields(SCHEMA_VERSION, core.session, names, core.proxy_frames)
-    s_fields = state_fields(SCHEMA_VERSION, core.session, names, [ROLE_OF_CONFIG[s.role] for s in core.slots])
+    w_fields = wrench_fields(core.session, names, core.proxy_frames)
+    s_fields = state_fields(core.session, names, [ROLE_OF_CONFIG[s.role] for s in core.slots])
 
     def protobuf_wrench(data: bytes) -> tuple:
         m = pb.WrenchOut.FromString(data)

@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 
 from cocarry.protocol import cocarry_pb2 as pb
 from cocarry.recordings.replay import replay
-from cocarry.recordings.wire_match import first_unequal, trainee_fields
+from cocarry.recordings.wire_match import first_unequal, wrench_fields
 from cocarry.server import kernels
 from cocarry.server.config import default_config
 from cocarry.recordings.replay_core import ReplayCore, WrenchRows, saturation_masks
@@ -29,7 +29,7 @@ from test_replay import edit_output, rewrite
 from test_session_batching import PARAMS, S, _script
 
 NAMES = ["trainee1", "trainee2"]
-FIELDS = trainee_fields(SCHEMA_VERSION, S, NAMES, [f"proxy/{n}" for n in NAMES])
+FIELDS = wrench_fields(S, NAMES, [f"proxy/{n}" for n in NAMES])
 
 doubles = st.one_of(
     st.floats(allow_nan=True, allow_infinity=True), st.sampled_from([0.0, -0.0, 5e-324, -5e-324, 1e308, math.pi]),
@@ -278,7 +278,7 @@ def _state_fields(core: ReplayCore):  # noqa: ANN202
     from cocarry.recordings.wire_match import state_fields
     from cocarry.server.session import ROLE_OF_CONFIG
 
-    return state_fields(SCHEMA_VERSION, S, NAMES, [ROLE_OF_CONFIG[s.role] for s in core.slots])
+    return state_fields(S, NAMES, [ROLE_OF_CONFIG[s.role] for s in core.slots])
 
 
 def test_state_rows_are_the_session_states_the_core_sends_and_a_changed_value_is_found():
