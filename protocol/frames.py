@@ -128,17 +128,21 @@ def quaternions_of_rotations(R: FloatArray) -> FloatArray:
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
         trace = m00 + m11 + m22
         k = np.argmax(np.stack([trace, m00, m11, m22], axis=-1), axis=-1)  # the first largest (NaN: the first NaN)
-        radicand = np.choose(k, [1.0 + trace, 1.0 + m00 - m11 - m22, 1.0 + m11 - m00 - m22, 1.0 + m22 - m00 - m11])
-        s = 2.0 * np.sqrt(np.where(0.0 > radicand, 0.0, radicand))  # (max(r, 0.0), as Python takes it: NaN stays)
-        quarter = 0.25 * s
-        a, b, c = (m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s  # the pairs each branch divides by s
-        d, e, f = (m01 + m10) / s, (m02 + m20) / s, (m12 + m21) / s
-        q = np.stack([
-            np.choose(k, [quarter, a, b, c]),
-            np.choose(k, [a, quarter, d, e]),
-            np.choose(k, [b, d, quarter, f]),
-            np.choose(k, [c, e, f, quarter]),
-        ], axis=-1)  # fmt: skip
+        if not k.any():  # every one by the trace (most rotations): the same operations, without choosing
+            s = 2.0 * np.sqrt(np.where(0.0 > 1.0 + trace, 0.0, 1.0 + trace))
+            q = np.stack([0.25 * s, (m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s], axis=-1)
+        else:
+            radicand = np.choose(k, [1.0 + trace, 1.0 + m00 - m11 - m22, 1.0 + m11 - m00 - m22, 1.0 + m22 - m00 - m11])
+            s = 2.0 * np.sqrt(np.where(0.0 > radicand, 0.0, radicand))  # (max(r, 0.0), as Python takes it: NaN stays)
+            quarter = 0.25 * s
+            a, b, c = (m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s  # the pairs each branch divides by s
+            d, e, f = (m01 + m10) / s, (m02 + m20) / s, (m12 + m21) / s
+            q = np.stack([
+                np.choose(k, [quarter, a, b, c]),
+                np.choose(k, [a, quarter, d, e]),
+                np.choose(k, [b, d, quarter, f]),
+                np.choose(k, [c, e, f, quarter]),
+            ], axis=-1)  # fmt: skip
         w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
         norm = np.sqrt(w * w + x * x + y * y + z * z)  # (the order of _norm4)
         q = q / norm[..., None]

@@ -48,6 +48,9 @@ def wrench_out_message(
     return msg
 
 
+_STATE_FIELDS = ("payload_T", "payload_V", "proxy_T", "ee_T", "handle_T", "wrench", "saturated", "energy")
+
+
 class SessionMessages:
     """The messages of one session's rows: its name, and its trainees' names, roles and proxy frames."""
 
@@ -56,6 +59,13 @@ class SessionMessages:
         self.trainees = list(trainees)
         self.roles = [ROLE_OF_CONFIG[r] for r in roles]
         self.frames = [f"proxy/{t}" for t in trainees]  # WrenchOut.frame
+        # where a SessionState's fields are in the flat state (layout.STATE, by name), once: STATE.views
+        # builds every field's view, which costs more than the message at 60 Hz
+        self._at = {name: STATE.slices(n=len(trainees))[name] for name in _STATE_FIELDS}
+
+    def _field(self, flat: np.ndarray, name: str) -> np.ndarray:
+        start, stop, shape = self._at[name]
+        return flat[start:stop].reshape(shape)
 
     @classmethod
     def of(cls, core: Any) -> "SessionMessages":
@@ -87,21 +97,21 @@ class SessionMessages:
     def session_state(self, row: StateRow) -> pb.SessionState:
         """The SessionState of ``row``: the flat state read by name (``layout.STATE``)."""
         n = len(self.trainees)
-        state = STATE.views(row.flat, n=n)
+        payload_T, payload_V, proxy_T, ee_T, handle_T, wrench, saturated, energy = (self._field(row.flat, f) for f in _STATE_FIELDS)
         msg = pb.SessionState(
             schema_version=SCHEMA_VERSION, session=self.session, tick=row.tick, sim_time=row.sim_time, paused=row.paused,
             recording=row.recording,
         )  # fmt: skip
-        team, internal = team_and_internal_wrench(row.wrench_to_lc, state.wrench)
+        team, internal = team_and_internal_wrench(row.wrench_to_lc, wrench)
         # every pose's quaternion in one call (payload, then proxies, end effectors, handles), and its position
-        poses = np.concatenate([state.payload_T[None], state.proxy_T, state.ee_T, state.handle_T])
+        poses = np.concatenate([payload_T[None], proxy_T, ee_T, handle_T])
         quaternions = frames.quaternions_of_rotations(poses[:, :3, :3]).tolist()
         positions = poses[:, :3, 3].tolist()
         frames.fill_pose_parts_unchecked(msg.payload_pose, positions[0], quaternions[0])
-        frames.fill_twist_unchecked(msg.payload_twist, state.payload_V)
+        frames.fill_twist_unchecked(msg.payload_twist, payload_V)
         frames.fill_wrench_unchecked(msg.team_wrench, team)
         frames.fill_wrench_unchecked(msg.internal_wrench, internal)
-        wrenches, saturated, energies = state.wrench.tolist(), state.saturated.tolist(), state.energy.tolist()
+        wrenches, saturated, energies = wrench.tolist(), saturated.tolist(), energy.tolist()
         for i, (status, last_seq) in enumerate(row.trainees):
             # the coupling's passivity observer (kernels.ENERGY_*, in column order)
             to_payload, from_payload, from_hand, stored, balance_rate = energies[i]
