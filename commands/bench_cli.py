@@ -1,4 +1,4 @@
-"""``cocarry bench physics|latency|replay|dashboard|attack``: benchmarks that print figures (``--json``: one JSON object)."""
+"""``cocarry bench physics|latency|replay|dashboard|attack|capacity``: benchmarks that print figures (``--json``: one JSON object)."""
 
 from __future__ import annotations
 

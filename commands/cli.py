@@ -32,7 +32,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "experiment": ("cocarry.commands.experiments", "reproduce the paper's experiments (figures + metrics JSON)"),
     "tune": ("cocarry.commands.tune", "choose the sensor gains dt1, dt2, t3, t4 for a payload (targets + stability)"),
     "status": ("cocarry.commands.status_cli", "ask running servers how their sessions and trainees are doing"),
-    "bench": ("cocarry.commands.bench_cli", "benchmarks: physics, latency, replay, attack, dashboard"),
+    "bench": ("cocarry.commands.bench_cli", "benchmarks: physics, latency, replay, attack, dashboard, capacity"),
     "replay": ("cocarry.commands.replay_cli", "re-simulate an MCAP recording and compare bit for bit"),
     "grade": ("cocarry.commands.grade_cli", "grade a recording: metrics per trainee and team"),
     "playback": ("cocarry.commands.playback_cli", "play a recording into the dashboard (1× or faster, pause, seek)"),
@@ -111,7 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="cocarry",
         description="cocarry: networked cooperative-carrying training server (Lin et al., Machines 2023).",
-        epilog="`cocarry COMMAND --help` tells more; bench has physics, latency, replay, attack and dashboard "
+        epilog="`cocarry COMMAND --help` tells more; bench has physics, latency, replay, attack, dashboard and capacity "
         "(`cocarry bench dashboard --help`).",
     )
     parser.add_argument("--version", action="version", version=version())
