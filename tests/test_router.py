@@ -20,7 +20,6 @@ import math
 import re
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -39,34 +38,13 @@ from cocarry.clients.sdk import TraineeClient
 from cocarry.protocol import cocarry_pb2 as pb
 from cocarry.protocol import frames, keys
 
+from test_runtime import endpoint, free_port, wait_until
+
 REPO = Path(__file__).resolve().parents[1]
 COCARRY = [sys.executable, "-m", "cocarry.commands.cli"]
 START_TIMEOUT_S = 30.0  # a loaded 2-core box takes seconds to import pinocchio
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def endpoint(port: int) -> str:
-    return f"tcp/127.0.0.1:{port}"
-
-
-def wait_until(predicate, timeout: float = 10.0, what: str = "condition", interval: float = 0.05):
-    """Poll ``predicate`` until truthy (returns its value) or fail naming ``what``."""
-    deadline = time.monotonic() + timeout
-    while True:
-        value = predicate()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-        time.sleep(interval)
-
-
-# ---- processes ---------------------------------------------------------------------------
 class Proc:
     """A cocarry subprocess whose stderr goes to a file (read it in failure messages)."""
 

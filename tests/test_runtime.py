@@ -42,7 +42,7 @@ def endpoint(port: int) -> str:
     return f"tcp/127.0.0.1:{port}"
 
 
-def wait_until(predicate: Callable[[], object], timeout: float = 5.0, what: str = "condition", interval: float = 0.02) -> object:
+def wait_until(predicate: Callable[[], object], timeout: float = 10.0, what: str = "condition", interval: float = 0.02) -> object:
     """Poll ``predicate`` until truthy (returns its value) or fail naming ``what``."""
     deadline = time.monotonic() + timeout
     while True:

@@ -21,7 +21,6 @@ import os
 import re
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -36,30 +35,11 @@ from cocarry.protocol import codec, frames, keys
 from cocarry.recordings.reader import Recording
 from cocarry.recordings.recorder import CHECKPOINT_TOPIC
 
+from test_runtime import endpoint, free_port, wait_until
+
 REPO = Path(__file__).resolve().parents[1]
 COCARRY = [sys.executable, "-m", "cocarry.commands.cli"]
 START_TIMEOUT_S = 60.0  # two workers importing pinocchio and loading numba's cache on a busy 2-core box
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def endpoint(port: int) -> str:
-    return f"tcp/127.0.0.1:{port}"
-
-
-def wait_until(predicate, timeout: float, what: str, interval: float = 0.1):
-    deadline = time.monotonic() + timeout
-    while True:
-        value = predicate()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-        time.sleep(interval)
 
 
 class Parent:
