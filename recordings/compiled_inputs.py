@@ -44,8 +44,20 @@ _RELEASED = pb.TRAINEE_STATUS_RELEASED
 
 _TURN_MARGIN = 1e-9  # rad: how near max_rotation_jump_rad a turn is left to Python
 
-# HandlePose fields, as the decoder returns them
+# HandlePose fields, as the decoder returns them (indices into its ``ints``)
 F_SCHEMA, F_SEQ, F_CLIENT, F_TRACKING = 0, 1, 2, 3
+
+# The field numbers the decoder reads, from the messages' descriptors (cocarry.proto), not written here
+_HANDLE = {f.name: f.number for f in pb.HandlePose.DESCRIPTOR.fields}
+_SCHEMA_N, _SESSION_N, _TRAINEE_N = _HANDLE["schema_version"], _HANDLE["session"], _HANDLE["trainee"]
+_SEQ_N, _CLIENT_N, _POSE_N, _TRACKING_N = _HANDLE["seq"], _HANDLE["client_time_ns"], _HANDLE["pose"], _HANDLE["tracking_valid"]
+_MAX_HANDLE_N = max(_HANDLE.values())
+_POSITION_N, _ORIENTATION_N = pb.Pose.DESCRIPTOR.fields_by_name["position"].number, pb.Pose.DESCRIPTOR.fields_by_name["orientation"].number
+_MAX_POSE_N = max(f.number for f in pb.Pose.DESCRIPTOR.fields)
+# _decode_doubles puts field k at k - 1: it needs the components numbered 1.. in the order x y z and w x y z
+if [f.number for f in pb.Vec3.DESCRIPTOR.fields] != [1, 2, 3] or [f.name for f in pb.Vec3.DESCRIPTOR.fields] != ["x", "y", "z"] or \
+        [f.number for f in pb.Quaternion.DESCRIPTOR.fields] != [1, 2, 3, 4] or [f.name for f in pb.Quaternion.DESCRIPTOR.fields] != ["w", "x", "y", "z"]:
+    raise ImportError("cocarry.proto's Vec3/Quaternion numbering changed: recordings/compiled_inputs.py decodes them by number")
 
 
 @njit(cache=True)
@@ -141,22 +153,22 @@ def decode_handle_pose(buf, start, end, session, trainee, trainee_len, ints, pos
     ints[F_CLIENT] = 0
     ints[F_TRACKING] = 0
     while pos < end:
-        field, wire, pos, seen = _next_field(buf, pos, end, 7, seen)
+        field, wire, pos, seen = _next_field(buf, pos, end, _MAX_HANDLE_N, seen)
         if pos < 0:
             return False
-        if field == 1 or field == 4 or field == 5 or field == 7:
+        if field == _SCHEMA_N or field == _SEQ_N or field == _CLIENT_N or field == _TRACKING_N:
             if wire != 0:
                 return False
             value, pos = _varint(buf, pos, end, _VALUE)
             if pos < 0:
                 return False
-            if field == 1:
+            if field == _SCHEMA_N:
                 if value > np.uint64(0xFFFFFFFF):  # uint32: protobuf would keep the low bits
                     return False
                 ints[F_SCHEMA] = np.int64(value)
-            elif field == 4:
+            elif field == _SEQ_N:
                 ints[F_SEQ] = np.int64(value)  # the bits of the uint64
-            elif field == 5:
+            elif field == _CLIENT_N:
                 ints[F_CLIENT] = np.int64(value)  # int64: two's complement
             else:
                 if value > np.uint64(1):
@@ -168,29 +180,29 @@ def decode_handle_pose(buf, start, end, session, trainee, trainee_len, ints, pos
         m, pos = _length(buf, pos, end)
         if pos < 0:
             return False
-        if field == 2:  # (any other text, valid UTF-8 or not, is protobuf's and the Python path's)
+        if field == _SESSION_N:  # (any other text, valid UTF-8 or not, is protobuf's and the Python path's)
             if m != 0 and not _same_bytes(buf, pos, m, session, session.shape[0]):
                 return False
-        elif field == 3:
+        elif field == _TRAINEE_N:
             if m != 0 and not _same_bytes(buf, pos, m, trainee, trainee_len):
                 return False
-        else:  # field 6: the Pose
+        else:  # the Pose
             p, p_end = pos, pos + m
             inner = 0
             for i in range(7):
                 pose[i] = 0.0
             while p < p_end:
-                f, w, p, inner = _next_field(buf, p, p_end, 2, inner)
+                f, w, p, inner = _next_field(buf, p, p_end, _MAX_POSE_N, inner)
                 if p < 0 or w != 2:
                     return False
                 k, p = _length(buf, p, p_end)
                 if p < 0:
                     return False
-                if not _decode_doubles(buf, p, p + k, 3 if f == 1 else 4, pose, 0 if f == 1 else 3, bits, as_float):
+                if not _decode_doubles(buf, p, p + k, 3 if f == _POSITION_N else 4, pose, 0 if f == _POSITION_N else 3, bits, as_float):
                     return False
                 p += k
         pos += m
-    return pos == end and (seen >> 6) & 1 == 1
+    return pos == end and (seen >> _POSE_N) & 1 == 1
 
 
 @njit(cache=True)
