@@ -35,7 +35,7 @@ from ..server.layout import COMMANDS
 from ..server.physics import pack_commands
 from ..server.messages import SessionMessages, wrench_out_message
 from ..server.outputs import SATURATION_BITS, StateRow
-from ..server.session import PHYSICS_ERRORS, SessionCore, _keep_last_second, _TraineeSlot
+from ..server.session import PHYSICS_ERRORS, SessionCore, _keep_last_second
 from . import compiled_inputs as ci
 
 _SATURATION_BIT_ARRAY = np.array(SATURATION_BITS, dtype=np.int64)

@@ -54,14 +54,15 @@ _STATE_FIELDS = ("payload_T", "payload_V", "proxy_T", "ee_T", "handle_T", "wrenc
 class SessionMessages:
     """The messages of one session's rows: its name, and its trainees' names, roles and proxy frames."""
 
-    def __init__(self, session: str, trainees: list[str], roles: list[str]) -> None:
+    def __init__(self, session: str, trainees: list[str], roles: list[str], frames: list[str]) -> None:
         self.session = session
         self.trainees = list(trainees)
         self.roles = [ROLE_OF_CONFIG[r] for r in roles]
-        self.frames = [f"proxy/{t}" for t in trainees]  # WrenchOut.frame
+        self.frames = list(frames)  # WrenchOut.frame per trainee
         # where a SessionState's fields are in the flat state (layout.STATE, by name), once: STATE.views
         # builds every field's view, which costs more than the message at 60 Hz
-        self._at = {name: STATE.slices(n=len(trainees))[name] for name in _STATE_FIELDS}
+        slices = STATE.slices(n=len(trainees))
+        self._at = {name: slices[name] for name in _STATE_FIELDS}
 
     def _field(self, flat: np.ndarray, name: str) -> np.ndarray:
         start, stop, shape = self._at[name]
@@ -70,7 +71,7 @@ class SessionMessages:
     @classmethod
     def of(cls, core: Any) -> "SessionMessages":
         """The messages of ``core``'s session (a SessionCore: its trainees never change)."""
-        return cls(core.session, [s.name for s in core.slots], [s.role for s in core.slots])
+        return cls(core.session, [s.name for s in core.slots], [s.role for s in core.slots], core.proxy_frames)
 
     def message(self, item: WrenchRow | StateRow | Message) -> Message:
         """The message of one output of ``SessionCore.advance`` (an Error is one already)."""
