@@ -125,7 +125,7 @@ def wait_served(port: int, session: str, server: Proc, timeout: float = START_TI
         return wait_until(ready, timeout, f"a server token for session {session!r}")[0]
 
 
-def pose_round_trip(client: TraineeClient, timeout: float = 5.0) -> pb.WrenchOut:
+def pose_round_trip(client: TraineeClient, timeout: float = 10.0) -> pb.WrenchOut:
     """Publish the trainee's current proxy pose and wait for the WrenchOut answering it."""
     state = client.wait_for_state(timeout=timeout)
     mine = client.my_state(state)

@@ -35,6 +35,7 @@ from cocarry.protocol import codec, frames, keys
 from cocarry.recordings.reader import Recording
 from cocarry.recordings.recorder import CHECKPOINT_TOPIC
 
+from test_router import pose_round_trip
 from test_runtime import endpoint, free_port, wait_until
 
 REPO = Path(__file__).resolve().parents[1]
@@ -91,15 +92,6 @@ def status(z: zenoh.Session, session: str, timeout: float = 1.0) -> pb.Status | 
         if reply.ok is not None:
             return codec.decode(pb.Status, reply.ok.payload.to_bytes(), max_bytes=codec.MAX_OUTPUT_BYTES)
     return None
-
-
-def pose_round_trip(client: TraineeClient, timeout: float = 10.0) -> pb.WrenchOut:
-    """Publish the trainee's current proxy pose and wait for the WrenchOut answering it."""
-    state = client.wait_for_state(timeout=timeout)
-    mine = client.my_state(state)
-    assert mine is not None, f"{client.trainee} missing from the session state"
-    sent = client.publish_pose(frames.pose_to_matrix(mine.proxy))
-    return client.wait_for_wrench(timeout=timeout, answering_seq=sent.seq)
 
 
 def checkpoints(path: str | Path) -> list[pb.Checkpoint]:
