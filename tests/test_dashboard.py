@@ -55,8 +55,10 @@ def zenoh_client(endpoint: str) -> zenoh.Session:
     return zenoh.open(conf)
 
 
-def wait_until(predicate: Callable[[], object], what: str, timeout_s: float = 30.0, poll_s: float = 0.05) -> object:
-    """Poll ``predicate`` until truthy; fail naming ``what`` (a deadline, not a timing assertion)."""
+def wait_until(predicate: Callable[[], object], what: str, timeout_s: float = 30.0, poll_s: float = 0.05,
+               details: Callable[[], str] | None = None) -> object:
+    """Poll ``predicate`` until truthy; fail naming ``what`` (a deadline, not a timing assertion) and, if given,
+    ``details()`` (what was last seen)."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         value = predicate()
@@ -64,7 +66,7 @@ def wait_until(predicate: Callable[[], object], what: str, timeout_s: float = 30
         if isinstance(value, np.ndarray) or value:
             return value
         time.sleep(poll_s)
-    pytest.fail(f"timed out after {timeout_s} s waiting for {what}")
+    pytest.fail(f"timed out after {timeout_s} s waiting for {what}" + (f"; {details()}" if details else ""))
 
 
 def query(z: zenoh.Session, key: str, message_type, payload: bytes | None = None, timeout_s: float = 2.0):

@@ -185,13 +185,18 @@ def test_instructor_session_in_headless_chromium(browser) -> None:
                 "trainee 2's wrench plot to show its pull", poll_s=SHOT_POLL_S, timeout_s=DEADLINE_S)
             # The window is the current one: the time under the pointer (90 % across) is within the last
             # PLOT_WINDOW_S of the session's clock, not a stale range.
+            # The pointer moves a little between polls: uPlot refreshes its legend on a pointer move.
+            seen: dict[str, object] = {"polls": 0}
+
             def current_window() -> list[float]:
-                v = plot_values(page, title2, with_time=True)
+                seen["polls"] += 1
+                v = plot_values(page, title2, with_time=True, across=0.9 - 0.01 * (seen["polls"] % 2))
                 latest = watch.latest.sim_time if watch.latest is not None else math.nan
+                seen.update(legend=v, server_sim_time=latest, charts_sent=dash.plotted_range)
                 return v if v and latest - PLOT_WINDOW_S - 5.0 <= v[0] <= latest else []
 
             legend_t = wait_until(current_window, "trainee 2's plot to show the current window", poll_s=SHOT_POLL_S,
-                                  timeout_s=DEADLINE_S)[0]
+                                  timeout_s=DEADLINE_S, details=lambda: f"last seen {seen}")[0]
             page.get_by_role("tab", name="Team").click(no_wait_after=True)
             team_values = wait_until(
                 lambda: (v := plot_values(page, "team: combined vs internal (squeeze) wrench")) and all(math.isfinite(x) for x in v) and v[1] > 1.0 and v,
@@ -236,10 +241,11 @@ def test_instructor_session_in_headless_chromium(browser) -> None:
 # ---- plots and playback ---------------------------------------------------------------
 
 
-def plot_values(page, title: str, with_time: bool = False) -> list[float]:
+def plot_values(page, title: str, with_time: bool = False, across: float = 0.9) -> list[float]:
     """The values a uPlot chart's legend shows with the pointer over its plot area (uPlot shows "--" where a
     series has no data); [] while the chart is not there. The chart is found by its title. ``with_time``:
-    the time under the pointer first (the x scale follows the data: a current time means a current window)."""
+    the time under the pointer first (the x scale follows the data: a current time means a current window);
+    ``across``: where the pointer goes, as a fraction of the plot's width."""
     chart = page.locator(".uplot").filter(has=page.get_by_text(title, exact=True)).first
     if chart.count() == 0 or not chart.is_visible():
         return []
@@ -249,7 +255,7 @@ def plot_values(page, title: str, with_time: bool = False) -> list[float]:
     if box is None:
         return []
     # Towards the right end: the newest samples (the left end of a young window has none yet).
-    page.mouse.move(box["x"] + 0.9 * box["width"], box["y"] + 0.5 * box["height"])
+    page.mouse.move(box["x"] + across * box["width"], box["y"] + 0.5 * box["height"])
     values = []
     for cell in chart.locator(".u-series .u-value").all()[0 if with_time else 1:]:  # [0] is the time column
         text = cell.inner_text().strip()

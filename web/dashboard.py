@@ -376,6 +376,7 @@ class _SessionView:
         self.trail: deque[np.ndarray] = deque(maxlen=TRAIL_POINTS)
         self.camera_placed = False
         self.plotted_version = -1
+        self.plotted_range: tuple[float, float] | None = None  # session times of the charts' last data
         self.status_text_cache: dict[str, str] = {}
         self.limit_sliders: dict[str, viser.GuiSliderHandle] = {}
         scene = server.scene
@@ -605,6 +606,7 @@ class _SessionView:
             return
         self.plotted_version = h.version
         t = h.time[idx]
+        self.plotted_range = (float(t[0]), float(t[-1]))
         for tr in self.info.trainees:
             w = h.wrench[idx, tr.index]
             self.trainee_plots[tr.name].data = (t, *(_plotted(w[:, k], WRENCH_RESOLUTION) for k in range(6)))
@@ -993,6 +995,12 @@ class Dashboard:
         """The parsed config of ``session`` (default: the selected one), once fetched."""
         with self._lock:
             return self._info.get(session or self._selected or "")
+
+    @property
+    def plotted_range(self) -> tuple[float, float] | None:
+        """The session times (first, last) of the data last sent to the shown session's charts; None before."""
+        view = self._view
+        return None if view is None else view.plotted_range
 
     def latest_state(self, session: str | None = None) -> pb.SessionState | None:
         with self._lock:
