@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import collections
 import json
+import math
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -152,6 +153,10 @@ class TraineeClient:
         mode: Zenoh mode, "client" (default, or the file's: fails fast if nothing
             listens) or "peer".
         client_name: sent in the Join.
+        wrench_rate_hz: the periodic WrenchOut rate asked for in the Join, besides the prompt answer to
+            each accepted pose (SPEC.md, "Join"): 0 (default) = the session's (250 Hz); a VR loop at 90 Hz
+            that reads one wrench a frame needs little more than the answers, e.g. 10. The server grants a
+            whole number of ticks: ``join().wrench_rate_hz``.
         history: how many received wrench/state/error messages to keep.
         drop_when_congested: Zenoh congestion control of the input publisher (SPEC.md, "Congestion
             control"). Whatever it drops is counted: :meth:`start_delivery_count` then :meth:`delivery`.
@@ -181,6 +186,7 @@ class TraineeClient:
         client_name: str = "cocarry-python-sdk",
         history: int = 1024,
         drop_when_congested: bool = False,
+        wrench_rate_hz: float = 0.0,
     ) -> None:
         self.session = keys.check_name(session, "session")
         self.trainee = keys.check_name(trainee, "trainee")
@@ -196,6 +202,9 @@ class TraineeClient:
         self.role = role
         self.unity = unity
         self.client_name = client_name
+        if not (math.isfinite(wrench_rate_hz) and wrench_rate_hz >= 0.0):
+            raise ValueError(f"wrench_rate_hz must be 0 (the session's default) or a positive rate in Hz, got {wrench_rate_hz!r}")
+        self.wrench_rate_hz = float(wrench_rate_hz)
         self.drop_when_congested = drop_when_congested
         self.handle_key = keys.handle_key(session, trainee)
         self.measured_wrench_key = keys.measured_wrench_key(session, trainee)
@@ -570,7 +579,9 @@ class TraineeClient:
     def join(self, timeout: float = 2.0) -> pb.JoinReply:
         """Ask to join (optional: presence alone also joins); returns the JoinReply.
 
-        ``reply.accepted`` False comes with ``reply.reason`` (unknown trainee, wrong role...).
+        ``reply.accepted`` False comes with ``reply.reason`` (unknown trainee, wrong role, a wrench rate out
+        of range...); an accepted one gives the periodic wrench rate granted (``reply.wrench_rate_hz``,
+        ``reply.wrench_every_ticks``).
         """
         msg = pb.Join(
             schema_version=keys.SCHEMA_VERSION,
@@ -578,6 +589,7 @@ class TraineeClient:
             trainee=self.trainee,
             role=self.role,
             client_name=self.client_name,
+            wrench_rate_hz=self.wrench_rate_hz,
         )
         return self._query(keys.join_key(self.session, self.trainee), codec.encode(msg), pb.JoinReply, timeout)
 

@@ -240,7 +240,7 @@ def run_handle_poses(
     # a turn within a hair of the limit is left to Python: whatever a libm's last bit, this path
     # never accepts a pose SessionCore._submit_handle refuses with ERROR_ROTATION_JUMP
     max_turn = p.max_rotation_jump_rad - _TURN_MARGIN
-    stale_ticks, release_ticks, every, promptly = p.stale_ticks, p.release_ticks, p.wrench_every_ticks, p.answer_promptly
+    stale_ticks, release_ticks, promptly = p.stale_ticks, p.release_ticks, p.answer_promptly
     kick_until, max_bytes, max_ticks = p.kick_until, p.max_message_bytes, p.max_ticks
     grip = np.empty((n, 4, 4))
     raw_T = np.empty((n, 4, 4))
@@ -412,10 +412,9 @@ def run_handle_poses(
             pack_commands_into(st_packed[n_st], active, grip, raw_T, velocity, omega, since, max_h, kick, kick_until)
             changed = False
         t += 1  # tick t − 1 stepped: its outputs
-        periodic = t % every == 0
         for s in range(n):
             sl = slots[s]
-            if periodic or (promptly and sl.answer_pending):
+            if t % sl.wrench_every_ticks == 0 or (promptly and sl.answer_pending):
                 sl.answer_pending = False
                 w = wrench_rows[n_w]
                 w.slot, w.tick, w.trace_row = s, t, t - tick0 - 1

@@ -318,7 +318,7 @@ class ReplayCore(SessionCore):
         inputs = len(batch.recs) - start
         states = min(span, int(span * self.cfg.dt * self.params.state_rate_hz)) + 2  # (at most one a tick)
         st_cap = inputs + states + 4
-        w_cap = n * (inputs + span // max(1, self.params.wrench_every_ticks) + 2)
+        w_cap = n * (inputs + span // min(self.wrench_period(s) for s in self.slots) + 2)
         slots = self._compiled_slots()
         stretches, st_packed = np.empty(st_cap, dtype=layout.STRETCH), np.empty((st_cap, COMMANDS.size(n=n)))
         wrench_rows, state_rows = np.empty(w_cap, dtype=layout.WRENCH_ROW), np.empty(states, dtype=layout.STATE_ROW)
@@ -380,6 +380,7 @@ class ReplayCore(SessionCore):
             row["raw_T"] = s.raw_T if s.raw_T is not None else np.eye(4)
             row["raw_quat"] = s.raw_quat if s.raw_quat is not None else (1.0, 0.0, 0.0, 0.0)
             row["last_appended_ns"] = s.receive_times[-1] if s.receive_times else -(2**63)
+            row["wrench_every_ticks"] = self.wrench_period(s)
         return slots
 
     def _sync_compiled_slots(self, slots: np.ndarray, batch: InputBatch, start: int, stop: int) -> None:
@@ -412,7 +413,7 @@ class ReplayCore(SessionCore):
             max_extrapolation_s=p.max_extrapolation_s, state_rate_hz=p.state_rate_hz,
             quaternion_tolerance=codec.QUATERNION_NORM_TOLERANCE, max_position_m=codec.MAX_POSITION_M,
             max_rotation_jump_rad=p.max_rotation_jump_rad, stale_ticks=self._stale_ticks, release_ticks=self._release_ticks,
-            wrench_every_ticks=p.wrench_every_ticks, answer_promptly=p.answer_promptly, kick_until=self._kick_until,
+            answer_promptly=p.answer_promptly, kick_until=self._kick_until,
             max_message_bytes=codec.MAX_MESSAGE_BYTES, max_ticks=max_ticks,
         )  # fmt: skip
         for name in layout.INPUT_PARAMS.names:  # (every field set: a KeyError if the table grows without this)

@@ -256,7 +256,7 @@ INPUT_PARAMS = np.dtype([
     ("max_extrapolation_rate", np.float64), ("burst", np.float64), ("refill_per_s", np.float64),
     ("max_extrapolation_s", np.float64), ("state_rate_hz", np.float64), ("quaternion_tolerance", np.float64),
     ("max_position_m", np.float64), ("max_rotation_jump_rad", np.float64),
-    ("stale_ticks", np.int64), ("release_ticks", np.int64), ("wrench_every_ticks", np.int64),
+    ("stale_ticks", np.int64), ("release_ticks", np.int64),
     ("answer_promptly", np.bool_), ("kick_until", np.int64), ("max_message_bytes", np.int64), ("max_ticks", np.int64),
 ])  # fmt: skip
 """The session's limits and rates as ``compiled_inputs.run_handle_poses`` takes them (one element)."""
@@ -265,13 +265,14 @@ SLOT = np.dtype([
     ("last_seq", np.uint64), ("has_seq", np.bool_), ("accepted", np.int64), ("status", np.int64),
     ("last_input_tick", np.int64), ("has_input_tick", np.bool_), ("needs_anchor", np.bool_), ("has_raw", np.bool_),
     ("last_client_time_ns", np.int64), ("last_receive_time_ns", np.int64), ("answer_pending", np.bool_),
-    ("tokens", np.float64), ("bucket_tick", np.int64), ("bucket_time_ns", np.int64), ("last_appended_ns", np.int64),
+    ("wrench_every_ticks", np.int64), ("tokens", np.float64), ("bucket_tick", np.int64), ("bucket_time_ns", np.int64), ("last_appended_ns", np.int64),
     ("raw_T", np.float64, (4, 4)), ("raw_quat", np.float64, (4,)), ("raw_time", np.float64),
     ("velocity", np.float64, (3,)), ("omega", np.float64, (3,)), ("grip", np.float64, (4, 4)),
 ])  # fmt: skip
 """One trainee's input state as ``compiled_inputs.run_handle_poses`` reads and updates it (the session
 core's ``_TraineeSlot`` fields; ``has_*`` say whether the optional field before is set; ``last_appended_ns``
-is the newest receive time in the rate window)."""
+is the newest receive time in the rate window; ``wrench_every_ticks`` is the trainee's periodic WrenchOut
+period, its Join's grant or the session's default)."""
 
 STRETCH = np.dtype([("tick", np.int64), ("ticks", np.int64)])
 """A stretch of ticks with one set of handle commands: its first tick and how many."""

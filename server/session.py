@@ -151,6 +151,7 @@ class _TraineeSlot:
     last_client_time_ns: int = 0
     last_receive_time_ns: int = 0
     answer_pending: bool = False
+    wrench_every_ticks: int = 0  # the periodic WrenchOut period its Join was granted; 0: the session's default
     # token bucket
     tokens: float = 0.0
     bucket_tick: int = 0
@@ -565,12 +566,42 @@ class SessionCore:
                 f"trainee {trainee!r} is configured as {pb.Role.Name(expected)}, the Join says "
                 f"{pb.Role.Name(msg.role) if msg.role in pb.Role.values() else f'role {msg.role} (no such role)'}",
             )
+        every = self._granted_wrench_period(msg.wrench_rate_hz)
+        if isinstance(every, str):
+            return refuse(slot, trainee, pb.ERROR_OUT_OF_RANGE, every)
         slot.last_seq = None  # a (re)joining client may start its seq numbering again
+        slot.wrench_every_ticks = every
         # (the rate bucket is left as it is: a Join must not buy a flood a fresh burst)
+        granted = self.wrench_period(slot)
         return (
-            pb.JoinReply(schema_version=SCHEMA_VERSION, accepted=True, reason="", config_toml=self.config_toml()),
+            pb.JoinReply(
+                schema_version=SCHEMA_VERSION, accepted=True, reason="", config_toml=self.config_toml(),
+                wrench_every_ticks=granted, wrench_rate_hz=1.0 / (granted * self.cfg.dt),
+            ),
             None,
         )
+
+    def _granted_wrench_period(self, rate_hz: float) -> int | str:
+        """The periodic WrenchOut period (ticks) a Join asking ``rate_hz`` is granted: 0 (the session's
+        default) for 0, else the nearest whole number of ticks within ``runtime.wrench_every_ticks``'s
+        range; a refusal naming the bound (str) for a rate outside it.
+
+        At dt = 1 ms: 90 Hz -> 11 ticks (90.9 Hz); 1000 Hz -> 1; 1 Hz -> 1000; 0.5 Hz and NaN are refused."""
+        from .config import RUNTIME_RANGES
+
+        if rate_hz == 0.0:
+            return 0
+        low, high, _unit = RUNTIME_RANGES["wrench_every_ticks"]
+        dt = self.cfg.dt
+        fastest, slowest = 1.0 / (low * dt), 1.0 / (high * dt)
+        if not (math.isfinite(rate_hz) and slowest * (1.0 - 1e-9) <= rate_hz <= fastest * (1.0 + 1e-9)):
+            return (f"Join asks for {rate_hz!r} WrenchOuts per second; the periodic rate must be 0 (the session's default) "
+                    f"or within [{slowest:g}, {fastest:g}] Hz (every {int(high)}..{int(low)} ticks of {dt:g} s)")  # fmt: skip
+        return int(min(high, max(low, round(1.0 / (rate_hz * dt)))))
+
+    def wrench_period(self, slot: _TraineeSlot) -> int:
+        """The trainee's periodic WrenchOut period in ticks: its Join's grant, else the session's default."""
+        return slot.wrench_every_ticks or self.params.wrench_every_ticks
 
     def command(self, cmd_bytes: bytes, receive_time_ns: int) -> tuple[pb.CommandReply, pb.RecordedInput]:
         """Apply an instructor Command (pause/resume/reset/set_parameter/kick/start|stop_recording)."""
@@ -728,6 +759,8 @@ class SessionCore:
         for s in self.slots:
             entry = dict(vars(s))
             entry["rejected"], entry["receive_times"] = Counter(s.rejected), list(s.receive_times)
+            if not s.wrench_every_ticks:  # written only when a Join was granted a rate: older checkpoints stay as they were
+                del entry["wrench_every_ticks"]
             slots.append(entry)
         return {
             "tick": self.tick,
@@ -957,15 +990,25 @@ class SessionCore:
     def _wrench_ticks(self, tick0: int, k: int) -> tuple[int, ...]:
         """The j of a stretch of ``k`` ticks from ``tick0`` whose tick ``tick0 + j + 1`` may have WrenchOuts
         due: the first (prompt answers) and the periodic ones (only those are visited)."""
-        every = self.params.wrench_every_ticks
+        periods = {s.wrench_every_ticks or self.params.wrench_every_ticks for s in self.slots}
+        if len(periods) > 1:  # trainees granted different rates: the union of their ticks
+            return tuple(sorted({0}.union(*(self._periodic_ticks(tick0, k, every) for every in periods))))
+        return (0, *self._periodic_ticks(tick0, k, periods.pop() if periods else self.params.wrench_every_ticks))
+
+    @staticmethod
+    def _periodic_ticks(tick0: int, k: int, every: int) -> range:
+        """The j > 0 of a stretch of ``k`` ticks from ``tick0`` with ``tick0 + j + 1`` a multiple of ``every``.
+
+        >>> list(SessionCore._periodic_ticks(10, 12, 4))  # ticks 12 and 16 (j = 1 is tick 12, j = 5 tick 16)
+        [1, 5, 9]
+        """
         first_periodic = every - 1 - tick0 % every  # the j with tick0 + j + 1 a multiple of every
-        return (0, *range(first_periodic or every, k, every))
+        return range(first_periodic or every, k, every)
 
     def _due_wrench_slots(self) -> list[_TraineeSlot]:
         """The trainees whose WrenchOut is due at the current tick (a prompt answer is given with it)."""
-        periodic = self.tick % self.params.wrench_every_ticks == 0
-        promptly = self.params.answer_promptly
-        due = [s for s in self.slots if periodic or (promptly and s.answer_pending)]
+        tick, default, promptly = self.tick, self.params.wrench_every_ticks, self.params.answer_promptly
+        due = [s for s in self.slots if tick % (s.wrench_every_ticks or default) == 0 or (promptly and s.answer_pending)]
         for s in due:
             s.answer_pending = False
         return due

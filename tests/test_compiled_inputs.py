@@ -113,12 +113,14 @@ HOSTILE = ("nan", "non_unit", "far", "jump", "flip", "untracked", "old_seq", "se
 
 
 def record(
-    params: CoreParams, ticks: int, seed: int, hostile: float = 0.0, extras: bool = False, clock_step: bool = False
+    params: CoreParams, ticks: int, seed: int, hostile: float = 0.0, extras: bool = False, clock_step: bool = False,
+    joins: tuple[tuple[int, int, float], ...] = (),
 ) -> list[pb.RecordedInput]:
     """A live core's recorded inputs: two trainees at ~90 Hz with jitter (``hostile``: the share of their
     messages spoiled), and with ``extras`` a silence (stale, released, re-anchored), a flood, a receive
     clock stepped back, a kick, a pause, a reset and a parameter change; ``clock_step``: the receive
-    clock steps back 1.5 s for a while (the rate window's cut is then Python's)."""
+    clock steps back 1.5 s for a while (the rate window's cut is then Python's); ``joins``: (tick, trainee,
+    wrench rate asked for) Joins on the way."""
     rng = np.random.default_rng(seed)
     core = ReplayCore(default_config(2), S, params)
     events: list[tuple[int, int, str, bytes]] = []  # (tick, receive ns, key, payload)
@@ -159,10 +161,17 @@ def record(
         command(1260, resume=True)
         command(2100, set_parameter=pb.SetParameter(key="runtime.max_extrapolation_s", value=0.02))
         command(2500, reset=True)
+    for tick, i, rate in joins:
+        join = pb.Join(schema_version=1, session=S, trainee=NAMES[i], wrench_rate_hz=rate)
+        events.append((tick, tick * 1_000_000, keys.join_key(S, NAMES[i]), join.SerializeToString()))
     recs = []
     for tick, receive, key, payload in sorted(events, key=lambda e: (e[0], e[1])):
         advance(core, tick - core.tick)
-        if key.endswith("/control"):
+        if key.endswith("/join"):
+            reply, rec = core.join(key, payload, receive)
+            assert reply.accepted, reply.reason
+            recs.append(rec)
+        elif key.endswith("/control"):
             recs.append(core.command(payload, receive)[1])
         else:
             recs.append(core.submit(key, payload, receive))
@@ -271,6 +280,14 @@ def test_rejections_silences_and_commands_are_left_to_python_with_the_same_resul
 def test_other_parameters_are_the_python_path_too(params: CoreParams):
     recs = record(params, 1500, seed=5, hostile=0.05)
     assert compare(recs, params, run=41) > 0.5
+
+
+def test_trainees_granted_their_own_wrench_rates_are_the_python_path_too():
+    """Joins granting each trainee its own periodic WrenchOut rate (and back to the default) on the way."""
+    joins = ((1, 0, 90.0), (2, 1, 500.0), (900, 1, 0.0), (1300, 0, 33.0), (1700, 1, 7.0))
+    recs = record(CoreParams(), 2200, seed=6, joins=joins)
+    assert sum(r.key.endswith("/join") for r in recs) == len(joins)
+    assert compare(recs, CoreParams(), run=41) > 0.9
 
 
 def test_silences_and_let_go_trainees_run_compiled_and_in_pieces_of_max_ticks():
