@@ -89,6 +89,8 @@ what each figure means (per trainee count; --json gives them all, under "runs"):
                         server, the clients and everything else running, e.g. other users)
   floor p99             python only: put/echo round trip through a bare Zenoh peer in its own process
   srv echo p99          python only: put/echo round trip through the server's own Zenoh callback
+  WrenchOuts/s          python only: WrenchOuts received per trainee per second (the answers to its poses and the
+                        periodic ones: 250 Hz by default, --wrench-rate-hz asks each trainee's Join for another)
 The window: after --warmup (and, for native, after every trainee's first pose was accepted), --seconds long.
 native: a client whose Join misses its 5 s is started again (client_restarts), up to 3 times per session; a session
 still not publishing is given up and named (sessions_given_up, trainees_publishing): a target is then not met.
@@ -110,6 +112,9 @@ def configure_latency_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=int, default=None, metavar="N",
                    help="the server's worker processes (cocarry serve --workers; default: its own default, one per CPU "
                    "and never more than sessions); server CPU counts the server and all its workers")
+    p.add_argument("--wrench-rate-hz", type=float, default=None, metavar="HZ",
+                   help="the periodic WrenchOut rate every trainee asks for in its Join (SPEC.md, \"Join\"), besides the "
+                   "answers to its poses; default: no rate asked, the session's 250 Hz")
     p.add_argument("--client", choices=("python", "native", "both"), default="python",
                    help="who plays the trainees: this process in Python, the native client library (one process per session), "
                    "or both in turn (default python)")
@@ -205,6 +210,7 @@ class _Driver:
         self.sent: dict[tuple[str, str], dict[int, int]] = {k: {} for k in self.trainees}
         self.answered: dict[tuple[str, str], int] = {k: 0 for k in self.trainees}
         self.latencies_ms: list[float] = []
+        self.wrench_outs = 0  # WrenchOuts received while measuring (all of them: answers and periodic)
         self.measuring = False
         self.pubs = {k: z.declare_publisher(keys.handle_key(*k), express=True, priority=zenoh.Priority.INTERACTIVE_HIGH) for k in self.trainees}
         self.subs = [z.declare_subscriber(keys.all_wrenches(s), self._on_wrench) for s in sessions]
@@ -225,6 +231,8 @@ class _Driver:
         msg = pb.WrenchOut.FromString(sample.payload.to_bytes())
         k = (msg.session, msg.trainee)
         with self.lock:
+            if self.measuring:
+                self.wrench_outs += 1
             if k not in self.answered or msg.answers_seq <= self.answered[k]:
                 return
             self.answered[k] = msg.answers_seq
@@ -239,6 +247,24 @@ class _Driver:
             sent = self.ping_sent[name].pop(n, None)
             if sent is not None and self.measuring:
                 self.echo_ms[name].append((now - sent) * 1e-6)
+
+    def join_all(self, wrench_rate_hz: float, timeout_s: float = 10.0) -> int:
+        """Join every trainee asking for ``wrench_rate_hz``; the period granted (ticks; the same for all)."""
+        from ..protocol import cocarry_pb2 as pb
+        from ..protocol import keys
+
+        granted = set()
+        for session, trainee in self.trainees:
+            msg = pb.Join(schema_version=keys.SCHEMA_VERSION, session=session, trainee=trainee, client_name="cocarry-bench-latency",
+                          wrench_rate_hz=wrench_rate_hz)  # fmt: skip
+            replies = [r for r in self.z.get(keys.join_key(session, trainee), payload=msg.SerializeToString(), timeout=timeout_s) if r.ok]
+            if not replies:
+                raise RuntimeError(f"no server answered the Join of {session}/{trainee} within {timeout_s:g} s")
+            reply = pb.JoinReply.FromString(replies[0].ok.payload.to_bytes())
+            if not reply.accepted:
+                raise ValueError(f"the server refused --wrench-rate-hz {wrench_rate_hz:g}: {reply.reason}")
+            granted.add(reply.wrench_every_ticks)
+        return granted.pop() if len(granted) == 1 else -1
 
     def run(self) -> None:
         from ..protocol import cocarry_pb2 as pb
@@ -301,7 +327,8 @@ def native_start(ep: str, session: str, trainees: list[str], seconds: float, arg
     if not binary.is_file():
         raise RuntimeError(f"the native client is not built ({binary} missing): run `make native`, or set CARGO_TARGET_DIR to its build")
     cmd = [str(binary), "--connect", ep, "--session", session, "--trainees", ",".join(trainees), "--seconds", str(seconds),
-           "--rate", str(args.rate), "--warmup", str(args.warmup), "--json"]  # fmt: skip
+           "--rate", str(args.rate), "--warmup", str(args.warmup), "--json",
+           *([] if getattr(args, "wrench_rate_hz", None) is None else ["--wrench-rate-hz", str(args.wrench_rate_hz)])]  # fmt: skip
     out = open(tmp / f"native-{session}-{os.getpid()}-{time.monotonic_ns()}.out", "w+")  # noqa: SIM115 - closed in native_finish
     err = open(out.name[:-4] + ".err", "w+")  # noqa: SIM115
     proc = subprocess.Popen(cmd, stdout=out, stderr=err, text=True)
@@ -587,6 +614,8 @@ def _bench_one(n: int, args: argparse.Namespace, tmp: Path, client: str = "pytho
             if time.monotonic() > deadline or proc.poll() is not None:
                 raise RuntimeError("bench server never answered its status queries")
             time.sleep(0.1)
+        granted_every_ticks: int | None = None  # (the native clients report theirs in their output)
+        wrench_outs_per_s: float | None = None
         if client == "native":
             # each client runs on past the window by NATIVE_TAIL_S, and by the later sessions' start (STAGGER_S each at most)
             durations = {n: args.seconds + NATIVE_TAIL_S + STAGGER_S * (len(names) - 1 - j) for j, n in enumerate(names)}
@@ -614,6 +643,8 @@ def _bench_one(n: int, args: argparse.Namespace, tmp: Path, client: str = "pytho
             restarts, gave_up = [], []
             cpu = CpuWindow({"server": process_tree(proc.pid), "clients": [os.getpid()]})
             driver = _Driver(z, sessions, proxies, args.rate, server_id)
+            if getattr(args, "wrench_rate_hz", None) is not None:
+                granted_every_ticks = driver.join_all(args.wrench_rate_hz)
             thread = threading.Thread(target=driver.run, name="bench-driver", daemon=True)
             thread.start()
             time.sleep(args.warmup)
@@ -631,6 +662,7 @@ def _bench_one(n: int, args: argparse.Namespace, tmp: Path, client: str = "pytho
             driver.close()
             latency, echo_ms = _percentiles(driver.latencies_ms), driver.echo_ms
             sent_per_s = driver.sent_count / (wall + args.warmup)
+            wrench_outs_per_s = driver.wrench_outs / wall / n
         ticks = tick_figures(before, after)
         residence = [t.latency_ms for s in names for t in after[s][0].trainees if t.latency_ms > 0]
         return {
@@ -640,6 +672,9 @@ def _bench_one(n: int, args: argparse.Namespace, tmp: Path, client: str = "pytho
             "trainees_per_session": per,
             "seconds": wall,
             "poses_sent_per_s": sent_per_s,
+            "wrench_rate_hz_asked": getattr(args, "wrench_rate_hz", None),
+            "wrench_every_ticks_granted": granted_every_ticks,
+            "wrench_outs_received_per_s_per_trainee": wrench_outs_per_s,
             "latency_ms": latency,
             "zenoh_floor_ms": _percentiles(echo_ms["zenoh_floor_ms"]),
             "server_echo_ms": _percentiles(echo_ms["server_echo_ms"]),
@@ -691,6 +726,11 @@ def format_latency(result: dict[str, Any]) -> str:
             f"{cpu['clients_s_per_s']:>8.2f} {cpu['machine_s_per_s']:>8.2f}"
         )
     for r in result["runs"]:
+        if r.get("wrench_rate_hz_asked") is not None or r.get("wrench_outs_received_per_s_per_trainee") is not None:
+            got = r.get("wrench_outs_received_per_s_per_trainee")
+            lines.append(f"{r['client']} {r['trainees']}: wrench rate asked {r.get('wrench_rate_hz_asked') or 'none (the default)'}"
+                         + (f", granted every {r['wrench_every_ticks_granted']} ticks" if r.get("wrench_every_ticks_granted") else "")
+                         + (f"; {got:.0f} WrenchOuts/s received per trainee" if got is not None else ""))
         if r["sessions_given_up"]:
             lines.append(f"{r['client']} {r['trainees']}: only {r['trainees_publishing']} trainees publishing; sessions given up (Joins kept "
                          f"timing out): {', '.join(r['sessions_given_up'])}")
