@@ -5,7 +5,9 @@
   on drift), and ``tests/live_server.rs`` (two trainees join a real ``cocarry serve``, a refused
   Join, a bad pose's error code, an automatic re-join after a seq lock-out);
 * the C example ``examples/hold_still.c`` compiled with the system C compiler and run;
-* the Rust latency example (pose -> wrench round trip through the library) with ``--json``.
+* the Rust latency example (pose -> wrench round trip through the library) with ``--json``, its
+  trainees asking a periodic wrench rate in their Join (``--wrench-rate-hz``): granted, or refused
+  (by the client for a negative rate, by the server above 1 / dt).
 
 A missing toolchain (cargo, protoc, cc) fails with what to install: these tests are never skipped.
 The build is `make setup`'s (``make native``); here it is only brought up to date.
@@ -24,6 +26,9 @@ from pathlib import Path
 
 import pytest
 
+from cocarry.clients.sdk import TraineeClient
+from cocarry.protocol import cocarry_pb2 as pb
+from cocarry.server.config import parse_session_toml
 from test_sdk import cocarry_serve
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -131,20 +136,35 @@ def test_c_example_hold_still(tmp_path: Path) -> None:
 def test_latency_example_prints_round_trips(n: int) -> None:
     build_native()
     names = ",".join(f"trainee{i + 1}" for i in range(n))
+    latency = str(RELEASE / "examples" / "latency")
+
+    def run(ep: str, *extra: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run([latency, "--connect", ep, "--session", "nativelat", "--trainees", names, *extra],
+                              capture_output=True, text=True, timeout=120)
+
     with cocarry_serve("nativelat", "--trainees", str(n)) as ep:
-        proc = subprocess.run(
-            [str(RELEASE / "examples" / "latency"), "--connect", ep, "--session", "nativelat", "--trainees", names,
-             "--seconds", "2", "--warmup", "0.5", "--json"],
-            capture_output=True, text=True, timeout=120,
-        )
+        with TraineeClient("nativelat", "probe", [ep], role=pb.ROLE_INSTRUCTOR) as probe:
+            cfg, _params = parse_session_toml(probe.query_config().config_toml)
+        proc = run(ep, "--seconds", "2", "--warmup", "0.5", "--wrench-rate-hz", "90", "--json")
+        # refused: a negative rate by the client (never sent), 5000 Hz (above 1 / dt) by the server's Join
+        negative = run(ep, "--seconds", "0", "--warmup", "0", "--wrench-rate-hz", "-1", "--json")
+        too_fast = run(ep, "--seconds", "0", "--warmup", "0", "--wrench-rate-hz", "5000", "--json")
     assert proc.returncode == 0, proc.stderr
     out = json.loads(proc.stdout)
     assert out["client"] == "native" and out["trainees"] == n and len(out["per_trainee"]) == n
+    assert out["wrench_rate_hz_asked"] == 90.0
+    every = round(1.0 / (90.0 * cfg.dt))  # the nearest whole number of ticks: 11 at dt = 1 ms
     for t in out["per_trainee"]:
         # counts only loosely: a starved machine sends fewer poses and the server answers several at once
         assert t["sent"] >= 20 and t["errors"] == 0, t
         assert t["answered"] >= 10, t  # answers are counted once per new answered seq
         assert 0 < t["p50_ms"] <= t["p99_ms"] <= t["max_ms"]
+        assert t["wrench_every_ticks"] == every, t
+        assert t["wrench_rate_hz"] == pytest.approx(1.0 / (every * cfg.dt)), t
+    assert negative.returncode == 1 and not negative.stdout, negative
+    assert "finite and >= 0" in negative.stderr, negative.stderr
+    assert too_fast.returncode == 1 and not too_fast.stdout, too_fast
+    assert "refused" in too_fast.stderr and f"{1.0 / cfg.dt:g}" in too_fast.stderr and "Hz" in too_fast.stderr, too_fast.stderr
 
 
 def upstream_tls_abort(proc: subprocess.CompletedProcess) -> bool:

@@ -2,9 +2,11 @@
 //! measures, on its own clock, the time from sending a pose to the first WrenchOut answering it.
 //!
 //!     cargo run --release --example latency -- --connect tcp/127.0.0.1:7447 --session demo \
-//!         --trainees trainee1,trainee2 --seconds 5 --rate 90 [--json]
+//!         --trainees trainee1,trainee2 --seconds 5 --rate 90 [--wrench-rate-hz 90] [--json]
 //!     ... --zenoh-config site/clients/lab.trainee1.json5 --session lab --trainees trainee1   (secured router)
 //!
+//! --wrench-rate-hz asks every trainee's Join for that many periodic WrenchOuts per second (0, the
+//! default: the session's runtime.wrench_every_ticks); the rate granted is printed per trainee.
 //! With --json it prints exactly one JSON object on stdout.
 use std::time::{Duration, Instant};
 
@@ -23,6 +25,14 @@ fn main() {
     let seconds: f64 = get("--seconds", "5").parse().unwrap_or(5.0);
     let rate: f64 = get("--rate", "90").parse().unwrap_or(90.0);
     let warmup: f64 = get("--warmup", "1").parse().unwrap_or(1.0);
+    let wrench_rate_arg = get("--wrench-rate-hz", "0");
+    let wrench_rate_hz: f64 = match wrench_rate_arg.parse() {
+        Ok(v) => v,
+        Err(_) => {
+            eprintln!("--wrench-rate-hz {wrench_rate_arg:?} is not a number: give WrenchOuts per second (0 = the session's default)");
+            std::process::exit(2);
+        }
+    };
 
     let mut clients = Vec::new();
     for name in &names {
@@ -34,6 +44,7 @@ fn main() {
             opts.zenoh_config = Some(zenoh_config.clone());
         }
         opts.client_name = "cocarry-native-latency".into();
+        opts.wrench_rate_hz = wrench_rate_hz;
         match Client::open(&opts).and_then(|c| c.join(Duration::from_secs(5)).map(|_| c)) {
             Ok(c) => clients.push(c),
             Err(e) => {
@@ -76,15 +87,18 @@ fn main() {
     for c in &clients {
         let l = c.latency();
         let k = c.counters();
+        let (granted_hz, granted_ticks) = c.granted_wrench_rate().map_or((None, None), |(hz, t)| (Some(hz), Some(t)));
         all_p50.push(l.p50_ms);
         per.push(serde_json::json!({
             "trainee": c.trainee_name(), "answered": l.count, "sent": k.poses_sent,
             "p50_ms": l.p50_ms, "p90_ms": l.p90_ms, "p99_ms": l.p99_ms, "max_ms": l.max_ms, "mean_ms": l.mean_ms,
             "wrenches": k.wrenches_received, "errors": k.errors_received, "rejoins": k.rejoins,
+            "wrench_rate_hz": granted_hz, "wrench_every_ticks": granted_ticks,
         }));
     }
     let out = serde_json::json!({
         "client": "native", "session": session, "trainees": names.len(), "rate_hz": rate, "seconds": seconds,
+        "wrench_rate_hz_asked": wrench_rate_hz,
         "per_trainee": per,
         "p50_ms_worst": all_p50.iter().cloned().fold(0.0, f64::max),
     });
@@ -93,8 +107,12 @@ fn main() {
     } else {
         println!("pose -> wrench round trip through the native client, {} trainees at {rate} Hz for {seconds} s:", names.len());
         for p in out["per_trainee"].as_array().unwrap() {
+            let granted = match (p["wrench_rate_hz"].as_f64(), p["wrench_every_ticks"].as_u64()) {
+                (Some(hz), Some(t)) => format!("  wrenches every {t} ticks ({hz:.1} Hz)"),
+                _ => String::new(),
+            };
             println!(
-                "  {:<10} answered {:>5}/{:<5} p50 {:.3} ms  p90 {:.3} ms  p99 {:.3} ms  max {:.3} ms",
+                "  {:<10} answered {:>5}/{:<5} p50 {:.3} ms  p90 {:.3} ms  p99 {:.3} ms  max {:.3} ms{granted}",
                 p["trainee"].as_str().unwrap(), p["answered"], p["sent"],
                 p["p50_ms"].as_f64().unwrap(), p["p90_ms"].as_f64().unwrap(), p["p99_ms"].as_f64().unwrap(), p["max_ms"].as_f64().unwrap()
             );

@@ -294,6 +294,32 @@ enum CocarryStatus cocarry_join(struct CocarryClient *client,
                                 uint32_t timeout_ms);
 
 /**
+ * Ask for `hz` periodic WrenchOuts per second in the next Join (and in every automatic re-join),
+ * besides the prompt answer to each accepted pose: 0 = the session's default
+ * (`runtime.wrench_every_ticks`, 250 Hz at dt = 1 ms). The server grants the nearest whole number
+ * of ticks within [1 / (1000 dt), 1 / dt] Hz (1..1000 Hz at 1 ms) and refuses a Join outside it
+ * (`COCARRY_REFUSED`, the message names the bound). A NaN, infinite or negative `hz` is refused
+ * here (`COCARRY_INVALID_ARGUMENT`) and nothing changes. Call it before `cocarry_join`.
+ *
+ * # Safety
+ * `client` from `cocarry_open`.
+ */
+enum CocarryStatus cocarry_set_wrench_rate(struct CocarryClient *client, double hz);
+
+/**
+ * The periodic WrenchOut rate the latest accepted Join granted: `*hz` (if not NULL) the rate in Hz,
+ * `*every_ticks` (if not NULL) its period in ticks (a WrenchOut on every tick that is a multiple of
+ * it, besides the prompt answers). `COCARRY_NO_DATA` before an accepted Join (or when the server
+ * did not say: one older than the negotiated rate); the outputs are then left as they were.
+ *
+ * # Safety
+ * `client` from `cocarry_open`; `hz` and `every_ticks` NULL or writable.
+ */
+enum CocarryStatus cocarry_granted_wrench_rate(struct CocarryClient *client,
+                                               double *hz,
+                                               uint32_t *every_ticks);
+
+/**
  * The session config (TOML) of the latest accepted Join, copied into `buf`. `COCARRY_NO_DATA`
  * before an accepted Join.
  *

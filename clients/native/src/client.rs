@@ -86,6 +86,11 @@ pub struct Options {
     /// Re-join by itself when the server answers STALE_SEQUENCE (SPEC §6): a restart of the
     /// server, another client of the same trainee or a jumped seq locked this trainee out.
     pub auto_rejoin: bool,
+    /// Periodic WrenchOuts per second asked for in every Join (`Join.wrench_rate_hz`, SPEC §4):
+    /// 0 = the session's default (`runtime.wrench_every_ticks`); else the server grants the nearest
+    /// whole number of ticks within [1 / (1000 dt), 1 / dt] Hz and refuses a Join outside it.
+    /// Must be finite and >= 0 (checked by `open` and [`Client::set_wrench_rate_hz`]).
+    pub wrench_rate_hz: f64,
 }
 
 impl Options {
@@ -99,6 +104,7 @@ impl Options {
             client_name: "cocarry-native".to_string(),
             drop_when_congested: false,
             auto_rejoin: true,
+            wrench_rate_hz: 0.0,
         }
     }
 }
@@ -114,6 +120,19 @@ pub fn check_name(name: &str, what: &str) -> Result<()> {
     } else {
         Err(ClientError::InvalidArgument(format!(
             "{what} name {name:?} is not valid: use 1-64 characters of A-Z a-z 0-9 _ . - starting with a letter or a digit"
+        )))
+    }
+}
+
+/// A periodic WrenchOut rate a Join may ask for: finite and >= 0 (0 = the session's default). The
+/// upper bound (1 / dt) is the server's to check: it depends on the session's physics step.
+pub fn check_wrench_rate(hz: f64) -> Result<()> {
+    if hz.is_finite() && hz >= 0.0 {
+        Ok(())
+    } else {
+        Err(ClientError::InvalidArgument(format!(
+            "wrench rate {hz} Hz is not valid: it must be finite and >= 0 (0 = the session's default; \
+             the server grants at most 1 / dt, 1000 Hz at dt = 1 ms)"
         )))
     }
 }
@@ -247,6 +266,8 @@ struct Inner {
     rejoin_running: AtomicBool,
     last_rejoin_ns: AtomicI64,
     auto_rejoin: bool,
+    /// The rate every Join asks for (f64 bits; the re-join thread reads it too).
+    wrench_rate_bits: AtomicU64,
 }
 
 impl Inner {
@@ -352,6 +373,7 @@ impl Client {
     pub fn open(opts: &Options) -> Result<Client> {
         check_name(&opts.session, "session")?;
         check_name(&opts.trainee, "trainee")?;
+        check_wrench_rate(opts.wrench_rate_hz)?;
         let conf = client_config(&opts.connect, opts.mode.as_deref(), opts.zenoh_config.as_deref())?;
         let connect = config_endpoints(&conf);
         let z = zenoh::open(conf).wait().map_err(|e| {
@@ -377,6 +399,7 @@ impl Client {
             rejoin_running: AtomicBool::new(false),
             last_rejoin_ns: AtomicI64::new(0),
             auto_rejoin: opts.auto_rejoin,
+            wrench_rate_bits: AtomicU64::new(opts.wrench_rate_hz.to_bits()),
         });
         let mut client = Client {
             inner: inner.clone(),
@@ -473,6 +496,28 @@ impl Client {
     pub fn join(&self, timeout: Duration) -> Result<pb::JoinReply> {
         let z = self.zenoh()?;
         join_query(&self.inner, z, timeout)
+    }
+
+    /// Ask for `hz` periodic WrenchOuts per second in the next Join (and in every automatic re-join):
+    /// 0 = the session's default. Refused here (`InvalidArgument`, nothing changes) when not finite
+    /// or negative; a rate above 1 / dt (1000 Hz at 1 ms) or below 1 / (1000 dt) is refused by the
+    /// server's Join (`Refused`, its reason names the bound). Takes effect at the next Join.
+    pub fn set_wrench_rate_hz(&self, hz: f64) -> Result<()> {
+        check_wrench_rate(hz)?;
+        self.inner.wrench_rate_bits.store(hz.to_bits(), Ordering::Relaxed);
+        Ok(())
+    }
+
+    /// The rate the next Join asks for (0 = the session's default).
+    pub fn wrench_rate_hz(&self) -> f64 {
+        f64::from_bits(self.inner.wrench_rate_bits.load(Ordering::Relaxed))
+    }
+
+    /// What the latest accepted Join granted: (`wrench_rate_hz`, `wrench_every_ticks`), a WrenchOut
+    /// on every tick that is a multiple of `wrench_every_ticks` besides the prompt answers. None
+    /// before an accepted Join, or when the server did not say (one older than the negotiated rate).
+    pub fn granted_wrench_rate(&self) -> Option<(f64, u32)> {
+        self.inner.lock().join_reply.as_ref().filter(|r| r.wrench_every_ticks > 0).map(|r| (r.wrench_rate_hz, r.wrench_every_ticks))
     }
 
     /// The JoinReply of the latest accepted Join (its `config_toml` is the running config).
@@ -723,6 +768,7 @@ fn join_query(inner: &Inner, z: &Session, timeout: Duration) -> Result<pb::JoinR
         trainee: inner.trainee.clone(),
         role: inner.role as i32,
         client_name: inner.client_name.clone(),
+        wrench_rate_hz: f64::from_bits(inner.wrench_rate_bits.load(Ordering::Relaxed)),
     };
     let reply: pb::JoinReply =
         query(z, &keys::join(&inner.session, &inner.trainee), Some(msg.encode_to_vec()), timeout, &inner.session)?;

@@ -406,6 +406,67 @@ pub unsafe extern "C" fn cocarry_join(client: *mut CocarryClient, timeout_ms: u3
     })
 }
 
+/// Ask for `hz` periodic WrenchOuts per second in the next Join (and in every automatic re-join),
+/// besides the prompt answer to each accepted pose: 0 = the session's default
+/// (`runtime.wrench_every_ticks`, 250 Hz at dt = 1 ms). The server grants the nearest whole number
+/// of ticks within [1 / (1000 dt), 1 / dt] Hz (1..1000 Hz at 1 ms) and refuses a Join outside it
+/// (`COCARRY_REFUSED`, the message names the bound). A NaN, infinite or negative `hz` is refused
+/// here (`COCARRY_INVALID_ARGUMENT`) and nothing changes. Call it before `cocarry_join`.
+///
+/// # Safety
+/// `client` from `cocarry_open`.
+#[no_mangle]
+pub unsafe extern "C" fn cocarry_set_wrench_rate(client: *mut CocarryClient, hz: f64) -> CocarryStatus {
+    guard(|| {
+        let c = match client_mut(client) {
+            Ok(c) => c,
+            Err(s) => return s,
+        };
+        match c.set_wrench_rate_hz(hz) {
+            Ok(()) => COCARRY_OK,
+            Err(e) => from_error(e),
+        }
+    })
+}
+
+/// The periodic WrenchOut rate the latest accepted Join granted: `*hz` (if not NULL) the rate in Hz,
+/// `*every_ticks` (if not NULL) its period in ticks (a WrenchOut on every tick that is a multiple of
+/// it, besides the prompt answers). `COCARRY_NO_DATA` before an accepted Join (or when the server
+/// did not say: one older than the negotiated rate); the outputs are then left as they were.
+///
+/// # Safety
+/// `client` from `cocarry_open`; `hz` and `every_ticks` NULL or writable.
+#[no_mangle]
+pub unsafe extern "C" fn cocarry_granted_wrench_rate(
+    client: *mut CocarryClient,
+    hz: *mut f64,
+    every_ticks: *mut u32,
+) -> CocarryStatus {
+    guard(|| {
+        let c = match client_mut(client) {
+            Ok(c) => c,
+            Err(s) => return s,
+        };
+        match c.granted_wrench_rate() {
+            Some((rate, ticks)) => {
+                if !hz.is_null() {
+                    *hz = rate;
+                }
+                if !every_ticks.is_null() {
+                    *every_ticks = ticks;
+                }
+                COCARRY_OK
+            }
+            None if c.join_reply().is_some() => fail(
+                COCARRY_NO_DATA,
+                "the server's JoinReply grants no wrench rate: it predates the negotiated rate (update the server); \
+                 it sends at the session's runtime.wrench_every_ticks",
+            ),
+            None => fail(COCARRY_NO_DATA, "no accepted Join yet: call cocarry_join first"),
+        }
+    })
+}
+
 /// The session config (TOML) of the latest accepted Join, copied into `buf`. `COCARRY_NO_DATA`
 /// before an accepted Join.
 ///

@@ -4,11 +4,13 @@
 //! A missing server binary is a failure, not a skip.
 use std::net::TcpListener;
 use std::process::{Child, Command, Stdio};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use cocarry::client::{Client, ClientError, HandPose, Options};
 use cocarry::pb;
 use prost::Message;
+use zenoh::Wait;
 
 struct Server {
     child: Child,
@@ -74,6 +76,27 @@ fn open(server: &Server, session: &str, trainee: &str) -> Client {
     let mut opts = Options::new(session, trainee);
     opts.connect = vec![server.endpoint.clone()];
     Client::open(&opts).unwrap_or_else(|e| panic!("open {trainee}: {e}"))
+}
+
+/// A number `key = value` of the session TOML: in `table` ("" = before the first table).
+fn toml_number(toml: &str, table: &str, key: &str) -> f64 {
+    let mut current = String::new();
+    for raw in toml.lines() {
+        let line = raw.trim();
+        if line.starts_with('[') {
+            current = line.to_string();
+            continue;
+        }
+        if current != table {
+            continue;
+        }
+        if let Some((k, v)) = line.split_once('=') {
+            if k.trim() == key {
+                return v.split('#').next().unwrap().trim().parse().unwrap_or_else(|e| panic!("{key} = {v}: {e}"));
+            }
+        }
+    }
+    panic!("{key} is not in {table:?} of the session config:\n{toml}")
 }
 
 fn still(x: f64) -> HandPose {
@@ -186,4 +209,73 @@ fn native_client_against_a_real_server() {
             && c.latest_wrench().is_some_and(|(w, _)| w.answers_seq > 0 && w.answers_seq < 1_000_000 && w.answers_seq + 5 >= c.next_seq())
     });
     assert!(recovered, "trainee1 re-joined after STALE_SEQUENCE and its poses are answered again: {:?}", t1.counters());
+
+    // the negotiated wrench rate (Join.wrench_rate_hz): trainee2 joined asking nothing, so it was
+    // granted the session's runtime.wrench_every_ticks
+    let toml = t2.join_reply().expect("trainee2's JoinReply").config_toml;
+    let dt = toml_number(&toml, "", "dt");
+    let default_ticks = toml_number(&toml, "[runtime]", "wrench_every_ticks") as u32;
+    let (hz, ticks) = t2.granted_wrench_rate().expect("an accepted Join grants a rate");
+    assert_eq!(ticks, default_ticks, "a Join asking 0 Hz gets the session's default period");
+    assert!((hz - 1.0 / (ticks as f64 * dt)).abs() < 1e-9, "{hz} Hz granted for {ticks} ticks of {dt} s");
+    // a NaN, infinite or negative rate is refused by the client (never sent); nothing changes
+    for bad in [f64::NAN, f64::INFINITY, -1.0] {
+        match t2.set_wrench_rate_hz(bad) {
+            Err(ClientError::InvalidArgument(m)) => assert!(m.contains(">= 0") && m.contains("finite"), "{m}"),
+            other => panic!("a wrench rate of {bad} must be refused locally, got {other:?}"),
+        }
+        assert_eq!(t2.wrench_rate_hz(), 0.0);
+    }
+    let mut o = Options::new(session, "trainee2");
+    o.wrench_rate_hz = f64::NAN;
+    assert!(matches!(Client::open(&o), Err(ClientError::InvalidArgument(_))), "open refuses a NaN rate");
+    // 5000 Hz (above 1 / dt): the server refuses the Join, naming the bound; the last grant stays
+    t2.set_wrench_rate_hz(5000.0).unwrap();
+    let fastest = format!("{}", 1.0 / dt);
+    match t2.join(Duration::from_secs(5)) {
+        Err(ClientError::Refused(reason)) => {
+            assert!(reason.contains(&fastest) && reason.contains("Hz"), "the refusal names the bound {fastest} Hz: {reason}")
+        }
+        other => panic!("a Join asking 5000 Hz must be refused, got {other:?}"),
+    }
+    assert_eq!(t2.granted_wrench_rate().map(|g| g.1), Some(default_ticks));
+    // 90 Hz: granted the nearest whole number of ticks
+    let mut seen = Vec::new(); // (tick, answers_seq) of every WrenchOut of trainee2, in arrival order
+    let log = Arc::new(Mutex::new(Vec::<(u64, u64)>::new()));
+    let z = zenoh::open(cocarry::client::client_config(&[server.endpoint.clone()], None, None).unwrap()).wait().unwrap();
+    let l = log.clone();
+    let _sub = z
+        .declare_subscriber(cocarry::client::keys::wrench(session, "trainee2"))
+        .callback(move |sample| {
+            if let Ok(w) = pb::WrenchOut::decode(&*sample.payload().to_bytes()) {
+                l.lock().unwrap().push((w.tick, w.answers_seq));
+            }
+        })
+        .wait()
+        .unwrap();
+    t2.set_wrench_rate_hz(90.0).unwrap();
+    let reply = t2.join(Duration::from_secs(5)).expect("a Join asking 90 Hz is accepted");
+    let want = (1.0 / (90.0 * dt)).round() as u32; // 11 at dt = 1 ms
+    assert_eq!(reply.wrench_every_ticks, want, "{reply:?}");
+    assert!((reply.wrench_rate_hz - 1.0 / (want as f64 * dt)).abs() < 1e-9, "{reply:?}");
+    assert_eq!(t2.granted_wrench_rate(), Some((reply.wrench_rate_hz, want)));
+    let first = t2.next_seq(); // every answer to this pose or a later one comes at the new rate
+    // poses at ~30 Hz: several periodic WrenchOuts between two prompt answers
+    let t0 = Instant::now();
+    let mut enough = false;
+    while !enough && t0.elapsed() < Duration::from_secs(20) {
+        t1.publish_pose(&still(0.0), true).unwrap();
+        t2.publish_pose(&still(0.0), true).unwrap();
+        std::thread::sleep(Duration::from_millis(33));
+        let g = log.lock().unwrap();
+        let after: Vec<_> = g.iter().filter(|(_, a)| *a >= first).collect();
+        enough = after.windows(2).filter(|p| p[1].1 == p[0].1).count() >= 30;
+    }
+    seen.extend(log.lock().unwrap().iter().filter(|(_, a)| *a >= first).cloned());
+    // a WrenchOut answering the same seq as the one before it is periodic, not a prompt answer
+    let periodic: Vec<u64> = seen.windows(2).filter(|p| p[1].1 == p[0].1).map(|p| p[1].0).collect();
+    assert!(enough, "at least 30 periodic WrenchOuts at {want} ticks within 20 s: {} ({seen:?})", periodic.len());
+    eprintln!("trainee2 at {want} ticks: {} WrenchOuts, {} periodic, first ticks {:?}", seen.len(), periodic.len(), &periodic[..periodic.len().min(12)]);
+    let off: Vec<u64> = periodic.iter().cloned().filter(|t| t % want as u64 != 0).collect();
+    assert!(off.is_empty(), "periodic WrenchOuts on ticks that are not multiples of {want}: {off:?} (of {})", periodic.len());
 }
