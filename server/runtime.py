@@ -355,6 +355,10 @@ class _SessionRuntime:
         self.rate_start_ns = 0
         self.tick_rate_hz = 0.0
         self.published = 0
+        # Whether anyone subscribes to each output key (Zenoh's matching status, kept by a listener): an output no
+        # one hears and nothing records is not built (a SessionState of 4 trainees costs ~70 us to build)
+        self.heard: dict[str, bool] = {}
+        self.unheard = 0  # outputs not built for that reason
         self.status_waiting: collections.deque[Any] = collections.deque(maxlen=4096)  # status queries (Zenoh threads)
         self.status_built_ns = 0  # when the physics thread last built this session's Status for them
         self.config_reply: tuple[Any, Any, bytes] = (None, None, b"")  # (cfg, params, JoinReply bytes)
@@ -600,6 +604,14 @@ class TrainingServer:
         # superseded 4 ms later, a SessionState 17 ms later, an Error's count rides in the next one
         srt.publishers[core.state_key] = z.declare_publisher(core.state_key, congestion_control=DROP)
         srt.publishers[core.error_key] = z.declare_publisher(core.error_key, congestion_control=DROP)
+        for key in (*core.wrench_keys.values(), core.state_key):
+            pub = srt.publishers[key]
+
+            def heard(status: zenoh.MatchingStatus, key: str = key) -> None:
+                srt.heard[key] = status.matching
+
+            srt.declared.append(pub.declare_matching_listener(heard))
+            srt.heard[key] = pub.matching_status.matching
         # Queries are taken in Zenoh's callbacks, rate-limited per querier there, and never wait in the physics
         # thread's way: Status is built for all waiting queries at most every status_every_s and replied by the
         # reply thread, the config from a cache, commands and joins handed to the physics thread (they change it).
@@ -1253,7 +1265,11 @@ class TrainingServer:
         core = srt.core
         alpha = self.config.status_latency_alpha
         make = srt.messages
+        heard = srt.heard if srt.recorder is None else None  # (a recording keeps every output)
         for key, row in outputs:
+            if heard is not None and not heard.get(key, True):
+                srt.unheard += 1
+                continue
             msg = make.message(row)  # the core speaks rows; the wire, messages
             if not self._finite_output(msg):  # (the core's guard stops these first: this is the belt to its braces)
                 self._session_failed(srt, f"a non-finite {type(msg).__name__} for {key}")

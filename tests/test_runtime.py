@@ -402,3 +402,29 @@ def test_start_and_stop_recording_commands(port, tmp_path, monkeypatch):
     late = replay(tmp_path / path)
     assert late.ok and late.first_tick > 0 and late.outputs_compared > 10, late.to_dict()
     assert any("first checkpoint" in note for note in late.notes)
+
+
+def test_outputs_no_one_hears_and_nothing_records_are_not_built(port):
+    """SessionStates and WrenchOuts go only to those who subscribe (Zenoh's matching status): with no
+    subscriber and no recording the server builds none of them; a subscriber gets them at once, and when it
+    leaves they stop again."""
+    with make_server(port) as server:
+        srt = server._runtime("rt")
+        assert srt.recorder is None
+        wait_until(lambda: srt.unheard > 200, what="outputs the server did not build")
+        assert srt.published == 0  # not one WrenchOut or SessionState built for nobody
+        z = zenoh_client(port)
+        try:
+            states: list[bytes] = []
+            sub = z.declare_subscriber(keys.state_key("rt"), lambda s: states.append(s.payload.to_bytes()))
+            wait_until(lambda: len(states) >= 3, what="SessionStates once someone subscribes")
+            assert pb.SessionState.FromString(states[-1]).session == "rt"
+            assert srt.heard[keys.state_key("rt")] and not srt.heard[keys.wrench_key("rt", "trainee1")]
+            sub.undeclare()
+            wait_until(lambda: not srt.heard[keys.state_key("rt")], what="the state publisher to see its subscriber leave")
+            built = srt.published
+            unheard = srt.unheard
+            wait_until(lambda: srt.unheard > unheard + 100, what="outputs not built again")
+            assert srt.published == built
+        finally:
+            z.close()
