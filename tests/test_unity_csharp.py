@@ -99,3 +99,23 @@ def test_two_trainees_from_csharp_against_a_real_server(check_exe: Path) -> None
     assert out["errors_cleared"]
     assert out["t1_wrenches"] > 0 and out["t1_rejoins"] == 0
     assert out["disposed_throws"]
+
+
+def test_negotiated_wrench_rate_from_csharp(check_exe: Path) -> None:
+    """CocarryClient.WrenchRateHz through the native library: a bad rate is refused before anything is
+    sent, 5000 Hz (above 1 / dt) by the server naming the bound, and 90 Hz is granted the nearest whole
+    number of ticks, the periodic wrenches arriving on multiples of it."""
+    with cocarry_serve("unityrate") as ep:
+        out = run_check(check_exe, "rate", ep, "unityrate")
+    assert out["granted_before_join"] is False and out["ticks_before_join"] == 0
+    for bad in ("nan", "negative", "infinite"):
+        assert out[bad].startswith("InvalidArgument: ") and "finite and >= 0" in out[bad], out[bad]
+    assert out["rate_after_refusals"] == 0.0
+    fastest = f"{1.0 / out['dt']:g}"  # 1000 at dt = 1 ms
+    assert out["too_fast"].startswith("Refused: ") and fastest in out["too_fast"] and "Hz" in out["too_fast"], out["too_fast"]
+    assert out["ticks_after_refused_join"] == 0  # no Join was accepted yet
+    every = round(1.0 / (out["asked_hz"] * out["dt"]))  # 11 at dt = 1 ms
+    assert out["asked_hz"] == 90.0 and out["granted_every_ticks"] == every
+    assert out["granted_hz"] == pytest.approx(1.0 / (every * out["dt"]))
+    assert out["periodic"] >= 30, out
+    assert out["periodic_off_grid"] == 0, out

@@ -588,6 +588,12 @@ impl Client {
         self.inner.lock().latest_wrench.as_ref().map(|(w, t)| (w.clone(), t.elapsed()))
     }
 
+    /// The newest WrenchOut, its age and the WrenchOuts received so far counting it (one read).
+    pub fn latest_wrench_counted(&self) -> Option<(pb::WrenchOut, Duration, u64)> {
+        let g = self.inner.lock();
+        g.latest_wrench.as_ref().map(|(w, t)| (w.clone(), t.elapsed(), g.wrenches))
+    }
+
     /// The newest SessionState and its age (non-blocking).
     pub fn latest_state(&self) -> Option<(pb::SessionState, Duration)> {
         self.inner.lock().latest_state.as_ref().map(|(s, t)| (s.clone(), t.elapsed()))

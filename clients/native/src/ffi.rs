@@ -611,9 +611,8 @@ pub unsafe extern "C" fn cocarry_latest_wrench(client: *mut CocarryClient, out: 
         if out.is_null() {
             return fail(COCARRY_INVALID_ARGUMENT, "out is NULL");
         }
-        let received = c.counters().wrenches_received;
-        match c.latest_wrench() {
-            Some((w, age)) => {
+        match c.latest_wrench_counted() {
+            Some((w, age, received)) => {
                 *out = fill_wrench(&w, age, received);
                 COCARRY_OK
             }

@@ -64,6 +64,56 @@ namespace Cocarry
             if (s != Status.Ok) throw new CocarryException(s, Native.LastMessageText());
         }
 
+        double wrenchRateHz;
+
+        /// <summary>Periodic WrenchOuts per second the next Join asks for (and every automatic re-join),
+        /// besides the prompt answer to each accepted pose. 0 (default): the session's default
+        /// (runtime.wrench_every_ticks, 250 Hz at dt = 1 ms). The server grants the nearest whole number of
+        /// ticks within [1 / (1000 dt), 1 / dt] Hz (1..1000 Hz at 1 ms) and refuses a Join outside it
+        /// (Status.Refused, the message names the bound). Setting NaN, infinity or a negative rate throws
+        /// CocarryException(Status.InvalidArgument) and changes nothing. Set it before Join.</summary>
+        public double WrenchRateHz
+        {
+            get { return wrenchRateHz; }
+            set
+            {
+                Check(Native.SetWrenchRate(H, value));
+                wrenchRateHz = value;
+            }
+        }
+
+        /// <summary>The periodic WrenchOut rate (Hz) the latest accepted Join granted; 0 before one.</summary>
+        public double GrantedWrenchRateHz
+        {
+            get
+            {
+                double hz; uint ticks;
+                return TryGetGrantedWrenchRate(out hz, out ticks) ? hz : 0;
+            }
+        }
+
+        /// <summary>The period (ticks) the latest accepted Join granted: a WrenchOut on every tick that is a
+        /// multiple of it, besides the prompt answers; 0 before an accepted Join.</summary>
+        public uint GrantedWrenchEveryTicks
+        {
+            get
+            {
+                double hz; uint ticks;
+                return TryGetGrantedWrenchRate(out hz, out ticks) ? ticks : 0;
+            }
+        }
+
+        /// <summary>The rate and period the latest accepted Join granted; false before one.</summary>
+        public bool TryGetGrantedWrenchRate(out double hz, out uint everyTicks)
+        {
+            hz = 0;
+            everyTicks = 0;
+            var s = Native.GrantedWrenchRate(H, out hz, out everyTicks);
+            if (s == Status.NoData) return false;
+            Check(s);
+            return true;
+        }
+
         /// <summary>Send a Join and wait for the reply (blocking: call it once at start, not every frame).
         /// Throws CocarryException with Status.Refused and the server's reason when refused.</summary>
         public void Join(int timeoutMs = 2000) { Check(Native.Join(H, (uint)timeoutMs)); }

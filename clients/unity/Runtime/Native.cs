@@ -184,6 +184,8 @@ namespace Cocarry
         [DllImport(Lib, EntryPoint = "cocarry_open")] public static extern Status Open(byte[] session, byte[] trainee, byte[] connect, byte[] zenohConfig, uint flags, out IntPtr client);
         [DllImport(Lib, EntryPoint = "cocarry_close")] public static extern Status Close(IntPtr client);
         [DllImport(Lib, EntryPoint = "cocarry_join")] public static extern Status Join(IntPtr client, uint timeoutMs);
+        [DllImport(Lib, EntryPoint = "cocarry_set_wrench_rate")] public static extern Status SetWrenchRate(IntPtr client, double hz);
+        [DllImport(Lib, EntryPoint = "cocarry_granted_wrench_rate")] public static extern Status GrantedWrenchRate(IntPtr client, out double hz, out uint everyTicks);
         [DllImport(Lib, EntryPoint = "cocarry_config_toml")] public static extern Status ConfigToml(IntPtr client, byte[] buf, UIntPtr len);
         [DllImport(Lib, EntryPoint = "cocarry_discover")] public static extern Status Discover(IntPtr client, uint timeoutMs, byte[] buf, UIntPtr len, out uint count);
         [DllImport(Lib, EntryPoint = "cocarry_publish_pose")] public static extern Status PublishPose(IntPtr client, ref Pose pose, out ulong seq);

@@ -5,6 +5,9 @@
 //                                                      random rotations both ways, C# == native library
 //   mono ClientCheck.exe live <endpoint> <session>     two trainees join, publish Unity poses at 90 Hz,
 //                                                      half-force then antagonism, a bad input's codes
+//   mono ClientCheck.exe rate <endpoint> <session>     the negotiated wrench rate: refused locally (NaN,
+//                                                      negative) and by the server (5000 Hz), 90 Hz granted,
+//                                                      the periodic wrenches on the granted ticks
 //
 // Each mode prints exactly one JSON object on stdout (the Python test asserts on it) and exits 0;
 // a failed check inside exits 1 with the reason on stderr.
@@ -25,7 +28,8 @@ static class ClientCheck
         {
             if (args.Length >= 2 && args[0] == "frames") return FramesCheck(args[1]);
             if (args.Length >= 3 && args[0] == "live") return Live(args[1], args[2]);
-            Console.Error.WriteLine("usage: ClientCheck.exe frames SPEC.md | live ENDPOINT SESSION");
+            if (args.Length >= 3 && args[0] == "rate") return Rate(args[1], args[2]);
+            Console.Error.WriteLine("usage: ClientCheck.exe frames SPEC.md | live ENDPOINT SESSION | rate ENDPOINT SESSION");
             return 2;
         }
         catch (Exception e)
@@ -322,11 +326,87 @@ static class ClientCheck
         return 0;
     }
 
-    /// <summary>A number `key = value` in a TOML table (enough for the session config's [payload] and [sensor]).</summary>
+    // ---- rate ---------------------------------------------------------------------------------
+
+    static string Refusal(Action a)
+    {
+        try { a(); return "Ok"; }
+        catch (CocarryException e) { return e.Status + ": " + e.Message; }
+    }
+
+    static int Rate(string endpoint, string session)
+    {
+        var o = new Json();
+        o.Add("mode", "rate");
+        using (var c = new CocarryClient(session, "trainee1", endpoint))
+        {
+            double hz0; uint ticks0;
+            o.Add("granted_before_join", c.TryGetGrantedWrenchRate(out hz0, out ticks0)).Add("ticks_before_join", c.GrantedWrenchEveryTicks);
+            // refused by the client, nothing sent and nothing changed
+            o.Add("nan", Refusal(() => c.WrenchRateHz = double.NaN)).Add("negative", Refusal(() => c.WrenchRateHz = -1));
+            o.Add("infinite", Refusal(() => c.WrenchRateHz = double.PositiveInfinity));
+            o.Add("rate_after_refusals", c.WrenchRateHz);
+            // refused by the server: above 1 / dt
+            c.WrenchRateHz = 5000;
+            o.Add("too_fast", Refusal(() => c.Join(5000))).Add("ticks_after_refused_join", c.GrantedWrenchEveryTicks);
+            // 90 Hz: the nearest whole number of ticks
+            c.WrenchRateHz = 90;
+            c.Join(5000);
+            o.Add("dt", TomlNumber(c.ConfigToml, "", "dt")).Add("asked_hz", c.WrenchRateHz);
+            uint every = c.GrantedWrenchEveryTicks;
+            o.Add("granted_every_ticks", every).Add("granted_hz", c.GrantedWrenchRateHz);
+            Require(every > 0, "an accepted Join grants a period");
+
+            // poses at ~30 Hz, the newest wrench polled about every millisecond. A wrench that answers the
+            // same seq as the one seen before it is not a prompt answer (those answer a new seq): periodic.
+            ulong first = c.PublishPose(new Vec3d(0, 0, 1), QuatWxyz.Identity);
+            var sw = System.Diagnostics.Stopwatch.StartNew();
+            double nextPose = 0.033;
+            bool havePrev = false;
+            ulong prevTick = 0, prevSeq = 0;
+            long samples = 0, periodic = 0, offGrid = 0;
+            var offTicks = new List<string>();
+            var someTicks = new List<string>();
+            while (periodic < 30 && sw.Elapsed.TotalSeconds < 20)
+            {
+                if (sw.Elapsed.TotalSeconds >= nextPose)
+                {
+                    c.PublishPose(new Vec3d(0, 0, 1), QuatWxyz.Identity);
+                    nextPose += 0.033;
+                }
+                WrenchSample w;
+                if (c.TryGetWrench(out w) && w.answersSeq >= first && (!havePrev || w.tick != prevTick))
+                {
+                    samples++;
+                    if (havePrev && w.answersSeq == prevSeq)
+                    {
+                        periodic++;
+                        if (someTicks.Count < 12) someTicks.Add(w.tick.ToString(CultureInfo.InvariantCulture));
+                        if (w.tick % every != 0)
+                        {
+                            offGrid++;
+                            if (offTicks.Count < 20) offTicks.Add(w.tick.ToString(CultureInfo.InvariantCulture));
+                        }
+                    }
+                    havePrev = true;
+                    prevTick = w.tick;
+                    prevSeq = w.answersSeq;
+                }
+                Thread.Sleep(1);
+            }
+            o.Add("wrenches_seen", samples).Add("periodic", periodic).Add("periodic_off_grid", offGrid)
+             .Add("off_grid_ticks", string.Join(",", offTicks)).Add("periodic_ticks", string.Join(",", someTicks));
+        }
+        Console.WriteLine(o);
+        return 0;
+    }
+
+    /// <summary>A number `key = value` in a TOML table, "" = before the first table (enough for the session
+    /// config's dt, [payload] and [sensor]).</summary>
     static double TomlNumber(string toml, string table, string key)
     {
         Require(toml != null, "no config from the Join");
-        bool inTable = false;
+        bool inTable = table == "";
         foreach (var raw in toml.Split('\n'))
         {
             var line = raw.Trim();

@@ -22,6 +22,9 @@ namespace Cocarry
         public string zenohConfigPath = "";
         [Tooltip("Congestion control DROP: a late pose is dropped, never waited for (live VR)")]
         public bool dropWhenCongested = true;
+        [Tooltip("Periodic wrenches per second asked for in the Join (0: the session's default, 250 Hz at 1 ms). " +
+                 "Granted as a whole number of physics ticks, e.g. 90 -> every 11 ticks (90.9 Hz); at most 1 / dt (1000 Hz)")]
+        public double wrenchRateHz = 0;
 
         [Header("Scene")]
         [Tooltip("The hand: an XR controller's Transform, or any Transform")]
@@ -45,6 +48,8 @@ namespace Cocarry
         public WrenchSample LastWrench { get; private set; }
         public TraineeStatus Status { get; private set; }
         public string LastProblem { get; private set; }
+        /// <summary>The periodic wrench rate (Hz) the Join granted (0 before an accepted Join).</summary>
+        public double GrantedWrenchRateHz { get { return Client != null ? Client.GrantedWrenchRateHz : 0; } }
 
         void OnEnable()
         {
@@ -52,6 +57,7 @@ namespace Cocarry
             {
                 var flags = dropWhenCongested ? ClientFlags.DropWhenCongested : ClientFlags.None;
                 Client = new CocarryClient(session, trainee, connect, string.IsNullOrEmpty(zenohConfigPath) ? null : zenohConfigPath, flags);
+                Client.WrenchRateHz = wrenchRateHz; // NaN or negative: throws, and the client is closed below
                 string reason;
                 if (!Client.TryJoin(out reason))
                 {
@@ -63,6 +69,7 @@ namespace Cocarry
             {
                 LastProblem = e.Message;
                 Debug.LogError("cocarry: " + e.Message);
+                if (Client != null) Client.Dispose();
                 Client = null;
             }
         }
