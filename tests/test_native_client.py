@@ -161,6 +161,7 @@ def test_latency_example_prints_round_trips(n: int) -> None:
         assert 0 < t["p50_ms"] <= t["p99_ms"] <= t["max_ms"]
         assert t["wrench_every_ticks"] == every, t
         assert t["wrench_rate_hz"] == pytest.approx(1.0 / (every * cfg.dt)), t
+        assert t["wrenches_per_s"] > 0, t  # periodic ones and prompt answers, over the measured window
     assert negative.returncode == 1 and not negative.stdout, negative
     assert "finite and >= 0" in negative.stderr, negative.stderr
     assert too_fast.returncode == 1 and not too_fast.stdout, too_fast

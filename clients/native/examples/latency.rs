@@ -6,7 +6,8 @@
 //!     ... --zenoh-config site/clients/lab.trainee1.json5 --session lab --trainees trainee1   (secured router)
 //!
 //! --wrench-rate-hz asks every trainee's Join for that many periodic WrenchOuts per second (0, the
-//! default: the session's runtime.wrench_every_ticks); the rate granted is printed per trainee.
+//! default: the session's runtime.wrench_every_ticks); the rate granted is printed per trainee, with
+//! the WrenchOuts received per second over the measured window (periodic ones and prompt answers).
 //! With --json it prints exactly one JSON object on stdout.
 use std::time::{Duration, Instant};
 
@@ -57,9 +58,13 @@ fn main() {
     let t0 = Instant::now();
     let mut next = t0;
     let mut warm = false;
+    let mut warm_at = t0;
+    let mut wrenches_at_warm = vec![0u64; clients.len()];
     while t0.elapsed().as_secs_f64() < warmup + seconds {
         if !warm && t0.elapsed().as_secs_f64() >= warmup {
             clients.iter().for_each(|c| c.reset_latency());
+            wrenches_at_warm = clients.iter().map(|c| c.counters().wrenches_received).collect();
+            warm_at = Instant::now();
             warm = true;
         }
         let t = t0.elapsed().as_secs_f64();
@@ -80,11 +85,13 @@ fn main() {
             next = now;
         }
     }
+    let measured_s = warm_at.elapsed().as_secs_f64(); // (the window of the WrenchOuts per second)
+    let wrenches_at_end: Vec<u64> = clients.iter().map(|c| c.counters().wrenches_received).collect();
     std::thread::sleep(Duration::from_millis(100)); // the last answers
     let _ = now_ns();
     let mut per = Vec::new();
     let mut all_p50 = Vec::new();
-    for c in &clients {
+    for (i, c) in clients.iter().enumerate() {
         let l = c.latency();
         let k = c.counters();
         let (granted_hz, granted_ticks) = c.granted_wrench_rate().map_or((None, None), |(hz, t)| (Some(hz), Some(t)));
@@ -94,6 +101,7 @@ fn main() {
             "p50_ms": l.p50_ms, "p90_ms": l.p90_ms, "p99_ms": l.p99_ms, "max_ms": l.max_ms, "mean_ms": l.mean_ms,
             "wrenches": k.wrenches_received, "errors": k.errors_received, "rejoins": k.rejoins,
             "wrench_rate_hz": granted_hz, "wrench_every_ticks": granted_ticks,
+            "wrenches_per_s": if warm && measured_s > 0.0 { Some((wrenches_at_end[i] - wrenches_at_warm[i]) as f64 / measured_s) } else { None },
         }));
     }
     let out = serde_json::json!({
@@ -108,7 +116,10 @@ fn main() {
         println!("pose -> wrench round trip through the native client, {} trainees at {rate} Hz for {seconds} s:", names.len());
         for p in out["per_trainee"].as_array().unwrap() {
             let granted = match (p["wrench_rate_hz"].as_f64(), p["wrench_every_ticks"].as_u64()) {
-                (Some(hz), Some(t)) => format!("  wrenches every {t} ticks ({hz:.1} Hz)"),
+                (Some(hz), Some(t)) => format!(
+                    "  wrenches every {t} ticks ({hz:.1} Hz){}",
+                    p["wrenches_per_s"].as_f64().map_or(String::new(), |r| format!(", {r:.0}/s received"))
+                ),
                 _ => String::new(),
             };
             println!(
