@@ -89,7 +89,7 @@ what each figure means (per trainee count; --json gives them all, under "runs"):
                         server, the clients and everything else running, e.g. other users)
   floor p99             python only: put/echo round trip through a bare Zenoh peer in its own process
   srv echo p99          python only: put/echo round trip through the server's own Zenoh callback
-  WrenchOuts/s          python only: WrenchOuts received per trainee per second (the answers to its poses and the
+  WrenchOuts/s          WrenchOuts received per trainee per second (the answers to its poses and the
                         periodic ones: 250 Hz by default, --wrench-rate-hz asks each trainee's Join for another)
 The window: after --warmup (and, for native, after every trainee's first pose was accepted), --seconds long.
 native: a client whose Join misses its 5 s is started again (client_restarts), up to 3 times per session; a session
@@ -637,6 +637,10 @@ def _bench_one(n: int, args: argparse.Namespace, tmp: Path, client: str = "pytho
             outs = [native_finish(p, durations[n] + args.warmup + 60.0) for n, p in by_session.items()]
             trainees = [t for o in outs for t in o["per_trainee"]]
             latency = _native_latency(trainees)
+            rates = [t["wrenches_per_s"] for t in trainees if t.get("wrenches_per_s") is not None]
+            wrench_outs_per_s = float(np.mean(rates)) if rates else None
+            grants = {t.get("wrench_every_ticks") for t in trainees}
+            granted_every_ticks = grants.pop() if len(grants) == 1 else -1  # (None: the clients were granted nothing)
             sent_per_s = sum(int(t["sent"]) / (args.warmup + durations[n]) for n, o in zip(by_session, outs) for t in o["per_trainee"])
             echo_ms: dict[str, list[float]] = {"zenoh_floor_ms": [], "server_echo_ms": []}
         else:

@@ -9,9 +9,10 @@ import sys
 
 
 def test_bench_latency_measures_both_clients_in_one_run() -> None:
+    """Both clients, every trainee's Join asking for 20 periodic WrenchOuts a second (granted every 50 ticks)."""
     done = subprocess.run(
         [sys.executable, "-m", "cocarry.commands.cli", "bench", "latency", "--trainees", "2", "--seconds", "1", "--warmup", "0.5",
-         "--client", "both", "--json"],
+         "--client", "both", "--wrench-rate-hz", "20", "--json"],
         capture_output=True, text=True, timeout=300,
     )  # fmt: skip
     assert done.returncode == 0, done.stderr[-2000:]
@@ -22,6 +23,8 @@ def test_bench_latency_measures_both_clients_in_one_run() -> None:
         assert run["trainees"] == 2 and run["latency_ms"]["n"] > 0, (client, run)  # poses were answered
         assert run["latency_ms"]["p50"] <= run["latency_ms"]["p99"] <= run["latency_ms"]["max"], (client, run)
         assert run["poses_sent_per_s"] > 0 and run["ticks_per_s_per_session"] > 0
+        assert run["wrench_rate_hz_asked"] == 20.0 and run["wrench_every_ticks_granted"] == 50, (client, run)
+        assert run["wrench_outs_received_per_s_per_trainee"] > 0, (client, run)
 
 
 def test_split_sessions() -> None:
