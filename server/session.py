@@ -288,6 +288,10 @@ class SessionCore:
         boxes = np.array([t.limits * (1 + 1e-6) + 1e-6 if t.role == "vr" else np.full(6, OUTPUT_ENVELOPE["wrench"]) for t in self.cfg.trainees])
         old = getattr(self, "_wrench_bound", None)
         self._wrench_bound = boxes if old is None or old.shape != boxes.shape else np.maximum(old, boxes)
+        # where the guard reads the payload's pose and twist in the flat state (by name, once: building every
+        # field's view, STATE.views, cost the guard ~120 us a stretch, most of a quiet tick)
+        at = STATE.slices(n=len(self.cfg.trainees))
+        self._payload_T_at, self._payload_V_at = at["payload_T"], at["payload_V"]
 
     # ---- inputs -----------------------------------------------------------------
     @property
@@ -940,9 +944,9 @@ class SessionCore:
             value = float(wrenches[_k, i, c])
             return (f"trainee {self.slots[i].name!r}'s wrench component {c} is {value:.4g}, outside its box ±{bound[i, c]:.4g} "
                     f"(N or N m)")  # fmt: skip
-        state = STATE.views(flat, n=self.model.n)
-        T, V = state.payload_T, state.payload_V
-        reach = math.sqrt(T[0, 3] * T[0, 3] + T[1, 3] * T[1, 3] + T[2, 3] * T[2, 3])
+        (t0, t1, t_shape), (v0, v1, _v_shape) = self._payload_T_at, self._payload_V_at
+        p, V = flat[t0:t1].reshape(t_shape)[:3, 3], flat[v0:v1]
+        reach = math.sqrt(float(p @ p))
         speed, spin = math.sqrt(float(V[:3] @ V[:3])), math.sqrt(float(V[3:] @ V[3:]))
         if reach > env["position_m"]:
             return f"the payload is {reach:.4g} m from the station origin (envelope {env['position_m']:g} m)"
