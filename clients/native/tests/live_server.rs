@@ -278,4 +278,14 @@ fn native_client_against_a_real_server() {
     eprintln!("trainee2 at {want} ticks: {} WrenchOuts, {} periodic, first ticks {:?}", seen.len(), periodic.len(), &periodic[..periodic.len().min(12)]);
     let off: Vec<u64> = periodic.iter().cloned().filter(|t| t % want as u64 != 0).collect();
     assert!(off.is_empty(), "periodic WrenchOuts on ticks that are not multiples of {want}: {off:?} (of {})", periodic.len());
+    // the automatic re-join (after a seq lock-out) asks for the same rate: still granted `want` ticks
+    let rejoins = t2.counters().rejoins;
+    let rogue = pb::HandlePose { trainee: "trainee2".into(), seq: t2.next_seq() + 1_000_000, client_time_ns: cocarry::client::now_ns(), ..rogue };
+    t2.publish_raw(rogue.encode_to_vec()).unwrap();
+    let rejoined = run_until(&mut [&mut t1, &mut t2], 20.0, |cs| {
+        let c = &cs[1];
+        c.counters().rejoins > rejoins && c.latest_wrench().is_some_and(|(w, _)| w.answers_seq < 1_000_000 && w.answers_seq + 5 >= c.next_seq())
+    });
+    assert!(rejoined, "trainee2 re-joined after STALE_SEQUENCE: {:?}", t2.counters());
+    assert_eq!(t2.granted_wrench_rate().map(|g| g.1), Some(want), "the re-join asked for {} Hz again", t2.wrench_rate_hz());
 }
