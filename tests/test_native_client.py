@@ -118,8 +118,10 @@ def test_c_example_hold_still(tmp_path: Path) -> None:
         check=True, capture_output=True, text=True,
     )
     with cocarry_serve("nativec") as ep:
+        with TraineeClient("nativec", "probe", [ep], role=pb.ROLE_INSTRUCTOR) as probe:
+            cfg, _params = parse_session_toml(probe.query_config().config_toml)
         proc = subprocess.run(
-            [str(exe), ep, "nativec", "trainee1", "2"], capture_output=True, text=True, timeout=120,
+            [str(exe), ep, "nativec", "trainee1", "2", "90"], capture_output=True, text=True, timeout=120,
             env={**os.environ, "LD_LIBRARY_PATH": str(RELEASE)},
         )
     assert proc.returncode == 0, proc.stderr
@@ -130,6 +132,12 @@ def test_c_example_hold_still(tmp_path: Path) -> None:
     assert out["answered"] > 0 and 0 < out["p50_ms"] <= out["max_ms"]
     assert out["nan_status_name"] == "invalid argument" and out["nan_status"] == 2
     assert "ERROR_NOT_FINITE" in out["nan_message"]
+    # the C ABI's wrench rate: nothing granted before the Join (COCARRY_NO_DATA), a NaN refused
+    # (COCARRY_INVALID_ARGUMENT), 90 Hz granted the nearest whole number of ticks
+    assert out["granted_before_join_status"] == 1 and out["rate_nan_status"] == 2
+    every = round(1.0 / (90.0 * cfg.dt))
+    assert out["wrench_rate_hz_asked"] == 90.0 and out["wrench_every_ticks"] == every
+    assert out["wrench_rate_hz"] == pytest.approx(1.0 / (every * cfg.dt))
 
 
 @pytest.mark.parametrize("n", [2])
