@@ -115,6 +115,9 @@ def configure_latency_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--wrench-rate-hz", type=float, default=None, metavar="HZ",
                    help="the periodic WrenchOut rate every trainee asks for in its Join (SPEC.md, \"Join\"), besides the "
                    "answers to its poses; default: no rate asked, the session's 250 Hz")
+    p.add_argument("--no-state", action="store_true",
+                   help="native trainees do not subscribe to the SessionState (a headset drawing the payload does; the "
+                   "Python trainees never do): with no subscriber the server builds none")
     p.add_argument("--client", choices=("python", "native", "both"), default="python",
                    help="who plays the trainees: this process in Python, the native client library (one process per session), "
                    "or both in turn (default python)")
@@ -328,7 +331,8 @@ def native_start(ep: str, session: str, trainees: list[str], seconds: float, arg
         raise RuntimeError(f"the native client is not built ({binary} missing): run `make native`, or set CARGO_TARGET_DIR to its build")
     cmd = [str(binary), "--connect", ep, "--session", session, "--trainees", ",".join(trainees), "--seconds", str(seconds),
            "--rate", str(args.rate), "--warmup", str(args.warmup), "--json",
-           *([] if getattr(args, "wrench_rate_hz", None) is None else ["--wrench-rate-hz", str(args.wrench_rate_hz)])]  # fmt: skip
+           *([] if getattr(args, "wrench_rate_hz", None) is None else ["--wrench-rate-hz", str(args.wrench_rate_hz)]),
+           *(["--no-state"] if getattr(args, "no_state", False) else [])]  # fmt: skip
     out = open(tmp / f"native-{session}-{os.getpid()}-{time.monotonic_ns()}.out", "w+")  # noqa: SIM115 - closed in native_finish
     err = open(out.name[:-4] + ".err", "w+")  # noqa: SIM115
     proc = subprocess.Popen(cmd, stdout=out, stderr=err, text=True)

@@ -15,9 +15,9 @@ Threads and their jobs (the physics never waits on the network):
   at once by running the next tick early (the session may lead the wall clock
   by ``max_lead_ticks``, 4: with 8 trainees a pose arrives every 1.4 ms, and a
   lead of 1 made many wait for the wall clock's next tick), so a pose waits for
-  at most the step in progress plus its own step. Each pass advances at most ``max_batch_ticks`` ticks
-  per session before draining inputs again (low latency when the physics is
-  slow). When a session falls more than ``max_lag_ticks`` behind the wall
+  at most the step in progress plus its own step. While inputs wait, each pass advances at most
+  ``max_batch_ticks`` ticks per session before draining them (low latency when the physics is
+  slow); with none waiting, a session behind the clock runs up to a batch (``batch_ms``) in one call. When a session falls more than ``max_lag_ticks`` behind the wall
   clock, the excess ticks are dropped: the session's clock slips (it runs
   slower than real time instead of spiralling) and the dropped ticks are
   counted as ``tick_overruns`` in its Status.
@@ -186,7 +186,7 @@ class ServerConfig:
     server_id: str = field(default_factory=default_server_id)
     record_dir: Path | None = None
     batch_ms: float = 4.0  # pacing period when no input waits for an answer
-    max_batch_ticks: int = 1  # ticks per session per pass before inputs are drained again (latency under load)
+    max_batch_ticks: int = 1  # ticks per session per pass while inputs wait to be drained (latency under load)
     max_lag_ticks: int = 50  # beyond this lag the session clock slips (counted as overruns)
     max_lead_ticks: int = 4  # fresh inputs may run ticks early, up to this far ahead of the wall clock
     inbox_size: int = 8192  # input messages buffered between Zenoh callbacks and the physics
@@ -1017,7 +1017,10 @@ class TrainingServer:
             srt.overruns += dropped
             srt.t0_ns += dropped * srt.dt_ns
             behind = self.config.max_lag_ticks
-        n = min(max(behind, 0), self.config.max_batch_ticks)
+        # While inputs wait, one tick a pass, so they are taken in soon; with none waiting, a whole batch in one
+        # call (the same outputs, tick for tick: a quiet tick's fixed cost, ~50 us for 4 trainees, is paid once)
+        cap = self.config.max_batch_ticks if self._inbox else max(self.config.max_batch_ticks, srt.batch_ticks)
+        n = min(max(behind, 0), cap)
         if n == 0 and behind > -self.config.max_lead_ticks and srt.has_unanswered():
             n = 1  # answer a fresh input now: the session may lead the wall clock by max_lead_ticks
         if n > 0:

@@ -2,12 +2,13 @@
 //! measures, on its own clock, the time from sending a pose to the first WrenchOut answering it.
 //!
 //!     cargo run --release --example latency -- --connect tcp/127.0.0.1:7447 --session demo \
-//!         --trainees trainee1,trainee2 --seconds 5 --rate 90 [--wrench-rate-hz 90] [--json]
+//!         --trainees trainee1,trainee2 --seconds 5 --rate 90 [--wrench-rate-hz 90] [--no-state] [--json]
 //!     ... --zenoh-config site/clients/lab.trainee1.json5 --session lab --trainees trainee1   (secured router)
 //!
 //! --wrench-rate-hz asks every trainee's Join for that many periodic WrenchOuts per second (0, the
 //! default: the session's runtime.wrench_every_ticks); the rate granted is printed per trainee, with
 //! the WrenchOuts received per second over the measured window (periodic ones and prompt answers).
+//! --no-state: the trainees do not subscribe to the SessionState (the server then builds none).
 //! With --json it prints exactly one JSON object on stdout.
 use std::time::{Duration, Instant};
 
@@ -19,6 +20,7 @@ fn main() {
         args.iter().position(|a| a == name).and_then(|i| args.get(i + 1)).cloned().unwrap_or_else(|| default.to_string())
     };
     let json = args.iter().any(|a| a == "--json");
+    let no_state = args.iter().any(|a| a == "--no-state");
     let connect = get("--connect", "");
     let zenoh_config = get("--zenoh-config", "");
     let session = get("--session", "demo");
@@ -46,6 +48,7 @@ fn main() {
         }
         opts.client_name = "cocarry-native-latency".into();
         opts.wrench_rate_hz = wrench_rate_hz;
+        opts.subscribe_state = !no_state;
         match Client::open(&opts).and_then(|c| c.join(Duration::from_secs(5)).map(|_| c)) {
             Ok(c) => clients.push(c),
             Err(e) => {

@@ -91,6 +91,10 @@ pub struct Options {
     /// whole number of ticks within [1 / (1000 dt), 1 / dt] Hz and refuses a Join outside it.
     /// Must be finite and >= 0 (checked by `open` and [`Client::set_wrench_rate_hz`]).
     pub wrench_rate_hz: f64,
+    /// Subscribe to the session's SessionState (default true: a headset draws the payload from it).
+    /// Without it the client gets no states (`latest_state` stays empty) and, when nothing else
+    /// subscribes or records, the server builds none for the session (SPEC §4 SessionState).
+    pub subscribe_state: bool,
 }
 
 impl Options {
@@ -105,6 +109,7 @@ impl Options {
             drop_when_congested: false,
             auto_rejoin: true,
             wrench_rate_hz: 0.0,
+            subscribe_state: true,
         }
     }
 }
@@ -421,13 +426,15 @@ impl Client {
             .wait()
             .map_err(|e| zerr("wrench subscriber", e))?;
         client.subscribers.push(sub);
-        let i = inner.clone();
-        let sub = z
-            .declare_subscriber(keys::state(&s))
-            .callback(move |sample| on_state(&i, &sample.payload().to_bytes()))
-            .wait()
-            .map_err(|e| zerr("state subscriber", e))?;
-        client.subscribers.push(sub);
+        if opts.subscribe_state {
+            let i = inner.clone();
+            let sub = z
+                .declare_subscriber(keys::state(&s))
+                .callback(move |sample| on_state(&i, &sample.payload().to_bytes()))
+                .wait()
+                .map_err(|e| zerr("state subscriber", e))?;
+            client.subscribers.push(sub);
+        }
         let i = inner.clone();
         let zz = z.clone();
         let sub = z
