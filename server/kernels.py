@@ -730,6 +730,8 @@ def warm_up() -> None:
     end_effectors(np.zeros((1, 6)), np.zeros((1, 6)), m6, eye[None])
     energy_flows(np.zeros((1, 6)), np.eye(6)[None], z6, z6, np.zeros((1, 6)), np.zeros((1, 6)), eye[None], eye[None],
                  np.ones(1, dtype=np.bool_), np.eye(6)[None], np.eye(6)[None], one6, 0.02, 0.5, 0.1, 1e-3, np.zeros((1, 5)))
+    index = np.arange(6)
+    outputs_within(np.zeros(8), np.zeros((1, 1, 6)), one6, index[:3], index, 1.0, 1.0, 1.0)
 
 
 # ---- fused stages of the common step (all trainees virtual, spherical wrists, inertial frame) ----
@@ -1212,3 +1214,28 @@ def drop_stale_caches() -> bool:
                                 "kernels.session_ticks*-*.nb[ic]", "kernels.session_ticks.chain-sha256")  # fmt: skip (and the batch)
     except (AttributeError, OSError):  # another numba, or no writable cache folder (then numba caches nothing there)
         return False
+
+
+@njit(cache=True, nogil=True)
+def outputs_within(flat, wrenches, bound, payload_p, payload_v, max_reach, max_speed, max_spin):  # noqa: ANN001, ANN201
+    """Whether a stretch may be published (the output guard's test, one call for its fixed ~1 µs): every
+    value of ``flat`` finite, every wrench (k, n, 6) finite and within ``bound`` (n, 6), and the payload's
+    position (``flat[payload_p]``) within ``max_reach`` of the origin and its twist (``flat[payload_v]``,
+    (v, ω)) within ``max_speed`` / ``max_spin``. ``session.SessionCore._output_fault`` says which failed."""
+    for x in flat:
+        if not math.isfinite(x):
+            return False
+    k, n, _six = wrenches.shape
+    for t in range(k):
+        for i in range(n):
+            for c in range(6):
+                if not abs(wrenches[t, i, c]) <= bound[i, c]:  # (NaN fails it too)
+                    return False
+    reach = 0.0
+    for j in payload_p:
+        reach += flat[j] * flat[j]
+    speed = spin = 0.0
+    for a in range(3):
+        speed += flat[payload_v[a]] * flat[payload_v[a]]
+        spin += flat[payload_v[3 + a]] * flat[payload_v[3 + a]]
+    return reach <= max_reach * max_reach and speed <= max_speed * max_speed and spin <= max_spin * max_spin

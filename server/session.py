@@ -80,6 +80,7 @@ from .outputs import StateRow, WrenchRow, saturation_mask
 
 Outputs = list[tuple[str, "WrenchRow | StateRow | pb.Error"]]
 """What :meth:`SessionCore.advance` returns: (key, row) pairs in publication order."""
+from . import kernels
 from .layout import COMMANDS, STATE
 from .spatial import RotationVectorBetween, TransInv
 
@@ -292,6 +293,9 @@ class SessionCore:
         # field's view, STATE.views, cost the guard ~120 us a stretch, most of a quiet tick)
         at = STATE.slices(n=len(self.cfg.trainees))
         self._payload_T_at, self._payload_V_at = at["payload_T"], at["payload_V"]
+        (t0, t1, t_shape), (v0, v1, _v_shape) = self._payload_T_at, self._payload_V_at
+        self._payload_p_index = np.arange(t0, t1).reshape(t_shape)[:3, 3].copy()  # the CoM position's entries
+        self._payload_v_index = np.arange(v0, v1)
 
     # ---- inputs -----------------------------------------------------------------
     @property
@@ -935,9 +939,13 @@ class SessionCore:
         stretch before any of it becomes a WrenchOut or a SessionState (a few µs)."""
         from .config import OUTPUT_ENVELOPE as env
 
+        bound = self._wrench_bound
+        if kernels.outputs_within(flat, wrenches, bound, self._payload_p_index, self._payload_v_index,
+                                  env["position_m"], env["speed_m_s"], env["spin_rad_s"]):  # fmt: skip
+            return None
+        # which it was, in the user's terms (the rare path)
         if not (np.isfinite(flat).all() and np.isfinite(wrenches).all()):
             return "the physics state or a wrench is not finite (NaN or infinite)"
-        bound = self._wrench_bound
         over = np.abs(wrenches) > bound
         if over.any():
             _k, i, c = np.argwhere(over)[0]
@@ -954,7 +962,9 @@ class SessionCore:
             return f"the payload moves at {speed:.4g} m/s (envelope {env['speed_m_s']:g} m/s)"
         if spin > env["spin_rad_s"]:
             return f"the payload turns at {spin:.4g} rad/s (envelope {env['spin_rad_s']:g} rad/s)"
-        return None
+        # (the compiled test and these differ only in the last bit of a sum: a payload on its envelope's edge)
+        return (f"the payload is on the edge of its envelope ({reach:.6g} m of {env['position_m']:g}, {speed:.6g} m/s of "
+                f"{env['speed_m_s']:g}, {spin:.6g} rad/s of {env['spin_rad_s']:g})")  # fmt: skip
 
     def _advance_compiled(self, k: int, out: Outputs) -> int:
         """``k`` quiet ticks in one :meth:`SessionModel.advance_flat` call, WrenchOuts from its traces;

@@ -411,6 +411,37 @@ def test_guard_at_the_core_boundary_a_non_finite_state_is_never_published():
     assert sum(isinstance(m, pb.WrenchOut) for _, m in out) > 100
 
 
+@pytest.mark.parametrize("spoil, said", [
+    (None, None),
+    ("state_nan", "not finite"), ("wrench_inf", "not finite"), ("wrench_over", "outside its box"),
+    ("far", "m from the station origin"), ("fast", "m/s (envelope"), ("spinning", "rad/s (envelope"),
+])  # fmt: skip
+def test_the_guard_names_each_way_out(spoil: str | None, said: str | None):
+    """The guard's compiled test (kernels.outputs_within) and its description agree on every way out."""
+    from cocarry.server.config import OUTPUT_ENVELOPE as env
+    from cocarry.server.layout import STATE
+
+    core = SessionCore(default_config(2), S)
+    MovingTrainees(core).run(60)
+    flat, wrenches = core._flat.copy(), np.zeros((3, 2, 6))
+    wrenches[1, 1] = 0.5 * core._wrench_bound[1]
+    views = STATE.views(flat, n=2)
+    if spoil == "state_nan":
+        views.payload_T[1, 1] = math.nan
+    elif spoil == "wrench_inf":
+        wrenches[2, 0, 4] = -math.inf
+    elif spoil == "wrench_over":
+        wrenches[0, 1, 2] = 1.01 * core._wrench_bound[1, 2]
+    elif spoil == "far":
+        views.payload_T[:3, 3] = (0.0, 1.01 * env["position_m"], 0.0)
+    elif spoil == "fast":
+        views.payload_V[:3] = (0.0, 0.0, -1.01 * env["speed_m_s"])
+    elif spoil == "spinning":
+        views.payload_V[3:] = (0.8 * env["spin_rad_s"], 0.8 * env["spin_rad_s"], 0.0)
+    fault = core._output_fault(flat, wrenches)
+    assert (fault is None) if said is None else (fault is not None and said in fault), fault
+
+
 def test_guard_a_session_driven_out_of_its_envelope_pauses_itself_and_the_others_go_on():
     """A real path: a 1e5 N kick for 10 s (accepted) would send the payload off at 2,000 m/s. The session
     pauses itself before publishing a state beyond the envelope's 50 m/s, says why on its error key; the
