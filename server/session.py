@@ -1177,6 +1177,7 @@ class SessionCore:
                 status=s.status,
                 receive_rate_hz=self._receive_rate(s),
                 accepted=s.accepted,
+                wrench_rate_hz=1.0 / (self.wrench_period(s) * self.cfg.dt),
             )
             for code, count in sorted(s.rejected.items()):
                 report.rejected.append(pb.RejectCount(reason=_rejection_name(code), count=count))

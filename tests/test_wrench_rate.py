@@ -154,3 +154,10 @@ def test_a_real_server_honours_a_negotiated_rate():
             assert m.answers_seq not in seen, f"WrenchOut at tick {m.tick} is neither on the 20-tick period nor an answer"
         seen.add(m.answers_seq)
     assert periodic >= 10
+
+
+def test_status_reports_each_trainee_s_periodic_rate():
+    core = SessionCore(default_config(2), S, CoreParams())
+    join(core, "trainee1", 90.0)
+    rates = {r.trainee: r.wrench_rate_hz for r in core.status().trainees}
+    assert rates == {"trainee1": pytest.approx(1000.0 / 11), "trainee2": pytest.approx(1000.0 / core.params.wrench_every_ticks)}

@@ -555,6 +555,8 @@ class _SessionView:
         role = ROLE_NAMES.get(report.role, t.role) if report and report.role else t.role
         rate = f"{report.receive_rate_hz:.1f} Hz" if report else "–"
         latency = f"{report.latency_ms:.1f} ms" if report else "–"
+        # (an older server leaves it 0: nothing to say)
+        wrench_rate = f" · **wrench rate** {report.wrench_rate_hz:.4g} Hz + answers" if report and report.wrench_rate_hz > 0 else ""
         saturation = saturation_text(ts.saturation) if ts else "–"
         rejected = ", ".join(f"{r.reason} {r.count}" for r in report.rejected) if report and report.rejected else "none"
         accepted = str(report.accepted) if report else "–"
@@ -565,7 +567,7 @@ class _SessionView:
             wrench = "–"
         return (
             f"**role** {role} · **status** {status}  \n"
-            f"**receive rate** {rate} · **latency** {latency}  \n"
+            f"**receive rate** {rate} · **latency** {latency}{wrench_rate}  \n"
             f"**saturation** {saturation} (limits ±{t.force_limit:g} N / ±{t.torque_limit:g} N·m)  \n"
             f"**wrench** {wrench}  \n"
             f"{energy_text(ts)}  \n"
