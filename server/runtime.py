@@ -355,6 +355,10 @@ class _SessionRuntime:
         self.rate_start_ns = 0
         self.tick_rate_hz = 0.0
         self.published = 0
+        # when the physics thread next needs this session (monotonic ns; 0: at once) and whether an input,
+        # command or join came since its last pass: a pass visits only the sessions due or touched
+        self.due_ns = 0
+        self.touched = False
         # Whether anyone subscribes to each output key (Zenoh's matching status, kept by a listener): an output no
         # one hears and nothing records is not built (a SessionState of 4 trainees costs ~70 us to build)
         self.heard: dict[str, bool] = {}
@@ -996,10 +1000,18 @@ class TrainingServer:
                 now = time.monotonic_ns()
                 wake_at = now + int(self.config.batch_ms * 1e6)
                 for srt in self._sessions.values():
+                    # (a wake for one trainee's pose leaves the other sessions alone: with 16 sessions a pass
+                    # over all of them cost more than the pose's own tick)
+                    if srt.due_ns > now and not srt.touched:
+                        wake_at = min(wake_at, srt.due_ns)
+                        continue
+                    srt.touched = False
                     try:
-                        wake_at = min(wake_at, self._advance_session(srt, now))
+                        srt.due_ns = self._advance_session(srt, now)
                     except Exception as exc:  # noqa: BLE001 - one session's failure must not stop the others
+                        srt.due_ns = 0
                         self._session_failed(srt, f"the server failed to advance it ({type(exc).__name__}: {exc})", exc)
+                    wake_at = min(wake_at, srt.due_ns)
                 delay = (wake_at - time.monotonic_ns()) * 1e-9
                 if delay > 0:
                     self._wake.wait(delay)
@@ -1088,6 +1100,7 @@ class TrainingServer:
                 self._unknown_session(key, parts)
                 continue
             recorded = srt.core.submit(key, data, receive_ns)
+            srt.touched = True
             if srt.recorder is not None:
                 srt.recorder.put_input(recorded)
 
@@ -1233,6 +1246,7 @@ class TrainingServer:
             if srt.name not in self._sessions:
                 query.drop()
                 continue
+            srt.touched = True
             try:
                 handlers[kind](srt, query)
             except Exception:  # noqa: BLE001 - a bad query must not stop the loop
