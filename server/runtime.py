@@ -15,9 +15,10 @@ Threads and their jobs (the physics never waits on the network):
   at once by running the next tick early (the session may lead the wall clock
   by ``max_lead_ticks``, 4: with 8 trainees a pose arrives every 1.4 ms, and a
   lead of 1 made many wait for the wall clock's next tick), so a pose waits for
-  at most the step in progress plus its own step. While inputs wait, each pass advances at most
-  ``max_batch_ticks`` ticks per session before draining them (low latency when the physics is
-  slow); with none waiting, a session behind the clock runs up to a batch (``batch_ms``) in one call. When a session falls more than ``max_lag_ticks`` behind the wall
+  at most the call in progress plus its own step. While inputs, commands or joins wait (or an input
+  waits for its answer), each pass advances at most ``max_batch_ticks`` ticks per session before
+  draining them (low latency when the physics is slow); when all is quiet, a session behind the
+  clock runs up to a batch (``batch_ms``) in one call, so a pose arriving then waits for that call. When a session falls more than ``max_lag_ticks`` behind the wall
   clock, the excess ticks are dropped: the session's clock slips (it runs
   slower than real time instead of spiralling) and the dropped ticks are
   counted as ``tick_overruns`` in its Status.
@@ -220,8 +221,10 @@ class ServerConfig:
             raise ValueError(f"session names must be unique, got {names}")
         if self.mode not in (None, "peer", "client", "router"):
             raise ValueError(f"mode must be peer, client or router, got {self.mode!r}")
-        if self.batch_ms <= 0 or self.max_batch_ticks < 1 or self.max_lag_ticks < self.max_batch_ticks:
-            raise ValueError("need batch_ms > 0, max_batch_ticks >= 1, max_lag_ticks >= max_batch_ticks")
+        if not (math.isfinite(self.batch_ms) and 0 < self.batch_ms <= 20.0):
+            raise ValueError(f"batch_ms (--batch-ms) must be within (0, 20] ms: the longest a quiet session is stepped in one call; got {self.batch_ms!r}")
+        if self.max_batch_ticks < 1 or self.max_lag_ticks < self.max_batch_ticks:
+            raise ValueError("need max_batch_ticks >= 1 and max_lag_ticks >= max_batch_ticks")
         if not (math.isfinite(self.checkpoint_interval_s) and self.checkpoint_interval_s > 0):
             raise ValueError(f"checkpoint_interval_s must be a positive number of seconds, got {self.checkpoint_interval_s!r}")
 
@@ -615,7 +618,8 @@ class TrainingServer:
                 srt.heard[key] = status.matching
 
             srt.declared.append(pub.declare_matching_listener(heard))
-            srt.heard[key] = pub.matching_status.matching
+            # (setdefault: a subscriber the listener saw meanwhile is newer than this first reading)
+            srt.heard.setdefault(key, pub.matching_status.matching)
         # Queries are taken in Zenoh's callbacks, rate-limited per querier there, and never wait in the physics
         # thread's way: Status is built for all waiting queries at most every status_every_s and replied by the
         # reply thread, the config from a cache, commands and joins handed to the physics thread (they change it).
@@ -1009,7 +1013,7 @@ class TrainingServer:
                     try:
                         srt.due_ns = self._advance_session(srt, now)
                     except Exception as exc:  # noqa: BLE001 - one session's failure must not stop the others
-                        srt.due_ns = 0
+                        srt.due_ns = now + int(self.config.batch_ms * 1e6)  # tried again a batch later, not in a spin
                         self._session_failed(srt, f"the server failed to advance it ({type(exc).__name__}: {exc})", exc)
                     wake_at = min(wake_at, srt.due_ns)
                 delay = (wake_at - time.monotonic_ns()) * 1e-9
@@ -1029,9 +1033,11 @@ class TrainingServer:
             srt.overruns += dropped
             srt.t0_ns += dropped * srt.dt_ns
             behind = self.config.max_lag_ticks
-        # While inputs wait, one tick a pass, so they are taken in soon; with none waiting, a whole batch in one
-        # call (the same outputs, tick for tick: a quiet tick's fixed cost, ~50 us for 4 trainees, is paid once)
-        cap = self.config.max_batch_ticks if self._inbox else max(self.config.max_batch_ticks, srt.batch_ticks)
+        # While inputs, commands or joins wait, or an input waits for its answer, one tick a pass, so they are taken
+        # in and answered soon; when quiet, a whole batch in one call (the same outputs, tick for tick: a quiet
+        # tick's fixed cost, ~40 us for 4 trainees, is paid once a batch)
+        busy = self._inbox or self._commands or srt.has_unanswered()
+        cap = self.config.max_batch_ticks if busy else max(self.config.max_batch_ticks, srt.batch_ticks)
         n = min(max(behind, 0), cap)
         if n == 0 and behind > -self.config.max_lead_ticks and srt.has_unanswered():
             n = 1  # answer a fresh input now: the session may lead the wall clock by max_lead_ticks
@@ -1190,7 +1196,9 @@ class TrainingServer:
             from .config import session_toml
 
             text = session_toml(cfg, params)
-            data = pb.JoinReply(schema_version=keys.SCHEMA_VERSION, accepted=True, config_toml=text).SerializeToString()
+            every = params.wrench_every_ticks  # (what a Join asking no rate is granted)
+            data = pb.JoinReply(schema_version=keys.SCHEMA_VERSION, accepted=True, config_toml=text, wrench_every_ticks=every,
+                                wrench_rate_hz=1.0 / (every * cfg.dt)).SerializeToString()  # fmt: skip
             srt.config_reply = (cfg, params, data)
         return data
 

@@ -5,6 +5,7 @@ Also holds the small helpers test_bad_input.py and test_trainee_cli.py import.
 
 from __future__ import annotations
 
+import math
 import os
 import signal
 import socket
@@ -186,6 +187,8 @@ def test_config_and_control_queryables(port):
         try:
             cfg_reply = query(z, keys.config_key("rt"), pb.JoinReply)
             assert cfg_reply.accepted and parse_session_toml(cfg_reply.config_toml)[0].trainee_names == ("trainee1", "trainee2")
+            # what a Join asking no rate is granted
+            assert cfg_reply.wrench_every_ticks == parse_session_toml(cfg_reply.config_toml)[1].wrench_every_ticks
 
             def command(**action: object) -> pb.CommandReply:
                 cmd = pb.Command(schema_version=1, session="rt", **action)
@@ -422,9 +425,39 @@ def test_outputs_no_one_hears_and_nothing_records_are_not_built(port):
             assert srt.heard[keys.state_key("rt")] and not srt.heard[keys.wrench_key("rt", "trainee1")]
             sub.undeclare()
             wait_until(lambda: not srt.heard[keys.state_key("rt")], what="the state publisher to see its subscriber leave")
-            built = srt.published
-            unheard = srt.unheard
-            wait_until(lambda: srt.unheard > unheard + 100, what="outputs not built again")
+            unheard = srt.unheard  # (a pass already under way when it flipped may still build one: let it end)
+            wait_until(lambda: srt.unheard > unheard + 50, what="outputs not built again")
+            built, unheard = srt.published, srt.unheard
+            wait_until(lambda: srt.unheard > unheard + 100, what="more outputs not built")
             assert srt.published == built
         finally:
             z.close()
+
+
+def test_a_quiet_session_does_not_hold_up_a_busy_one(port):
+    """Two sessions in one server; the physics thread visits only the sessions due or touched. A pose to one
+    is answered and a Command to the other is served while the other side stays idle, and both keep their
+    1 kHz clocks (ticks counted by the server, no wall-clock assertion)."""
+    specs = (SessionSpec("rt", config_toml=fast_session_toml()), SessionSpec("quiet", config_toml=fast_session_toml()))
+    with make_server(port, *specs) as server:
+        with TraineeClient("rt", "trainee1", [endpoint(port)]) as client:
+            assert client.join(timeout=3.0).accepted
+            T = initial_proxy(2, 0)
+            for k in range(1, 31):
+                client.publish_pose(T)
+                client.wait_for_wrench(timeout=5.0, answering_seq=k)  # each pose answered before the next
+            z = zenoh_client(port)
+            try:
+                cmd = pb.Command(schema_version=1, session="quiet", pause=True)
+                assert query(z, keys.control_key("quiet"), pb.CommandReply, payload=cmd.SerializeToString()).ok
+                assert wait_until(lambda: status_of(z, "quiet").paused, what="the quiet session paused")
+            finally:
+                z.close()
+        ticks = {name: server.core(name).tick for name in ("rt", "quiet")}
+        wait_until(lambda: all(server.core(n).tick > ticks[n] + 100 for n in ticks), what="both sessions ticking on")
+
+
+@pytest.mark.parametrize("batch_ms", [0.0, -1.0, 25.0, math.nan])
+def test_a_batch_period_out_of_range_is_refused_naming_the_bound(batch_ms: float):
+    with pytest.raises(ValueError, match=r"batch_ms \(--batch-ms\) must be within \(0, 20\] ms"):
+        ServerConfig(sessions=(SessionSpec("rt"),), batch_ms=batch_ms)
