@@ -292,8 +292,7 @@ class SessionCore:
         # where the guard reads the payload's pose and twist in the flat state (by name, once: building every
         # field's view, STATE.views, cost the guard ~120 us a stretch, most of a quiet tick)
         at = STATE.slices(n=len(self.cfg.trainees))
-        self._payload_T_at, self._payload_V_at = at["payload_T"], at["payload_V"]
-        (t0, t1, t_shape), (v0, v1, _v_shape) = self._payload_T_at, self._payload_V_at
+        (t0, t1, t_shape), (v0, v1, _v_shape) = at["payload_T"], at["payload_V"]
         self._payload_p_index = np.arange(t0, t1).reshape(t_shape)[:3, 3].copy()  # the CoM position's entries
         self._payload_v_index = np.arange(v0, v1)
 
@@ -952,8 +951,7 @@ class SessionCore:
             value = float(wrenches[_k, i, c])
             return (f"trainee {self.slots[i].name!r}'s wrench component {c} is {value:.4g}, outside its box ±{bound[i, c]:.4g} "
                     f"(N or N m)")  # fmt: skip
-        (t0, t1, t_shape), (v0, v1, _v_shape) = self._payload_T_at, self._payload_V_at
-        p, V = flat[t0:t1].reshape(t_shape)[:3, 3], flat[v0:v1]
+        p, V = flat[self._payload_p_index], flat[self._payload_v_index]
         reach = math.sqrt(float(p @ p))
         speed, spin = math.sqrt(float(V[:3] @ V[:3])), math.sqrt(float(V[3:] @ V[3:]))
         if reach > env["position_m"]:
@@ -1004,7 +1002,7 @@ class SessionCore:
     def _wrench_ticks(self, tick0: int, k: int) -> tuple[int, ...]:
         """The j of a stretch of ``k`` ticks from ``tick0`` whose tick ``tick0 + j + 1`` may have WrenchOuts
         due: the first (prompt answers) and the periodic ones (only those are visited)."""
-        periods = {s.wrench_every_ticks or self.params.wrench_every_ticks for s in self.slots}
+        periods = {self.wrench_period(s) for s in self.slots}
         if len(periods) > 1:  # trainees granted different rates: the union of their ticks
             return tuple(sorted({0}.union(*(self._periodic_ticks(tick0, k, every) for every in periods))))
         return (0, *self._periodic_ticks(tick0, k, periods.pop() if periods else self.params.wrench_every_ticks))
@@ -1021,8 +1019,8 @@ class SessionCore:
 
     def _due_wrench_slots(self) -> list[_TraineeSlot]:
         """The trainees whose WrenchOut is due at the current tick (a prompt answer is given with it)."""
-        tick, default, promptly = self.tick, self.params.wrench_every_ticks, self.params.answer_promptly
-        due = [s for s in self.slots if tick % (s.wrench_every_ticks or default) == 0 or (promptly and s.answer_pending)]
+        tick, promptly = self.tick, self.params.answer_promptly
+        due = [s for s in self.slots if tick % self.wrench_period(s) == 0 or (promptly and s.answer_pending)]
         for s in due:
             s.answer_pending = False
         return due
