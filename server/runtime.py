@@ -18,10 +18,11 @@ Threads and their jobs (the physics never waits on the network):
   at most the call in progress plus its own step. While inputs, commands or joins wait (or an input
   waits for its answer), each pass advances at most ``max_batch_ticks`` ticks per session before
   draining them (low latency when the physics is slow); when all is quiet, a session behind the
-  clock runs up to a batch (``batch_ms``) in one call, so a pose arriving then waits for that call. When a session falls more than ``max_lag_ticks`` behind the wall
-  clock, the excess ticks are dropped: the session's clock slips (it runs
-  slower than real time instead of spiralling) and the dropped ticks are
-  counted as ``tick_overruns`` in its Status.
+  clock runs up to a batch (``batch_ms``) in one call, so a pose arriving then waits for that call.
+  When a session falls more than ``max_lag_ticks`` behind the wall clock, the
+  excess ticks are dropped: the session's clock slips (it runs slower than real
+  time instead of spiralling) and the dropped ticks are counted as
+  ``tick_overruns`` in its Status.
 * One recorder thread per recorded session (``recordings.recorder``).
 
 Status latency (``TraineeStatusReport.latency_ms``): exponential average of
@@ -1198,7 +1199,7 @@ class TrainingServer:
             text = session_toml(cfg, params)
             every = params.wrench_every_ticks  # (what a Join asking no rate is granted)
             data = pb.JoinReply(schema_version=keys.SCHEMA_VERSION, accepted=True, config_toml=text, wrench_every_ticks=every,
-                                wrench_rate_hz=1.0 / (every * cfg.dt)).SerializeToString()  # fmt: skip
+                                wrench_rate_hz=core.wrench_rate_hz(every)).SerializeToString()  # fmt: skip
             srt.config_reply = (cfg, params, data)
         return data
 

@@ -583,7 +583,7 @@ class SessionCore:
         return (
             pb.JoinReply(
                 schema_version=SCHEMA_VERSION, accepted=True, reason="", config_toml=self.config_toml(),
-                wrench_every_ticks=granted, wrench_rate_hz=1.0 / (granted * self.cfg.dt),
+                wrench_every_ticks=granted, wrench_rate_hz=self.wrench_rate_hz(granted),
             ),
             None,
         )
@@ -609,6 +609,10 @@ class SessionCore:
     def wrench_period(self, slot: _TraineeSlot) -> int:
         """The trainee's periodic WrenchOut period in ticks: its Join's grant, else the session's default."""
         return slot.wrench_every_ticks or self.params.wrench_every_ticks
+
+    def wrench_rate_hz(self, period_ticks: int) -> float:
+        """The periodic WrenchOut rate of a period in ticks, ``1 / (period dt)``: 11 ticks of 1 ms are 90.9 Hz."""
+        return 1.0 / (period_ticks * self.cfg.dt)
 
     def command(self, cmd_bytes: bytes, receive_time_ns: int) -> tuple[pb.CommandReply, pb.RecordedInput]:
         """Apply an instructor Command (pause/resume/reset/set_parameter/kick/start|stop_recording)."""
@@ -1175,7 +1179,7 @@ class SessionCore:
                 status=s.status,
                 receive_rate_hz=self._receive_rate(s),
                 accepted=s.accepted,
-                wrench_rate_hz=1.0 / (self.wrench_period(s) * self.cfg.dt),
+                wrench_rate_hz=self.wrench_rate_hz(self.wrench_period(s)),
             )
             for code, count in sorted(s.rejected.items()):
                 report.rejected.append(pb.RejectCount(reason=_rejection_name(code), count=count))
